@@ -1,0 +1,44 @@
+"""``vilma-opt convert IN OUT``: between capture formats, or between cloud formats."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from .common import ConfigOpt, SetOpt, VerboseOpt, guarded, print_summary, resolve_config
+from .info import AsOpt
+
+
+@guarded
+def convert_command(
+    source: Annotated[Path, typer.Argument(help="File to read.")],
+    target: Annotated[Path, typer.Argument(help="File to write; its suffix picks the format.")],
+    as_: AsOpt = None,
+    config: ConfigOpt = None,
+    set_: SetOpt = None,
+    verbose: VerboseOpt = False,
+) -> None:
+    """Convert a capture (E57, native .npz, ROS1 .bag / ROS2) or a cloud (LAS/LAZ, PLY, PCD, E57).
+
+    Captures stay captures and clouds stay clouds: turning a capture into a cloud needs theta
+    (see ``reconstruct`` and ``refine``).
+    """
+    from ..errors import OutputError
+    from ..io import FileKind, guess_kind, read_capture, read_cloud, write_capture, write_cloud
+    from ..summary import describe_capture, describe_cloud
+
+    cfg = resolve_config(config, set_)
+    if target.resolve() == source.resolve():
+        raise OutputError(f"{target}: refusing to overwrite the input")
+    kind = FileKind(as_) if as_ else guess_kind(source)
+    if kind is FileKind.CAPTURE:
+        capture = read_capture(source, cfg)
+        write_capture(target, capture)
+        rows = describe_capture(capture)
+    else:
+        cloud = read_cloud(source)
+        write_cloud(target, cloud, cfg.output)
+        rows = describe_cloud(cloud)
+    print_summary(f"{source} -> {target}", rows)

@@ -1,0 +1,47 @@
+"""The ``vilma-opt`` command line: parses, calls one library function per command, renders.
+
+Each subcommand lives in its own module of this package and is registered here.
+"""
+
+from __future__ import annotations
+
+import typer
+
+from .. import __version__
+from . import convert, info
+
+app = typer.Typer(
+    name="vilma-opt",
+    help=(
+        "Intrinsic localization of a 2D laser scanner rolling in a wheel (VILMA): "
+        "theta(t) from the scan data alone, and the 3D cloud it gives."
+    ),
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+    rich_markup_mode=None,
+)
+
+app.command("info")(info.info_command)
+app.command("convert")(convert.convert_command)
+
+
+def _version(value: bool) -> None:
+    if value:
+        typer.echo(f"vilma-opt {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _root(
+    version: bool = typer.Option(False, "--version", callback=_version, is_eager=True, help="Show the version."),
+) -> None:
+    """vilma-opt: turn rolling 2D scanner captures into 3D clouds without IMU or odometry."""
+
+
+def main() -> None:
+    app()
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,89 @@
+"""Text formats: TUM trajectories and theta CSV series.
+
+* TUM (as evo and the TUM RGB-D tools read it): one pose per line,
+  ``t tx ty tz qx qy qz qw``, space separated, ``#`` comments; we write 9 decimals.
+* theta CSV: header ``t,theta``; each row is theta (cumulative radians, 0 = zenith up) at the
+  instant t (seconds on the capture's clock). Extra columns (e.g. ``sigma``) are allowed and,
+  when named ``sigma``, read as the one-sigma uncertainty.
+"""
+
+from __future__ import annotations
+
+import io
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import DataError, InputFileError
+from ..model import ThetaSeries, Trajectory
+from .atomic import atomic_path
+
+TUM_HEADER = "# timestamp tx ty tz qx qy qz qw"
+
+
+def write_tum_trajectory(path: Path, trajectory: Trajectory) -> None:
+    rows = np.column_stack([trajectory.t_s, trajectory.positions_xyz, trajectory.quat_xyzw])
+    with atomic_path(path) as tmp:
+        np.savetxt(tmp, rows, fmt="%.9f", delimiter=" ", header=TUM_HEADER[2:], comments="# ")
+
+
+def read_tum_trajectory(path: Path) -> Trajectory:
+    rows = _load_rows(path, delimiter=None, what="TUM trajectory (t tx ty tz qx qy qz qw)")
+    if rows.shape[1] != 8:
+        raise InputFileError(
+            path, f"a TUM trajectory line has 8 numbers (t tx ty tz qx qy qz qw), found {rows.shape[1]}"
+        )
+    quat = rows[:, 4:8]
+    norms = np.linalg.norm(quat, axis=1)
+    if np.any(np.abs(norms - 1.0) > 1e-3):
+        k = int(np.argmax(np.abs(norms - 1.0)))
+        raise InputFileError(path, f"quaternion on data line {k + 1} is not unit length ({norms[k]:.4f})")
+    try:
+        return Trajectory(t_s=rows[:, 0], positions_xyz=rows[:, 1:4], quat_xyzw=quat / norms[:, None])
+    except DataError as exc:
+        raise InputFileError(path, str(exc)) from None
+
+
+def write_theta_csv(path: Path, theta: ThetaSeries) -> None:
+    buf = io.StringIO()
+    buf.write("t,theta\n")
+    np.savetxt(buf, np.column_stack([theta.t_s, theta.theta_rad]), fmt=("%.9f", "%.12f"), delimiter=",")
+    with atomic_path(path) as tmp:
+        tmp.write_text(buf.getvalue(), encoding="utf-8")
+
+
+def read_theta_csv(path: Path) -> ThetaSeries:
+    try:
+        with open(path, encoding="utf-8") as fh:
+            header = fh.readline()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputFileError(path, f"cannot read theta CSV: {exc}") from None
+    names = [h.strip().lower() for h in header.strip().split(",")]
+    if names[:2] != ["t", "theta"]:
+        raise InputFileError(path, f"a theta CSV starts with the header 't,theta', found {header.strip()!r}")
+    rows = _load_rows(path, delimiter=",", what="theta CSV", skip_header=True)
+    if rows.shape[1] != len(names):
+        raise InputFileError(path, f"header has {len(names)} columns, rows have {rows.shape[1]}")
+    sigma = rows[:, names.index("sigma")] if "sigma" in names else None
+    try:
+        return ThetaSeries(t_s=rows[:, 0], theta_rad=rows[:, 1], sigma_rad=sigma)
+    except DataError as exc:
+        raise InputFileError(path, str(exc)) from None
+
+
+def _load_rows(path: Path, *, delimiter: str | None, what: str, skip_header: bool = False) -> np.ndarray:
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", UserWarning)  # "input contained no data": checked below
+            rows = np.loadtxt(path, delimiter=delimiter, comments="#", ndmin=2, skiprows=int(skip_header))
+    except FileNotFoundError:
+        raise InputFileError(path, "file not found") from None
+    except (ValueError, OSError, UnicodeDecodeError) as exc:
+        raise InputFileError(path, f"not a valid {what}: {' '.join(str(exc).split())}") from None
+    if rows.size == 0:
+        raise InputFileError(path, f"the {what} holds no rows")
+    if not np.all(np.isfinite(rows)):
+        k = int(np.argmax(~np.all(np.isfinite(rows), axis=1)))
+        raise InputFileError(path, f"data line {k + 1} contains NaN or infinity")
+    return rows

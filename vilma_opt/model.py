@@ -1,0 +1,333 @@
+"""The data objects every pipeline stage passes around.
+
+All are frozen dataclasses that validate themselves on construction and hold read-only numpy
+arrays, so a stage can never change its input in place.
+
+Frames and conventions (the same in every reader and writer):
+
+* **Sensor frame**: X is the wheel's rotation axis, Z the scanner zenith; the scan plane is X-Z.
+  A beam's angle is ``atan2(X, Z)`` in radians, 0 at the zenith, in (-pi, pi]; the dead angle is
+  centred on +-pi.
+* **World frame** (paper Eq. 5 and 8): x along the wheel axis, y the rolling direction, z up, the
+  floor at z = 0 under the wheel's start.
+* **Time**: seconds on the capture's own clock. A per-profile value (one theta per profile)
+  belongs to the instant it describes, not to the profile's start.
+* **theta**: cumulative radians, 0 when the zenith points straight up, growing while rolling
+  forwards.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from .errors import DataError
+
+
+def _frozen(array: Any, dtype: Any, name: str, ndim: int) -> np.ndarray:
+    out = np.asarray(array, dtype=dtype)
+    if out.ndim != ndim:
+        raise DataError(f"{name} must be {ndim}-D, got shape {out.shape}")
+    if out.flags.writeable:
+        if out is array or (isinstance(array, np.ndarray) and np.may_share_memory(out, array)):
+            out = out.view()
+        out.flags.writeable = False
+    return out
+
+
+def _set(obj: object, name: str, value: Any) -> None:
+    object.__setattr__(obj, name, value)
+
+
+@dataclass(frozen=True, eq=False)
+class Capture:
+    """A sequence of 2D profiles from the rolling scanner, as a padded grid.
+
+    Profiles are rows (time order), beams are columns (the order the mirror swept them). Beam
+    count and beam angles come from the file; beams a profile did not record are ``valid=False``.
+
+    Attributes
+    ----------
+    profile_t_s : (P,) float64
+        Time of each profile's first beam, strictly increasing.
+    angle_rad : (P, B) float64
+        Beam angle in the scan plane, ``atan2(X, Z)``; NaN allowed where the direction is unknown.
+    range_m : (P, B) float64
+        In-plane range ``hypot(X, Z)`` in metres; only meaningful where ``valid``.
+    intensity : (P, B) float32
+        Return intensity as the file gave it (no rescaling); NaN where unknown.
+    valid : (P, B) bool
+        True where the beam has a usable return.
+    point_dt_s : (P, B) float32
+        Time of each beam after its profile's first beam, >= 0.
+    source : str
+        Where the capture came from (a path or a description), for messages and reports.
+    """
+
+    profile_t_s: np.ndarray
+    angle_rad: np.ndarray
+    range_m: np.ndarray
+    intensity: np.ndarray
+    valid: np.ndarray
+    point_dt_s: np.ndarray
+    source: str = "<memory>"
+    meta: Mapping[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        _set(self, "profile_t_s", _frozen(self.profile_t_s, np.float64, "profile_t_s", 1))
+        for name, dtype in (
+            ("angle_rad", np.float64),
+            ("range_m", np.float64),
+            ("intensity", np.float32),
+            ("valid", bool),
+            ("point_dt_s", np.float32),
+        ):
+            _set(self, name, _frozen(getattr(self, name), dtype, name, 2))
+        n_profiles = self.profile_t_s.shape[0]
+        shape = self.range_m.shape
+        for name in ("angle_rad", "intensity", "valid", "point_dt_s"):
+            if getattr(self, name).shape != shape:
+                raise DataError(f"{name} has shape {getattr(self, name).shape}, range_m has {shape}")
+        if shape[0] != n_profiles:
+            raise DataError(f"{n_profiles} profile times but {shape[0]} profiles of ranges")
+        if n_profiles == 0 or shape[1] == 0:
+            raise DataError("capture holds no profiles")
+        if not np.all(np.isfinite(self.profile_t_s)):
+            raise DataError("profile times contain NaN or infinity")
+        steps = np.diff(self.profile_t_s)
+        if np.any(steps <= 0):
+            k = int(np.argmax(steps <= 0))
+            raise DataError(
+                f"profile times must increase strictly; profile {k + 1} is at "
+                f"{self.profile_t_s[k + 1]:.6f} s after {self.profile_t_s[k]:.6f} s"
+            )
+        v = self.valid
+        if not np.all(np.isfinite(self.range_m[v])) or np.any(self.range_m[v] <= 0):
+            raise DataError("valid beams must have finite, positive ranges")
+        if not np.all(np.isfinite(self.angle_rad[v])):
+            raise DataError("valid beams must have finite angles")
+        if not np.all(np.isfinite(self.point_dt_s)) or np.any(self.point_dt_s < 0):
+            raise DataError("point_dt_s must be finite and >= 0")
+        _set(self, "meta", dict(self.meta))
+
+    @property
+    def n_profiles(self) -> int:
+        return int(self.profile_t_s.shape[0])
+
+    @property
+    def n_beams(self) -> int:
+        return int(self.range_m.shape[1])
+
+    @property
+    def n_valid(self) -> int:
+        return int(np.count_nonzero(self.valid))
+
+    @property
+    def duration_s(self) -> float:
+        return float(self.profile_t_s[-1] - self.profile_t_s[0] + self.point_dt_s[-1].max())
+
+    @property
+    def profile_rate_hz(self) -> float:
+        """Median profile rate; NaN for a single profile."""
+        if self.n_profiles < 2:
+            return float("nan")
+        return float(1.0 / np.median(np.diff(self.profile_t_s)))
+
+    @property
+    def invalid_fraction(self) -> float:
+        return 1.0 - self.n_valid / self.valid.size
+
+    def point_t_s(self) -> np.ndarray:
+        """(P, B) float64 absolute time of every beam."""
+        return self.profile_t_s[:, None] + self.point_dt_s.astype(np.float64)
+
+    def points_sensor_xz(self) -> tuple[np.ndarray, np.ndarray]:
+        """(P, B) sensor-frame X and Z of every beam (NaN where not valid)."""
+        r = np.where(self.valid, self.range_m, np.nan)
+        return r * np.sin(self.angle_rad), r * np.cos(self.angle_rad)
+
+    def zenith_t_s(self) -> np.ndarray:
+        """(P,) time at which each profile's beam nearest the zenith (angle 0) was recorded.
+
+        This is the instant a per-profile value such as the paper's theta describes.
+        """
+        a = np.where(np.isfinite(self.angle_rad), np.abs(self.angle_rad), np.inf)
+        col = np.argmin(a, axis=1)
+        rows = np.arange(self.n_profiles)
+        dt = self.point_dt_s[rows, col].astype(np.float64)
+        no_angle = ~np.isfinite(a[rows, col])
+        if np.any(no_angle):
+            dt[no_angle] = np.median(self.point_dt_s[:, self.n_beams // 2])
+        return self.profile_t_s + dt
+
+    def select_profiles(self, index: slice | np.ndarray) -> Capture:
+        """A new capture holding the chosen profiles (a slice or an index array)."""
+        return Capture(
+            profile_t_s=self.profile_t_s[index],
+            angle_rad=self.angle_rad[index],
+            range_m=self.range_m[index],
+            intensity=self.intensity[index],
+            valid=self.valid[index],
+            point_dt_s=self.point_dt_s[index],
+            source=self.source,
+            meta=self.meta,
+        )
+
+
+@dataclass(frozen=True, eq=False)
+class ThetaSeries:
+    """theta(t): the scanner's cumulative rotation angle at given instants.
+
+    ``t_s`` strictly increasing seconds; ``theta_rad`` cumulative radians (0 = zenith up);
+    ``sigma_rad`` an optional one-sigma uncertainty per sample.
+    """
+
+    t_s: np.ndarray
+    theta_rad: np.ndarray
+    sigma_rad: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        _set(self, "t_s", _frozen(self.t_s, np.float64, "t_s", 1))
+        _set(self, "theta_rad", _frozen(self.theta_rad, np.float64, "theta_rad", 1))
+        if self.sigma_rad is not None:
+            _set(self, "sigma_rad", _frozen(self.sigma_rad, np.float64, "sigma_rad", 1))
+            if self.sigma_rad.shape != self.t_s.shape:
+                raise DataError("sigma_rad must have one value per sample")
+        if self.t_s.shape != self.theta_rad.shape:
+            raise DataError(f"{self.t_s.size} times but {self.theta_rad.size} theta values")
+        if self.t_s.size == 0:
+            raise DataError("theta series is empty")
+        if not (np.all(np.isfinite(self.t_s)) and np.all(np.isfinite(self.theta_rad))):
+            raise DataError("theta series contains NaN or infinity")
+        if np.any(np.diff(self.t_s) <= 0):
+            k = int(np.argmax(np.diff(self.t_s) <= 0))
+            raise DataError(f"theta times must increase strictly (sample {k + 1})")
+
+    def __len__(self) -> int:
+        return int(self.t_s.size)
+
+    def interpolate(self, t_s: np.ndarray) -> np.ndarray:
+        """theta at arbitrary times: linear inside, linear extrapolation from the end slopes."""
+        t = np.asarray(t_s, dtype=np.float64)
+        theta = np.interp(t, self.t_s, self.theta_rad)
+        if self.t_s.size >= 2:
+            slope0 = (self.theta_rad[1] - self.theta_rad[0]) / (self.t_s[1] - self.t_s[0])
+            slope1 = (self.theta_rad[-1] - self.theta_rad[-2]) / (self.t_s[-1] - self.t_s[-2])
+            theta = np.where(t < self.t_s[0], self.theta_rad[0] + slope0 * (t - self.t_s[0]), theta)
+            theta = np.where(
+                t > self.t_s[-1], self.theta_rad[-1] + slope1 * (t - self.t_s[-1]), theta
+            )
+        return theta
+
+
+@dataclass(frozen=True, eq=False)
+class Trajectory:
+    """Sensor poses T_world_sensor at instants: positions (N, 3) in metres, unit quaternions
+    (N, 4) in x, y, z, w order (the TUM file order)."""
+
+    t_s: np.ndarray
+    positions_xyz: np.ndarray
+    quat_xyzw: np.ndarray
+
+    def __post_init__(self) -> None:
+        _set(self, "t_s", _frozen(self.t_s, np.float64, "t_s", 1))
+        _set(self, "positions_xyz", _frozen(self.positions_xyz, np.float64, "positions_xyz", 2))
+        _set(self, "quat_xyzw", _frozen(self.quat_xyzw, np.float64, "quat_xyzw", 2))
+        n = self.t_s.size
+        if n == 0:
+            raise DataError("trajectory is empty")
+        if self.positions_xyz.shape != (n, 3) or self.quat_xyzw.shape != (n, 4):
+            raise DataError(
+                f"trajectory of {n} stamps needs ({n}, 3) positions and ({n}, 4) quaternions, got "
+                f"{self.positions_xyz.shape} and {self.quat_xyzw.shape}"
+            )
+        finite = np.isfinite
+        if not (finite(self.t_s).all() and finite(self.positions_xyz).all()):
+            raise DataError("trajectory contains NaN or infinity")
+        if not finite(self.quat_xyzw).all():
+            raise DataError("trajectory quaternions contain NaN or infinity")
+        norms = np.linalg.norm(self.quat_xyzw, axis=1)
+        if np.any(np.abs(norms - 1.0) > 1e-6):
+            raise DataError("trajectory quaternions must be unit length")
+        if np.any(np.diff(self.t_s) <= 0):
+            raise DataError("trajectory times must increase strictly")
+
+    def __len__(self) -> int:
+        return int(self.t_s.size)
+
+
+@dataclass(frozen=True, eq=False)
+class Cloud:
+    """A point cloud in the world frame with per-point provenance.
+
+    ``profile_index`` and ``beam_index`` are -1 where unknown (e.g. a TLS reference).
+    """
+
+    points_xyz: np.ndarray
+    t_s: np.ndarray
+    intensity: np.ndarray
+    profile_index: np.ndarray
+    beam_index: np.ndarray
+
+    def __post_init__(self) -> None:
+        _set(self, "points_xyz", _frozen(self.points_xyz, np.float64, "points_xyz", 2))
+        n = self.points_xyz.shape[0]
+        if self.points_xyz.shape[1:] != (3,):
+            raise DataError(f"points_xyz must be (N, 3), got {self.points_xyz.shape}")
+        for name, dtype in (
+            ("t_s", np.float64),
+            ("intensity", np.float32),
+            ("profile_index", np.int64),
+            ("beam_index", np.int32),
+        ):
+            arr = _frozen(getattr(self, name), dtype, name, 1)
+            if arr.shape != (n,):
+                raise DataError(f"{name} has {arr.size} values for {n} points")
+            _set(self, name, arr)
+        if not np.all(np.isfinite(self.points_xyz)):
+            raise DataError("cloud points contain NaN or infinity")
+
+    def __len__(self) -> int:
+        return int(self.points_xyz.shape[0])
+
+    @classmethod
+    def from_points(
+        cls,
+        points_xyz: np.ndarray,
+        *,
+        t_s: np.ndarray | None = None,
+        intensity: np.ndarray | None = None,
+    ) -> Cloud:
+        """A cloud with only positions (and optionally time and intensity) known."""
+        n = np.asarray(points_xyz).shape[0]
+        return cls(
+            points_xyz=points_xyz,
+            t_s=np.zeros(n) if t_s is None else t_s,
+            intensity=np.full(n, np.nan, np.float32) if intensity is None else intensity,
+            profile_index=np.full(n, -1, np.int64),
+            beam_index=np.full(n, -1, np.int32),
+        )
+
+    def select(self, mask_or_index: np.ndarray) -> Cloud:
+        return Cloud(
+            points_xyz=self.points_xyz[mask_or_index],
+            t_s=self.t_s[mask_or_index],
+            intensity=self.intensity[mask_or_index],
+            profile_index=self.profile_index[mask_or_index],
+            beam_index=self.beam_index[mask_or_index],
+        )
+
+    @staticmethod
+    def concatenate(clouds: list[Cloud]) -> Cloud:
+        if not clouds:
+            raise DataError("no clouds to concatenate")
+        return Cloud(
+            points_xyz=np.concatenate([c.points_xyz for c in clouds]),
+            t_s=np.concatenate([c.t_s for c in clouds]),
+            intensity=np.concatenate([c.intensity for c in clouds]),
+            profile_index=np.concatenate([c.profile_index for c in clouds]),
+            beam_index=np.concatenate([c.beam_index for c in clouds]),
+        )
