@@ -118,7 +118,7 @@ def _open_bag(path: Path):
         reader = AnyReader(paths, default_typestore=store)
         reader.open()
     except Exception as exc:  # rosbags raises many kinds (struct, sqlite, yaml, ...) on bad files
-        hint = " (a bare storage file needs its folder's metadata.yaml beside it)" if bare else ""
+        hint = " (read as a bare storage file: no metadata.yaml beside it)" if bare else ""
         raise InputFileError(path, f"cannot open the bag, corrupt or truncated{hint}: "
                              f"{_describe(exc)}") from None
     try:
@@ -324,7 +324,7 @@ def _beam_angles(
 
 
 def _time_steps(path: Path, fields: np.ndarray, n_rays: np.ndarray, device: DeviceConfig):
-    """Seconds between consecutive rays of each message (the fallbacks are in the reader's notes)."""
+    """Seconds between consecutive rays of each message (fallbacks: see read_bag_capture)."""
     step_s, scan_time_s = fields[:, 2], fields[:, 3]
     if not np.all(np.isfinite(step_s)) or np.any(step_s < 0):
         k = int(np.argmax(~np.isfinite(step_s) | (step_s < 0)))
@@ -464,7 +464,9 @@ def _equal_spacing(path: Path, capture: Capture, rotation: np.ndarray) -> tuple[
     valid = capture.valid & np.isfinite(a)
     sa, ca = np.sin(a), np.cos(a)
     # R.T @ (sin a, 0, cos a): the laser-frame direction of a beam.
-    phi = np.arctan2(rotation[0, 1] * sa + rotation[2, 1] * ca, rotation[0, 0] * sa + rotation[2, 0] * ca)
+    laser_x = rotation[0, 0] * sa + rotation[2, 0] * ca
+    laser_y = rotation[0, 1] * sa + rotation[2, 1] * ca
+    phi = np.arctan2(laser_y, laser_x)
     phi = np.where(valid, phi, np.nan)
     known = np.flatnonzero(valid.any(axis=0))
     n_beams = capture.n_beams
@@ -567,7 +569,7 @@ def _write_ros2(path: Path, rows: _ScanRows, topic: str, frame_id: str) -> None:
     try:
         stage.mkdir(parents=True)
     except OSError as exc:
-        raise OutputError(f"{folder.parent}: cannot create output folder ({exc.strerror})") from None
+        raise OutputError(f"{folder.parent}: cannot create the folder ({exc.strerror})") from None
     store = get_typestore(Stores.ROS2_HUMBLE)
     plugin = StoragePlugin.MCAP if mcap else StoragePlugin.SQLITE3
     try:
