@@ -6,6 +6,11 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import settings
+
+# Property tests are reproducible: the same examples on every run and in CI.
+settings.register_profile("vilma", derandomize=True, deadline=None)
+settings.load_profile("vilma")
 
 from vilma_opt.model import Capture, Cloud
 

@@ -180,8 +180,8 @@ def test_writer_default_mounting_stores_beam_angles_as_laser_angles(tmp_path):
 )
 def test_round_trip_property(n_profiles, n_beams, seed, rotation, suffix):
     cap = make_capture(n_profiles, n_beams, seed=seed)
-    if not cap.valid.any():
-        return
+    if np.count_nonzero(cap.valid.any(axis=0)) < 2:
+        return  # a LaserScan's angle increment needs valid beams in two columns
     options = {} if rotation is None else {"laser_to_sensor_rotation": rotation}
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / f"cap{suffix}"
