@@ -8,7 +8,7 @@ from __future__ import annotations
 import typer
 
 from .. import __version__
-from . import convert, info
+from . import convert, demo, estimate, info, refine, simulate
 
 app = typer.Typer(
     name="vilma-opt",
@@ -24,6 +24,11 @@ app = typer.Typer(
 
 app.command("info")(info.info_command)
 app.command("convert")(convert.convert_command)
+app.command("refine")(refine.refine_command)
+app.command("demo")(demo.demo_command)
+app.command("simulate")(simulate.simulate_command)
+app.command("estimate")(estimate.estimate_command)
+app.command("reconstruct")(estimate.reconstruct_command)
 
 
 def _version(value: bool) -> None:

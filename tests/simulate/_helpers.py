@@ -1,0 +1,62 @@
+"""Small configurations and scenes shared by the simulator tests."""
+
+from __future__ import annotations
+
+import functools
+
+import numpy as np
+
+from vilma_opt.config import VilmaConfig, load_config
+from vilma_opt.simulate import Simulation, simulate
+from vilma_opt.simulate.motion import Motion, simulate_motion
+from vilma_opt.simulate.scene import AnalyticFloor, HeightField, Scene, load_scene
+
+# No measurement errors: geometry tests compare against exact values.
+QUIET = (
+    "simulate.sensor.range_noise_m=0",
+    "simulate.sensor.beam_divergence_mrad=0",
+    "simulate.sensor.dropout_probability=0",
+    "simulate.sensor.mixed_pixel_probability=0",
+    "simulate.sensor.intensity_noise=0",
+)
+# The wheel stands still at its start phase.
+STILL = ("simulate.motion.push_times_s=[]", "simulate.motion.imbalance_mass_kg=0")
+SMALL_TLS = ("simulate.tls.stations=1", "simulate.tls.angular_step_deg=3")
+STRAIGHT = ("simulate.motion.heading_drift_m_per_10m=0",)
+
+
+def config(*overrides: str) -> VilmaConfig:
+    return load_config(None, list(overrides))
+
+
+@functools.cache
+def hallway() -> Scene:
+    return load_scene("hallway")
+
+
+@functools.cache
+def carpark() -> Scene:
+    return load_scene("carpark")
+
+
+def flat_floor() -> AnalyticFloor:
+    return AnalyticFloor(HeightField())
+
+
+def run(*overrides: str, scene: Scene | None = None) -> Simulation:
+    cfg = config(*SMALL_TLS, *overrides)
+    return simulate(cfg.simulate, cfg.device, scene=scene or hallway())
+
+
+def motion_on(
+    floor, *overrides: str, duration_s: float = 10.0, seed: int = 0
+) -> tuple[Motion, VilmaConfig]:
+    cfg = config(*overrides)
+    m = simulate_motion(
+        floor,
+        cfg.device,
+        cfg.simulate.motion,
+        duration_s=duration_s,
+        rng=np.random.default_rng([seed, 0]),
+    )
+    return m, cfg

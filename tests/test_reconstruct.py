@@ -1,0 +1,129 @@
+"""Eq. 8 and the sensor trajectory, against analytic corridors with known planes."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from tests.analytic import Corridor, analytic_capture, constant_speed, pushed_motion, small_device
+from vilma_opt.config import ReconstructMode
+from vilma_opt.estimate import estimate_theta
+from vilma_opt.model import ThetaSeries
+from vilma_opt.reconstruct import reconstruct, sensor_to_world, trajectory_from_theta
+
+CORRIDOR = Corridor()
+
+
+def _plane_residuals(cloud, corridor: Corridor) -> np.ndarray:
+    """Distance of each point to the nearest corridor plane (flat floor: world = floor frame).
+
+    Eq. 8 puts the wheel's track at x = 0; the corridor's is at ``sensor_x_m``.
+    """
+    p = cloud.points_xyz + np.array([corridor.sensor_x_m, 0.0, 0.0])
+    res = [np.abs(p @ n - c) for n, c, _ in corridor.planes()]
+    return np.min(res, axis=0)
+
+
+def _rms(x: np.ndarray) -> float:
+    return float(np.sqrt(np.mean(x**2)))
+
+
+def test_true_theta_per_point_rebuilds_the_corridor_exactly():
+    dev = small_device(beams=401)
+    ac = analytic_capture(pushed_motion(), 3.0, device=dev)
+    cloud = reconstruct(ac.capture, ac.truth(), dev, ReconstructMode.PER_POINT)
+    assert len(cloud) == ac.capture.n_valid
+    # truth sampled at 20 kHz and linearly interpolated: theta within ~1e-8 rad, points within 1e-7 m
+    assert _plane_residuals(cloud, CORRIDOR).max() < 1e-6
+
+
+def test_cloud_carries_time_intensity_and_grid_indices():
+    dev = small_device(beams=201)
+    ac = analytic_capture(constant_speed(1.0), 0.5, device=dev)
+    cap = ac.capture
+    cloud = reconstruct(cap, ac.truth(), dev, ReconstructMode.PAPER, chunk_profiles=7)
+    rows, cols = cloud.profile_index, cloud.beam_index
+    np.testing.assert_array_equal(cloud.t_s, cap.point_t_s()[rows, cols])
+    np.testing.assert_array_equal(cloud.intensity, cap.intensity[rows, cols])
+    whole = reconstruct(cap, ac.truth(), dev, ReconstructMode.PAPER, chunk_profiles=10_000)
+    np.testing.assert_array_equal(cloud.points_xyz, whole.points_xyz)  # chunking changes nothing
+
+
+def test_paper_mode_uses_one_theta_per_profile_at_its_zenith_instant():
+    dev = small_device(beams=201)
+    ac = analytic_capture(constant_speed(1.0), 0.5, device=dev)
+    cap = ac.capture
+    cloud = reconstruct(cap, ac.truth(), dev, ReconstructMode.PAPER)
+    x, z = cap.points_sensor_xz()
+    th = ac.truth_at(cap.zenith_t_s())
+    p = 17
+    sel = cloud.profile_index == p
+    expected = sensor_to_world(x[p], z[p], np.full(x.shape[1], th[p]), dev)[cap.valid[p]]
+    np.testing.assert_allclose(cloud.points_xyz[sel], expected, atol=1e-7)
+
+
+@pytest.mark.parametrize(
+    ("source", "turns_per_s", "noise_m", "ratio"),
+    [("truth", 3.0, 0.0, 1e-5), ("estimate", 2.0, 0.0, 0.8), ("estimate", 2.0, 0.0005, 0.9)],
+)
+def test_per_point_beats_per_profile_when_rolling_fast(source, turns_per_s, noise_m, ratio):
+    """Rolling fast, a profile's ends are 4.4 ms (0.055 rad at 2 turns/s) from its zenith instant.
+
+    Error = RMS distance of each point from where the true theta puts the same beam (exact, see
+    above). With the true theta the skew is all there is: per profile 3.9 cm at 3 turns/s, per
+    point 0. With the paper's estimate its own error stays in both modes and per point removes
+    the skew's share: measured per-point / per-profile 0.72 noise-free and 0.79-0.80 with
+    0.5 mm noise (seeds 0-1); asserted below 0.8 and 0.9.
+    """
+    dev = small_device(beams=801)
+    ac = analytic_capture(constant_speed(turns_per_s), 2.0, device=dev, noise_m=noise_m)
+    truth_points = reconstruct(ac.capture, ac.truth(), dev, ReconstructMode.PER_POINT).points_xyz
+    theta = ac.truth() if source == "truth" else estimate_theta(ac.capture, dev).theta
+
+    def error(mode):
+        cloud = reconstruct(ac.capture, theta, dev, mode)
+        return _rms(np.linalg.norm(cloud.points_xyz - truth_points, axis=1))
+
+    paper, per_point = error(ReconstructMode.PAPER), error(ReconstructMode.PER_POINT)
+    assert paper > 0.02
+    assert per_point < ratio * paper
+
+
+def test_sloped_floor_is_rebuilt_flat_and_walls_lean():
+    """The paper's Sec. 4 distortion: on a slope the cloud is floor-relative, world walls lean by it."""
+    slope = 0.05
+    corridor = Corridor(slope_rad=slope, end_wall_y_m=8.0)
+    dev = small_device(beams=401)
+    ac = analytic_capture(constant_speed(1.0), 3.0, device=dev, corridor=corridor)
+    cloud = reconstruct(ac.capture, ac.truth(), dev, ReconstructMode.PER_POINT)
+    end_wall = (
+        np.abs(cloud.points_xyz @ np.array([0.0, math.cos(slope), -math.sin(slope)]) - 8.0) < 1e-6
+    )
+    assert end_wall.sum() > 500
+    pts = cloud.points_xyz[end_wall]
+    # in the rebuilt (floor) frame the world-vertical wall leans back by the slope
+    dz, dy = np.ptp(pts[:, 2]), pts[np.argmax(pts[:, 2]), 1] - pts[np.argmin(pts[:, 2]), 1]
+    assert math.atan2(dy, dz) == pytest.approx(slope, abs=1e-6)
+
+
+def test_trajectory_is_the_cycloid_and_rotates_the_zenith():
+    dev = small_device()
+    theta = ThetaSeries(t_s=np.linspace(0, 2, 9), theta_rad=np.linspace(-1.0, 9.0, 9))
+    traj = trajectory_from_theta(theta, dev)
+    th = theta.theta_rad
+    r0, off = dev.rolling_radius_m, dev.sensor_offset_m
+    np.testing.assert_allclose(traj.positions_xyz[:, 1], r0 * th + off * np.sin(th))
+    np.testing.assert_allclose(traj.positions_xyz[:, 2], r0 + off * np.cos(th))
+    qx, qw = traj.quat_xyzw[:, 0], traj.quat_xyzw[:, 3]
+    # R(q) applied to the sensor's zenith (0, 0, 1): for a rotation about x, (0, -2 qx qw, 1 - 2 qx^2)
+    np.testing.assert_allclose(-2 * qx * qw, np.sin(th), atol=1e-12)
+    np.testing.assert_allclose(1 - 2 * qx**2, np.cos(th), atol=1e-12)
+    # and a sensor point through the pose equals Eq. 8
+    z_sensor = 1.7
+    world = sensor_to_world(np.zeros_like(th), np.full_like(th, z_sensor), th, dev)
+    posed = traj.positions_xyz + z_sensor * np.stack(
+        [np.zeros_like(th), -2 * qx * qw, 1 - 2 * qx**2], 1
+    )
+    np.testing.assert_allclose(world, posed, atol=1e-12)

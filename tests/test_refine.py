@@ -1,0 +1,191 @@
+"""The CasADi refinement recovers the true theta(t) of analytic captures, and its optimum is real.
+
+Captures come from tests/analytic.py (exact ray-plane geometry, independent of the simulator),
+with 2 mm range noise. Targets (issue 5): on flat floors theta RMS <= 2 mrad and 95th
+percentile <= 5 mrad, at least 10x better than the paper's heuristic on the same capture.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from vilma_opt.config import RefineConfig, VilmaConfig
+from vilma_opt.errors import InputFileError
+from vilma_opt.estimate import estimate_theta
+from vilma_opt.model import Capture, ThetaSeries
+from vilma_opt.refine import build_problem, refine_theta
+from vilma_opt.refine.problem import Loss
+from vilma_opt.refine.solvers import solve_gauss_newton, solve_reference
+
+from .analytic import Motion, analytic_capture, constant_speed, pushed_motion, small_device
+
+CFG = VilmaConfig()
+DEVICE = small_device(601)
+
+
+def _refine(ac, config: RefineConfig = CFG.refine, **kw):
+    est = estimate_theta(ac.capture, ac.device, CFG.estimate)
+    res = refine_theta(ac.capture, est.theta, ac.device, config, start_upright=True, **kw)
+    return est, res
+
+
+def _errors(series: ThetaSeries, ac) -> np.ndarray:
+    return series.theta_rad - ac.truth_at(series.t_s)
+
+
+def _rms(e):
+    return float(np.sqrt(np.mean(e**2)))
+
+
+def _p95(e):
+    return float(np.percentile(np.abs(e), 95))
+
+
+@pytest.fixture(scope="module")
+def wobbly():
+    """~1 turn/s with an off-centre mass modulating the speed every turn."""
+    motion = Motion(knots=((0.0, 2 * math.pi), (6.0, 2 * math.pi * 0.8)), mass_wobble=0.2)
+    return analytic_capture(motion, 6.0, device=DEVICE, noise_m=0.002, seed=3)
+
+
+@pytest.fixture(scope="module")
+def pushed():
+    """At rest, a push, slowing, a second push, rolling to a stop, at rest."""
+    return analytic_capture(pushed_motion(), 7.5, device=DEVICE, noise_m=0.002, seed=4)
+
+
+@pytest.mark.parametrize("case", ["wobbly", "pushed"])
+def test_flat_floor_targets_and_10x_over_the_paper(case, request):
+    ac = request.getfixturevalue(case)
+    est, res = _refine(ac)
+    e, e0 = _errors(res.theta, ac), _errors(est.theta, ac)
+    assert res.solution.ok
+    assert _rms(e) <= 2e-3 and _p95(e) <= 5e-3, (_rms(e), _p95(e))
+    assert _rms(e0) >= 10 * _rms(e) and _p95(e0) >= 10 * _p95(e)
+
+
+def test_monotone_and_still_while_stopped(pushed):
+    _, res = _refine(pushed)
+    theta = res.theta.theta_rad
+    assert np.min(np.diff(theta)) >= -1e-9
+    t = res.theta.t_s
+    for a, b in ((0.05, 0.35), (6.9, 7.45)):  # pushed_motion is at rest here
+        inside = (t > a) & (t < b)
+        assert np.ptp(theta[inside]) < 2e-3
+
+
+def test_uncertainty_is_largest_where_floor_distance_is_flat_in_theta(wobbly):
+    """d(height)/d(theta) = R0 tan(theta): no information at the verticals, much at 45 deg."""
+    _, res = _refine(wobbly)
+    sigma = res.theta.sigma_rad
+    assert sigma is not None and np.all(np.isfinite(sigma)) and np.all(sigma > 0)
+    phase = np.mod(wobbly.truth_at(res.theta.t_s), math.pi)
+    vertical = np.minimum(phase, math.pi - phase) < 0.05
+    oblique = np.abs(phase - math.pi / 4) < 0.1
+    assert np.median(sigma[vertical]) > 2 * np.median(sigma[oblique])
+    report = res.report()
+    assert report["profiles_without_floor"] > 0 and report["no_floor_intervals_s"]
+
+
+@pytest.mark.parametrize("jerk_loss", [Loss.QUADRATIC, Loss.HUBER])
+def test_fast_solver_reaches_the_ipopt_optimum(pushed, jerk_loss):
+    """The shipped solver against IPOPT on the exact problem (Huber via slack variables)."""
+    config = RefineConfig(**(CFG.refine.model_dump() | {"jerk_loss": jerk_loss.value}))
+    _, res = _refine(pushed, config)
+    tau = res.theta.t_s
+    problem = build_problem(
+        tau, res.observations, res.theta, pushed.device, config,
+        start_anchor=(float(pushed.capture.profile_t_s[0]), 0.0, config.start_anchor_sigma_rad),
+    )
+    start = res.theta.theta_rad + 0.01 * np.sin(np.arange(tau.size) / 7.0)
+    start = np.maximum.accumulate(start)
+    fast = solve_gauss_newton(problem, start)
+    slow = solve_reference(problem, start)
+    assert fast.ok and slow.ok
+    assert abs(fast.cost - slow.cost) <= 1e-8 * slow.cost  # GN stops on steps < 1e-7 rad
+    assert np.max(np.abs(fast.theta_rad - slow.theta_rad)) <= 1e-6
+
+
+def _corrupt_floor(ac, share: float, seed: int) -> Capture:
+    """A car bonnet or drain under ``share`` of the profiles: their floor returns come back short."""
+    cap = ac.capture
+    rng = np.random.default_rng(seed)
+    bad = rng.random(cap.n_profiles) < share
+    x, z = cap.points_sensor_xz()
+    theta = ac.beam_theta_rad
+    height = ac.device.rolling_radius_m + (ac.device.sensor_offset_m + z) * np.cos(theta)
+    floor = np.abs(height) < 0.01
+    hit = bad[:, None] & floor & cap.valid
+    ranges = np.array(cap.range_m)
+    ranges[hit] *= 0.85  # an object 15 % closer than the floor along every beam
+    return Capture(
+        profile_t_s=cap.profile_t_s, angle_rad=cap.angle_rad, range_m=ranges, intensity=cap.intensity,
+        valid=cap.valid, point_dt_s=cap.point_dt_s, source="corrupted",
+    )
+
+
+def test_robust_loss_holds_with_5_percent_corrupted_profiles(wobbly):
+    corrupted = _corrupt_floor(wobbly, 0.05, seed=11)
+
+    class Corrupted:
+        capture, device = corrupted, wobbly.device
+        truth_at = staticmethod(wobbly.truth_at)
+
+    _, robust = _refine(Corrupted)
+    quad_cfg = RefineConfig(**(CFG.refine.model_dump() | {"data_loss": "quadratic"}))
+    _, plain = _refine(Corrupted, quad_cfg)
+    e_robust, e_plain = _errors(robust.theta, wobbly), _errors(plain.theta, wobbly)
+    assert _rms(e_robust) <= 2e-3 and _p95(e_robust) <= 5e-3
+    assert _rms(e_robust) < 0.5 * _rms(e_plain)
+    assert robust.report()["downweighted_observations"] >= 0.5 * 0.05 * 2 * corrupted.n_profiles
+
+
+def test_windows_join_seamlessly(wobbly):
+    _, whole = _refine(wobbly)
+    windowed_cfg = RefineConfig(
+        **(CFG.refine.model_dump() | {"window_profiles": 150, "window_overlap_profiles": 120})
+    )
+    _, parts = _refine(wobbly, windowed_cfg)
+    assert parts.windows > 1
+    assert np.max(np.abs(parts.theta.theta_rad - whole.theta.theta_rad)) < 1e-6
+
+
+class _Backwards:
+    """theta = 3t + 3 sin(1.5t): rolls back for about 1.1 s (from 2 pi + 0.55 to 2 pi - 0.55).
+
+    Its turning points are not at a vertical: a reversal exactly at a vertical is invisible to
+    the floor (the mirror image of the path, rolling on, fits the same distances)."""
+
+    def theta(self, t):
+        t = np.asarray(t, float)
+        return 3 * t + 3 * np.sin(1.5 * t)
+
+    def truth(self, t0, t1, rate_hz=20_000.0):
+        t = np.arange(t0, t1, 1 / rate_hz)
+        return ThetaSeries(t, self.theta(t))
+
+
+def test_a_wheel_rolling_backwards_is_a_clear_error():
+    ac = analytic_capture(_Backwards(), 4.0, device=DEVICE, noise_m=0.002, seed=5)
+    with pytest.raises(InputFileError, match="rolls backwards between"):
+        _refine(ac)
+
+
+def test_too_short_and_floorless_captures_fail(wobbly):
+    short = wobbly.capture.select_profiles(slice(0, 5))
+    with pytest.raises(InputFileError, match="refine needs at least 8"):
+        refine_theta(short, ThetaSeries(short.zenith_t_s(), np.linspace(0, 0.2, 5)), DEVICE)
+    cap = wobbly.capture
+    x, z = cap.points_sensor_xz()
+    height = DEVICE.rolling_radius_m + (DEVICE.sensor_offset_m + z) * np.cos(wobbly.beam_theta_rad)
+    no_floor = Capture(
+        profile_t_s=cap.profile_t_s, angle_rad=cap.angle_rad, range_m=cap.range_m,
+        intensity=cap.intensity, valid=cap.valid & (height > 0.02), point_dt_s=cap.point_dt_s,
+        source="floorless.npz",
+    )
+    guess = ThetaSeries(cap.zenith_t_s(), wobbly.truth_at(cap.zenith_t_s()))
+    with pytest.raises(InputFileError, match="floorless.npz: only .* show a floor"):
+        refine_theta(no_floor, guess, DEVICE)

@@ -1,0 +1,66 @@
+"""``vilma-opt demo --out DIR``: simulate a short car-park capture, then refine it.
+
+The demo a newcomer runs first: it needs no data (the capture is generated), exercises the
+main job (``refine``) and, since the truth is known, says how close the paper's estimate and
+the refinement came to it.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from .common import ConfigOpt, OutOpt, SetOpt, VerboseOpt, guarded, print_summary, progress, resolve_config
+
+
+@guarded
+def demo_command(
+    out: OutOpt = Path("demo"),
+    duration: Annotated[float, typer.Option("--duration", help="Seconds to simulate.")] = 20.0,
+    beams: Annotated[int, typer.Option("--beams", help="Beams per profile (the Faro's is 8534).")] = 1067,
+    scene: Annotated[str, typer.Option("--scene", help="carpark, hallway, or a scene file.")] = "carpark",
+    config: ConfigOpt = None,
+    set_: SetOpt = None,
+    verbose: VerboseOpt = False,
+) -> None:
+    """Simulate a capture (DIR/capture.npz with its truth) and refine it (DIR/refine/)."""
+    import numpy as np
+
+    from ..io import write_capture, write_theta
+    from ..io.atomic import StagedOutputDir
+    from ..pipeline import run_refine, write_refine_outputs
+    from ..simulate import simulate
+
+    overrides = [*(set_ or []), f"simulate.scene={scene!r}", f"simulate.duration_s={duration}",
+                 f"device.beams_per_profile={beams}"]
+    cfg = resolve_config(config, overrides)
+    with progress("simulating") as update:
+        sim = simulate(cfg.simulate, cfg.device, progress=update)
+    with StagedOutputDir(out) as stage:
+        write_capture(stage.path("capture.npz"), sim.capture)
+        write_theta(stage.path("truth_theta_floor.csv"), sim.theta_floor_truth)
+        write_theta(stage.path("truth_theta.csv"), sim.theta_truth)
+    with StagedOutputDir(out / "refine") as stage, progress("refining") as update:
+        run = run_refine(sim.capture, cfg, progress=lambda name, d, t: update(d, t))
+        write_refine_outputs(run, stage, cfg)
+
+    truth = sim.theta_floor_truth
+
+    def errors(theta) -> str:
+        e = theta.theta_rad - truth.interpolate(theta.t_s)
+        return f"RMS {1e3 * np.sqrt(np.mean(e**2)):.2f} mrad, p95 {1e3 * np.percentile(np.abs(e), 95):.2f} mrad"
+
+    report = run.refined.report()
+    print_summary(
+        f"demo: {sim.scene.name}, {duration:g} s, {beams} beams -> {out}",
+        [
+            ("capture", f"{sim.capture.n_profiles:,} profiles, {sim.distance_rolled_m:.1f} m rolled"),
+            ("paper's estimate vs truth", errors(run.estimate.theta)),
+            ("refined vs truth", errors(run.theta)),
+            ("solver", f"{report['solver']}: {report['status']} ({run.refined.seconds['solve']:.2f} s)"),
+            ("cloud", f"{len(run.cloud):,} points in {out / 'refine'}"),
+            ("next", f"vilma-opt info {out / 'refine' / 'cloud.laz'}"),
+        ],
+    )

@@ -1,0 +1,202 @@
+"""``vilma-opt estimate`` (the paper's theta) and ``vilma-opt reconstruct`` (Eq. 8 and Sec. 3.3)."""
+
+from __future__ import annotations
+
+import json
+from enum import Enum
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from .common import (
+    ConfigOpt,
+    OutOpt,
+    SetOpt,
+    StageTimer,
+    VerboseOpt,
+    guarded,
+    print_summary,
+    progress,
+    resolve_config,
+    write_resolved_config,
+)
+
+CaptureArg = Annotated[Path, typer.Argument(help="Capture (.e57 .npz .bag ROS2 folder).")]
+
+
+class StartOpt(str, Enum):
+    ZERO = "zero"
+    DETECT = "detect"
+
+
+class ModeOpt(str, Enum):
+    PAPER = "paper"
+    PER_POINT = "per-point"
+
+
+@guarded
+def estimate_command(
+    capture: CaptureArg,
+    out: OutOpt,
+    start: Annotated[
+        StartOpt | None,
+        typer.Option(
+            "--start",
+            help="zero: the paper's theta(0) = 0 (zenith up); detect: from the first profiles "
+            "(default: estimate.initial_phase).",
+        ),
+    ] = None,
+    config: ConfigOpt = None,
+    set_: SetOpt = None,
+    verbose: VerboseOpt = False,
+) -> None:
+    """Estimate theta(t) from the scan data alone, as the paper does it (Sec. 3.2).
+
+    Writes theta.csv (t,theta per profile, at its zenith beam's time), estimate.json (what was
+    patched, where the floor was not seen) and config.toml.
+    """
+    from ..config import InitialPhase
+    from ..estimate import estimate_theta
+    from ..io import read_capture, write_theta
+    from ..io.atomic import StagedOutputDir, atomic_path
+
+    cfg = resolve_config(config, set_)
+    if start is not None:
+        cfg = cfg.model_copy(
+            update={
+                "estimate": cfg.estimate.model_copy(
+                    update={"initial_phase": InitialPhase(start.value)}
+                )
+            }
+        )
+    timer = StageTimer()
+    with timer("read"):
+        cap = read_capture(capture, cfg)
+    with timer("estimate"), progress("estimating theta") as update:
+        est = estimate_theta(cap, cfg.device, cfg.estimate, progress=update)
+    diagnostics = est.diagnostics() | {"capture": str(capture), "seconds": timer.seconds}
+    with StagedOutputDir(out) as stage:
+        write_theta(stage.path("theta.csv"), est.theta)
+        with atomic_path(stage.path("estimate.json")) as tmp:
+            tmp.write_text(json.dumps(diagnostics, indent=2), encoding="utf-8")
+        write_resolved_config(stage.path("config.toml"), cfg)
+    print_summary(
+        f"theta of {capture} -> {out}",
+        [
+            ("profiles", f"{est.n_profiles:,}"),
+            ("turns", f"{diagnostics['turns']:.2f}"),
+            (
+                "theta",
+                f"{diagnostics['theta_start_rad']:.3f} .. {diagnostics['theta_end_rad']:.3f} rad",
+            ),
+            ("runs (U upright, D upside down)", diagnostics["run_phases"][:60]),
+            ("no floor seen", f"{diagnostics['no_floor_profiles']:,} profiles"),
+            (
+                "patched",
+                f"{diagnostics['patched_profiles']:,} profiles ({100 * diagnostics['patched_fraction']:.1f} %)",
+            ),
+            (
+                "start",
+                f"{est.initial_phase.value}{'' if est.start_upright else ' (first profile not upright)'}",
+            ),
+        ],
+    )
+
+
+@guarded
+def reconstruct_command(
+    capture: CaptureArg,
+    theta: Annotated[
+        Path, typer.Option("--theta", help="theta CSV (t,theta), e.g. from estimate.")
+    ],
+    out: OutOpt,
+    mode: Annotated[
+        ModeOpt | None,
+        typer.Option(
+            "--mode", help="paper: one theta per profile; per-point: at each beam's time."
+        ),
+    ] = None,
+    filter_: Annotated[
+        bool | None,
+        typer.Option(
+            "--filter/--no-filter", help="Apply the Sec. 3.3 filters (default: filter.enabled)."
+        ),
+    ] = None,
+    config: ConfigOpt = None,
+    set_: SetOpt = None,
+    verbose: VerboseOpt = False,
+) -> None:
+    """Turn a capture and its theta into a 3D cloud with the paper's Eq. 8 and filters (Sec. 3.3).
+
+    Writes cloud.<format> for every output.cloud_formats, trajectory.tum (the sensor poses at
+    theta's instants), reconstruct.json and config.toml.
+    """
+    from ..config import ReconstructMode
+    from ..errors import InputFileError
+    from ..filtering import filter_cloud
+    from ..io import read_capture, read_theta, write_cloud, write_trajectory
+    from ..io.atomic import StagedOutputDir, atomic_path
+    from ..reconstruct import reconstruct, trajectory_from_theta
+
+    cfg = resolve_config(config, set_)
+    if mode is not None:
+        cfg = cfg.model_copy(
+            update={
+                "reconstruct": cfg.reconstruct.model_copy(
+                    update={"mode": ReconstructMode(mode.value)}
+                )
+            }
+        )
+    if filter_ is not None:
+        cfg = cfg.model_copy(update={"filter": cfg.filter.model_copy(update={"enabled": filter_})})
+    timer = StageTimer()
+    with timer("read"):
+        cap = read_capture(capture, cfg)
+        series = read_theta(theta)
+    t0, t1 = cap.profile_t_s[0], cap.profile_t_s[-1]
+    if series.t_s[-1] < t0 or series.t_s[0] > t1:
+        raise InputFileError(
+            theta,
+            f"theta covers {series.t_s[0]:.3f} .. {series.t_s[-1]:.3f} s but the capture runs "
+            f"{t0:.3f} .. {t1:.3f} s: not the theta of this capture",
+        )
+    with timer("reconstruct"), progress("reconstructing") as update:
+        cloud = reconstruct(
+            cap,
+            series,
+            cfg.device,
+            cfg.reconstruct.mode,
+            chunk_profiles=cfg.reconstruct.chunk_profiles,
+            progress=update,
+        )
+    n_all = len(cloud)
+    rows = [("points", f"{n_all:,}"), ("mode", cfg.reconstruct.mode.value)]
+    report: dict = {"capture": str(capture), "theta": str(theta), "points": n_all}
+    if cfg.filter.enabled:
+        with timer("filter"), progress("filtering") as update:
+            filtered = filter_cloud(cloud, series, cfg.filter, progress=update)
+        cloud = filtered.cloud
+        report |= {
+            "sin_theta_kept": int(filtered.sin_keep.sum()),
+            "outlier_kept": int(filtered.keep.sum()),
+            "kept_fraction": filtered.kept_fraction,
+        }
+        rows += [
+            (
+                "kept by sin(theta) score",
+                f"{int(filtered.sin_keep.sum()):,} ({100 * filtered.sin_keep.mean():.1f} %)",
+            ),
+            ("kept by both filters", f"{len(cloud):,} ({100 * filtered.kept_fraction:.1f} %)"),
+        ]
+    report["seconds"] = timer.seconds
+    names = [f"cloud.{fmt.value}" for fmt in cfg.output.cloud_formats]
+    with StagedOutputDir(out) as stage, timer("write"):
+        for name in names:
+            write_cloud(stage.path(name), cloud, cfg.output)
+        write_trajectory(stage.path("trajectory.tum"), trajectory_from_theta(series, cfg.device))
+        with atomic_path(stage.path("reconstruct.json")) as tmp:
+            tmp.write_text(json.dumps(report, indent=2), encoding="utf-8")
+        write_resolved_config(stage.path("config.toml"), cfg)
+    rows += [("wrote", ", ".join([*names, "trajectory.tum"]))]
+    print_summary(f"cloud of {capture} -> {out}", rows)

@@ -1,0 +1,308 @@
+"""Rigid registration of a cloud to a reference that lives in its own frame.
+
+Two steps. **Coarse** (no hint needed): FPFH features and RANSAC in Open3D on voxelised copies
+(Rusu et al. 2009; Open3D's global registration), or a user's initial transform, or the identity.
+**Fine**, with two interchangeable backends:
+
+* ``open3d``: point-to-plane ICP (Chen and Medioni 1992) at several voxel scales, coarse to fine,
+  correspondences within 3 voxels, a Tukey kernel of one voxel against clutter;
+* ``kiss-icp``: KISS-ICP's own components (Vizzo et al. 2023): the reference in its voxel hash
+  map, the cloud downsampled as KISS does a frame, its robust point-to-point ICP
+  (``align_points_to_map``) run in rounds whose correspondence threshold (3 sigma) and kernel
+  (sigma) come from its adaptive threshold, fed with each round's model deviation.
+
+Both results are scored by one evaluator, so their fitness and residuals compare: fitness is the
+fraction of evaluation points (the cloud at the finest ICP voxel) with a reference point within
+``evaluation_distance_m``; the residual is the RMS point-to-plane distance of those pairs.
+
+With ``align_first_m`` only cloud points with ``0 <= y <= align_first_m`` (the first metres of a
+straight rolled path, y being the distance rolled) take part in the fine step, so drift further
+along shows in the metrics instead of being averaged away.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from .._deps import import_open3d
+from ..config import CoarseAlignment, CompareConfig, RegistrationBackend
+from ..errors import DataError, InputFileError
+from .geometry import (
+    apply_transform,
+    crop_box,
+    estimate_normals,
+    invert,
+    o3d_cloud,
+    random_subset,
+    rigid_difference,
+    voxel_down,
+)
+
+_MIN_POINTS = 200
+_UPRIGHT_NZ = 0.7  # |normal . z| below this: a wall, pillar, car side; not floor or ceiling
+
+
+@dataclass(frozen=True, eq=False)
+class CoarseResult:
+    """The starting transform of the fine step and where it came from."""
+
+    method: str  # "fpfh-ransac", "initial transform" or "identity"
+    T_reference_cloud: np.ndarray
+    fitness: float  # RANSAC inlier fraction of the voxelised cloud (NaN when not estimated)
+    rmse_m: float  # RANSAC inlier RMS distance (NaN when not estimated)
+    seconds: float
+
+
+@dataclass(frozen=True, eq=False)
+class BackendResult:
+    """One fine-registration backend's transform and its score by the common evaluator."""
+
+    backend: str  # "open3d" or "kiss-icp"
+    T_reference_cloud: np.ndarray
+    fitness: float  # fraction of evaluation points with a pair within evaluation_distance_m
+    rmse_m: float  # RMS point-to-plane residual of those pairs
+    n_pairs: int
+    rounds: int  # ICP scales (open3d) or adaptive-threshold rounds (kiss-icp)
+    seconds: float
+
+
+@dataclass(frozen=True, eq=False)
+class Agreement:
+    """How far two backends' transforms are apart, measured at the aligned points' centre."""
+
+    translation_m: float
+    rotation_deg: float
+    agree: bool
+
+
+@dataclass(frozen=True, eq=False)
+class Registration:
+    """The transform used downstream (``p_reference = T_reference_cloud @ p_cloud``) and its story."""
+
+    T_reference_cloud: np.ndarray
+    used_backend: str
+    coarse: CoarseResult
+    backends: tuple[BackendResult, ...]
+    agreement: Agreement | None
+    window_y_m: tuple[float, float] | None  # the align-first window, cloud frame; None = all
+    n_window_points: int = field(default=0)
+
+    @property
+    def T_cloud_reference(self) -> np.ndarray:
+        return invert(self.T_reference_cloud)
+
+
+def read_transform(path: str | Path) -> np.ndarray:
+    """A 4x4 rigid transform from a text file (4 rows of 4 numbers, ``#`` comments allowed),
+    e.g. the simulator's ``tls_transform.txt``: ``p_reference = T @ [p_cloud, 1]``."""
+    path = Path(path)
+    if not path.exists():
+        raise InputFileError(path, "file not found")
+    try:
+        T = np.loadtxt(path, comments="#", dtype=np.float64, ndmin=2)
+    except ValueError as exc:
+        raise InputFileError(path, f"not a 4x4 matrix of numbers ({exc})") from None
+    if T.shape != (4, 4):
+        raise InputFileError(path, f"expected 4 rows of 4 numbers (a 4x4 transform), got shape {T.shape}")
+    R = T[:3, :3]
+    if not np.allclose(T[3], [0, 0, 0, 1], atol=1e-9):
+        raise InputFileError(path, "the last row of a rigid transform must be 0 0 0 1")
+    if not np.allclose(R @ R.T, np.eye(3), atol=1e-5) or np.linalg.det(R) < 0:
+        raise InputFileError(path, "the upper-left 3x3 block is not a rotation matrix")
+    return T
+
+
+def register(
+    cloud_xyz: np.ndarray,
+    reference_xyz: np.ndarray,
+    config: CompareConfig,
+    *,
+    initial: np.ndarray | None = None,
+    progress: Callable[[str], None] | None = None,
+) -> Registration:
+    """Estimate ``T_reference_cloud`` aligning the cloud to the reference.
+
+    Parameters
+    ----------
+    cloud_xyz : (N, 3) the cloud, in its own (world) frame.
+    reference_xyz : (M, 3) the reference, in its own frame.
+    config : the ``[compare]`` section (backend, coarse method, scales, align_first_m).
+    initial : optional (4, 4) starting transform; it replaces the coarse step.
+    progress : called with the name of each step as it starts.
+    """
+    say = progress or (lambda _name: None)
+    window = _window(cloud_xyz, config)
+    say("coarse alignment")
+    coarse = _coarse(cloud_xyz, reference_xyz, config, initial)
+    source = cloud_xyz if window is None else cloud_xyz[window[1]]
+    if len(source) < _MIN_POINTS:
+        raise DataError(
+            f"only {len(source)} cloud points with 0 <= y <= {config.align_first_m} m to align on; "
+            "raise compare.align_first_m or set it to 0 (align on the whole cloud)"
+        )
+    target = _crop_to(source, reference_xyz, coarse.T_reference_cloud, margin_m=3 * config.icp_voxels_m[0] + 2.0)
+    evaluator = _Evaluator(source, target, config)
+    backends: list[BackendResult] = []
+    names = {
+        RegistrationBackend.OPEN3D: ("open3d",),
+        RegistrationBackend.KISS_ICP: ("kiss-icp",),
+        RegistrationBackend.BOTH: ("open3d", "kiss-icp"),
+    }[config.backend]
+    for name in names:
+        say(f"fine registration ({name})")
+        start = time.perf_counter()
+        fine = _open3d_icp if name == "open3d" else _kiss_icp
+        T, rounds = fine(source, target, coarse.T_reference_cloud, config)
+        fitness, rmse, n_pairs = evaluator.score(T)
+        backends.append(BackendResult(name, T, fitness, rmse, n_pairs, rounds, time.perf_counter() - start))
+    agreement = None
+    if len(backends) == 2:
+        centre = source.mean(axis=0)
+        dt, dr = rigid_difference(backends[0].T_reference_cloud, backends[1].T_reference_cloud, centre)
+        agreement = Agreement(dt, dr, dt <= config.disagree_translation_m and dr <= config.disagree_rotation_deg)
+    return Registration(
+        T_reference_cloud=backends[0].T_reference_cloud,
+        used_backend=backends[0].backend,
+        coarse=coarse,
+        backends=tuple(backends),
+        agreement=agreement,
+        window_y_m=None if window is None else window[0],
+        n_window_points=len(source),
+    )
+
+
+def _window(cloud_xyz: np.ndarray, config: CompareConfig) -> tuple[tuple[float, float], np.ndarray] | None:
+    if config.align_first_m <= 0:
+        return None
+    y = cloud_xyz[:, 1]
+    return (0.0, config.align_first_m), (y >= 0.0) & (y <= config.align_first_m)
+
+
+def _crop_to(source: np.ndarray, reference: np.ndarray, T: np.ndarray, *, margin_m: float) -> np.ndarray:
+    """The reference points near the source's box (mapped by T), for speed on big references."""
+    lo, hi = source.min(axis=0), source.max(axis=0)
+    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+    c = apply_transform(T, corners)
+    mask = crop_box(reference, c.min(axis=0) - margin_m, c.max(axis=0) + margin_m)
+    if np.count_nonzero(mask) < _MIN_POINTS:
+        raise DataError(
+            "the reference and the cloud do not overlap after coarse alignment; give "
+            "--initial-transform (4x4 text, p_reference = T @ p_cloud) or check the files"
+        )
+    return reference[mask]
+
+
+def _coarse(cloud: np.ndarray, reference: np.ndarray, config: CompareConfig, initial: np.ndarray | None) -> CoarseResult:
+    start = time.perf_counter()
+    if initial is not None:
+        return CoarseResult("initial transform", np.array(initial, float), math.nan, math.nan, 0.0)
+    if config.coarse is CoarseAlignment.NONE:
+        return CoarseResult("identity", np.eye(4), math.nan, math.nan, 0.0)
+    o3d = import_open3d()
+    reg = o3d.pipelines.registration
+    v = config.coarse_voxel_m
+    source, target = o3d_cloud(voxel_down(cloud, v)), o3d_cloud(voxel_down(reference, v))
+    if len(source.points) < 10 or len(target.points) < 10:
+        raise DataError(f"too few points for coarse alignment at {v} m voxels; lower compare.coarse_voxel_m")
+    # Radii as in Open3D's global-registration tutorial: normals over 2 voxels, features over 5.
+    # Only non-horizontal surfaces take part: floor and ceiling match under any shift or turn in
+    # their plane and would outvote the pillars and walls that fix it.
+    features, clouds = [], []
+    for pcd in (source, target):
+        pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2 * v, max_nn=30))
+        upright = np.flatnonzero(np.abs(np.asarray(pcd.normals)[:, 2]) < _UPRIGHT_NZ)
+        if upright.size < 10:
+            raise DataError("no walls or pillars to align on (only horizontal surfaces); give --initial-transform")
+        pcd = pcd.select_by_index(upright)
+        clouds.append(pcd)
+        features.append(reg.compute_fpfh_feature(pcd, o3d.geometry.KDTreeSearchParamHybrid(radius=5 * v, max_nn=100)))
+    source, target = clouds
+    o3d.utility.random.seed(config.seed)
+    result = reg.registration_ransac_based_on_feature_matching(
+        source, target, features[0], features[1], True, 1.5 * v,
+        reg.TransformationEstimationPointToPoint(False), 3,
+        [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), reg.CorrespondenceCheckerBasedOnDistance(1.5 * v)],
+        reg.RANSACConvergenceCriteria(config.ransac_max_iterations, config.ransac_confidence),
+    )
+    T = np.array(result.transformation)
+    return CoarseResult("fpfh-ransac", T, float(result.fitness), float(result.inlier_rmse), time.perf_counter() - start)
+
+
+def _open3d_icp(source: np.ndarray, target: np.ndarray, T0: np.ndarray, config: CompareConfig) -> tuple[np.ndarray, int]:
+    o3d = import_open3d()
+    reg = o3d.pipelines.registration
+    T = np.array(T0, float)
+    fine_src, fine_tgt = voxel_down(source, config.icp_voxels_m[-1]), voxel_down(target, config.icp_voxels_m[-1])
+    for k, v in enumerate(config.icp_voxels_m):
+        src = fine_src if v == config.icp_voxels_m[-1] else voxel_down(fine_src, v)
+        tgt = fine_tgt if v == config.icp_voxels_m[-1] else voxel_down(fine_tgt, v)
+        src = src[random_subset(len(src), config.icp_max_points, config.seed + k)]
+        tgt_pcd = o3d_cloud(tgt)
+        tgt_pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=3 * v, max_nn=30))
+        result = reg.registration_icp(
+            o3d_cloud(src), tgt_pcd, 3 * v, T,
+            reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=v)),
+            reg.ICPConvergenceCriteria(1e-7, 1e-7, config.icp_max_iterations),
+        )
+        T = np.array(result.transformation)
+    return T, len(config.icp_voxels_m)
+
+
+def _kiss_icp(source: np.ndarray, target: np.ndarray, T0: np.ndarray, config: CompareConfig) -> tuple[np.ndarray, int]:
+    from kiss_icp.pybind import kiss_icp_pybind as kp
+    from kiss_icp.voxelization import voxel_down_sample
+
+    v = config.kiss_voxel_m
+    extent = float(np.linalg.norm(source.max(axis=0) - source.min(axis=0)))
+    voxel_map = kp._VoxelHashMap(voxel_size=v, max_distance=1e9, max_points_per_voxel=config.kiss_max_points_per_voxel)
+    # The map gets what KISS adds after a frame (0.5 voxel downsample), the ICP what it registers
+    # (a further 1.5 voxel downsample), as in KissICP.voxelize.
+    voxel_map._add_points(kp._Vector3dVector(voxel_down_sample(np.array(target, np.float64), 0.5 * v)))
+    points = voxel_down_sample(voxel_down_sample(np.array(source, np.float64), 0.5 * v), 1.5 * v)
+    points = kp._Vector3dVector(points)
+    icp = kp._Registration(max_num_iterations=500, convergence_criterion=1e-4, max_num_threads=0)
+    # max_range scales a rotation into a model error, as KISS does with the sensor's range.
+    threshold = kp._AdaptiveThreshold(
+        initial_threshold=config.kiss_initial_threshold_m, min_motion_th=config.kiss_min_motion_m, max_range=extent / 2
+    )
+    T = np.array(T0, float)
+    rounds = 0
+    for rounds in range(1, config.kiss_max_rounds + 1):
+        sigma = threshold._compute_threshold()
+        T_new = np.array(icp._align_points_to_map(points, voxel_map, T, 3.0 * sigma, sigma))
+        deviation = invert(T) @ T_new
+        threshold._update_model_deviation(deviation)
+        T = T_new
+        angle = math.acos(max(-1.0, min(1.0, (np.trace(deviation[:3, :3]) - 1) / 2)))
+        if np.linalg.norm(deviation[:3, 3]) + extent * math.sin(angle / 2) < config.kiss_min_motion_m:
+            break
+    return T, rounds
+
+
+class _Evaluator:
+    """One scoring rule for every backend: fitness and point-to-plane RMS at a fixed radius."""
+
+    def __init__(self, source: np.ndarray, target: np.ndarray, config: CompareConfig):
+        v = config.icp_voxels_m[-1]
+        src = voxel_down(source, v)
+        self.source = src[random_subset(len(src), config.icp_max_points, config.seed)]
+        self.target = voxel_down(target, v)
+        self.normals = estimate_normals(self.target, 3 * v)
+        self.tree = cKDTree(self.target)
+        self.radius = config.evaluation_distance_m
+
+    def score(self, T: np.ndarray) -> tuple[float, float, int]:
+        p = apply_transform(T, self.source)
+        d, j = self.tree.query(p, distance_upper_bound=self.radius, workers=-1)
+        ok = np.isfinite(d)
+        if not ok.any():
+            return 0.0, math.nan, 0
+        r = np.einsum("ij,ij->i", p[ok] - self.target[j[ok]], self.normals[j[ok]])
+        return float(ok.mean()), float(np.sqrt(np.mean(r**2))), int(ok.sum())

@@ -1,0 +1,113 @@
+"""Sensor-frame profiles to a world-frame cloud with theta(t) (paper Eq. 5 and 8).
+
+For a sensor point (X, Z) at rotation angle theta (Eq. 8)::
+
+    x = X
+    y = R0 theta + (R0 - R1) sin(theta) + sin(theta) Z
+    z = R0 + (R0 - R1) cos(theta) + cos(theta) Z
+
+Two ways to pick theta for a point: the paper's one theta per profile (at the profile's zenith
+beam, the instant a per-profile theta describes) for all of its points, or per point, theta
+interpolated at each beam's own time. The wheel turns while the mirror sweeps the 300 deg of a
+profile (about 8.8 ms at 95 Hz), so the paper's way skews the ends of every profile by up to
+``omega * 4.4 ms`` (0.028 rad at one turn per second); per point removes that skew.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+
+from .config import DeviceConfig, ReconstructMode
+from .model import Capture, Cloud, ThetaSeries, Trajectory
+
+ProgressFn = Callable[[float, float], None]
+
+
+def sensor_position_yz(
+    theta_rad: np.ndarray, device: DeviceConfig
+) -> tuple[np.ndarray, np.ndarray]:
+    """Eq. 5: the scanner's (y, z) on the contracted cycloid."""
+    r0, offset = device.rolling_radius_m, device.sensor_offset_m
+    return r0 * theta_rad + offset * np.sin(theta_rad), r0 + offset * np.cos(theta_rad)
+
+
+def sensor_to_world(
+    x_m: np.ndarray, z_m: np.ndarray, theta_rad: np.ndarray, device: DeviceConfig
+) -> np.ndarray:
+    """Eq. 8 for arrays of sensor-frame (X, Z) and their theta: (..., 3) world points."""
+    y0, z0 = sensor_position_yz(theta_rad, device)
+    s, c = np.sin(theta_rad), np.cos(theta_rad)
+    return np.stack([x_m, y0 + s * z_m, z0 + c * z_m], axis=-1)
+
+
+def reconstruct(
+    capture: Capture,
+    theta: ThetaSeries,
+    device: DeviceConfig,
+    mode: ReconstructMode = ReconstructMode.PAPER,
+    *,
+    chunk_profiles: int = 2048,
+    progress: ProgressFn | None = None,
+) -> Cloud:
+    """Every valid beam of ``capture`` in the world frame (Eq. 8), in capture order.
+
+    The cloud carries each point's own time, intensity, profile index (row of the capture) and
+    beam index (column). Profiles are processed in chunks so memory stays bounded.
+    """
+    mode = ReconstructMode(mode)
+    zenith_t = capture.zenith_t_s()
+    parts: list[Cloud] = []
+    for a in range(0, capture.n_profiles, chunk_profiles):
+        b = min(a + chunk_profiles, capture.n_profiles)
+        parts.append(_chunk(capture, theta, device, mode, zenith_t, a, b))
+        if progress:
+            progress(b, capture.n_profiles)
+    return Cloud.concatenate(parts)
+
+
+def _chunk(
+    capture: Capture,
+    theta: ThetaSeries,
+    device: DeviceConfig,
+    mode: ReconstructMode,
+    zenith_t: np.ndarray,
+    a: int,
+    b: int,
+) -> Cloud:
+    valid = capture.valid[a:b]
+    rows, cols = np.nonzero(valid)
+    r = capture.range_m[a:b][valid]
+    angle = capture.angle_rad[a:b][valid]
+    t = capture.profile_t_s[a:b][rows] + capture.point_dt_s[a:b][valid].astype(np.float64)
+    if mode is ReconstructMode.PER_POINT:
+        th = theta.interpolate(t)
+    else:
+        th = theta.interpolate(zenith_t[a:b])[rows]
+    points = sensor_to_world(r * np.sin(angle), r * np.cos(angle), th, device)
+    return Cloud(
+        points_xyz=points,
+        t_s=t,
+        intensity=capture.intensity[a:b][valid],
+        profile_index=rows.astype(np.int64) + a,
+        beam_index=cols.astype(np.int32),
+    )
+
+
+def trajectory_from_theta(theta: ThetaSeries, device: DeviceConfig) -> Trajectory:
+    """The scanner's poses T_world_sensor at theta's instants (Eq. 5).
+
+    Position ``(0, R0 theta + (R0-R1) sin theta, R0 + (R0-R1) cos theta)``; orientation a rotation
+    about x by ``-theta`` (the sensor's zenith Z maps to ``(0, sin theta, cos theta)``), as the
+    quaternion ``(sin(-theta/2), 0, 0, cos(-theta/2))``.
+    """
+    th = theta.theta_rad
+    y, z = sensor_position_yz(th, device)
+    half = -0.5 * th
+    zeros = np.zeros_like(th)
+    return Trajectory(
+        t_s=theta.t_s,
+        positions_xyz=np.stack([zeros, y, z], axis=1),
+        quat_xyzw=np.stack([np.sin(half), zeros, zeros, np.cos(half)], axis=1),
+    )

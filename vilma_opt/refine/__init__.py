@@ -1,0 +1,337 @@
+"""theta(t) refined by optimisation (``vilma-opt refine``), starting from the paper's estimate.
+
+The pipeline of this stage:
+
+1. extract floor observations from every profile with the current theta
+   (:mod:`~vilma_opt.refine.observe`), from the full field of view;
+2. build the robust, monotone, jerk-regularised problem (:mod:`~vilma_opt.refine.problem`) and
+   solve it (:mod:`~vilma_opt.refine.solvers`), in overlapping windows for long captures;
+3. repeat 1-2 ``outer_iterations`` times, so the floor selection and the intra-profile
+   correction use the refined theta;
+4. estimate each theta's standard deviation from the final curvature (Laplace approximation)
+   and report where the result is weak (no floor seen, down-weighted observations, pushes).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.linalg import solveh_banded
+
+from ..config import DataLoss, DeviceConfig, JerkLoss, RefineConfig, RefineSolver
+from ..errors import InputFileError
+from ..model import Capture, ThetaSeries
+from .observe import FloorObservations, ObserveOptions, floor_candidates, observe_floor
+from .problem import Loss, Problem, irls_weight
+from .solvers import Solution, SolverOptions, solve_gauss_newton, solve_reference
+
+ProgressFn = Callable[[float, float], None]
+
+
+@dataclass(frozen=True, eq=False)
+class RefineResult:
+    theta: ThetaSeries  # at the profile instants, with sigma_rad
+    solution: Solution  # of the last outer iteration (windows merged)
+    observations: FloorObservations
+    data_weight: np.ndarray  # robust weight of each observation at the solution (1 = trusted)
+    seconds: dict[str, float]
+    windows: int
+    outer_history: list[dict[str, Any]] = field(default_factory=list)
+
+    def report(self) -> dict[str, Any]:
+        """JSON-ready facts about the solve and where the result is weak."""
+        t = self.theta.t_s
+        n = t.size
+        seen = np.zeros(n, bool)
+        seen[np.unique(self.observations.profile)] = True
+        sigma = self.theta.sigma_rad if self.theta.sigma_rad is not None else np.full(n, np.nan)
+        down = self.data_weight < 0.5
+        return {
+            "solver": self.solution.solver,
+            "status": self.solution.status,
+            "iterations": self.solution.iterations,
+            "windows": self.windows,
+            "cost": self.solution.cost,
+            "cost_terms": {"data": self.solution.cost_data, "jerk": self.solution.cost_jerk},
+            "profiles": n,
+            "observations": len(self.observations),
+            "profiles_without_floor": int(n - seen.sum()),
+            "no_floor_intervals_s": _intervals(t, ~seen, min_len=3),
+            "downweighted_observations": int(down.sum()),
+            "downweighted_times_s": [round(float(x), 4) for x in self.observations.t_s[down][:200]],
+            "theta_sigma_rad": {
+                "median": float(np.nanmedian(sigma)),
+                "p95": float(np.nanpercentile(sigma, 95)),
+                "max": float(np.nanmax(sigma)),
+            },
+            "turns": float((self.theta.theta_rad[-1] - self.theta.theta_rad[0]) / (2 * np.pi)),
+            "seconds": self.seconds,
+            "outer_iterations": self.outer_history,
+        }
+
+
+def _intervals(t: np.ndarray, mask: np.ndarray, *, min_len: int) -> list[list[float]]:
+    m = np.concatenate([[False], mask, [False]]).astype(np.int8)
+    edges = np.flatnonzero(np.diff(m))
+    out = []
+    for a, b in zip(edges[::2], edges[1::2]):
+        if b - a >= min_len:
+            out.append([round(float(t[a]), 4), round(float(t[b - 1]), 4)])
+    return out[:500]
+
+
+def observe_options(config: RefineConfig, *, refined: bool = False) -> ObserveOptions:
+    """Floor extraction settings; once theta is refined the height gate tightens to
+    ``floor_gate_refined_m`` (an object a few centimetres tall is no longer taken for floor)."""
+    return ObserveOptions(
+        gate_m=config.floor_gate_refined_m if refined else config.floor_gate_m,
+        max_floor_range_m=config.max_floor_range_m,
+        min_points=config.min_floor_points,
+        range_noise_m=config.range_noise_m,
+    )
+
+
+def build_problem(
+    tau_s: np.ndarray,
+    obs: FloorObservations,
+    theta_guess: ThetaSeries,
+    device: DeviceConfig,
+    config: RefineConfig,
+    *,
+    start_anchor: tuple[float, float, float] | None = None,
+) -> Problem:
+    """The stated problem for one set of observations (scales fixed from the guess)."""
+    # A half whose points scatter well beyond the range noise is not one flat floor line (a
+    # car bonnet, a drain, a cable): its scatter then counts in full, not divided by sqrt(n).
+    excess = np.maximum(obs.spread_m - 2.0 * config.range_noise_m, 0.0)
+    scale = np.sqrt(obs.sigma_m**2 + config.floor_flatness_m**2 + excess**2)
+    return Problem(
+        tau_s=tau_s,
+        obs_t_s=obs.t_s,
+        obs_a_m=obs.a_m,
+        obs_b_m=obs.b_m,
+        obs_scale_m=scale,
+        r0_m=device.rolling_radius_m,
+        sigma_jerk=config.jerk_scale_rad_s3,
+        data_loss=Loss(config.data_loss.value),
+        data_delta=config.data_robust_delta,
+        jerk_loss=Loss(config.jerk_loss.value),
+        jerk_delta=config.jerk_huber_delta,
+        allow_backwards=config.allow_backwards,
+        start_anchor=start_anchor,
+    )
+
+
+def refine_theta(
+    capture: Capture,
+    initial: ThetaSeries,
+    device: DeviceConfig,
+    config: RefineConfig | None = None,
+    *,
+    start_upright: bool = False,
+    progress: ProgressFn | None = None,
+) -> RefineResult:
+    """Refine ``initial`` (one theta per profile, at the profiles' zenith instants).
+
+    ``start_upright``: the capture starts with the zenith up (the paper's theta(0) = 0); theta at
+    the start of the first profile is then held to 0 within ``config.start_anchor_sigma_rad``.
+    """
+    config = config or RefineConfig()
+    anchor = None
+    if start_upright and config.start_anchor_sigma_rad > 0:
+        anchor = (float(capture.profile_t_s[0]), 0.0, config.start_anchor_sigma_rad)
+    tau = initial.t_s
+    if tau.size < 8:
+        raise InputFileError(capture.source, f"{tau.size} profiles; refine needs at least 8")
+    seconds = {"observe": 0.0, "solve": 0.0, "uncertainty": 0.0}
+    t0 = time.perf_counter()
+    candidates = floor_candidates(capture, observe_options(config))
+    seconds["observe"] += time.perf_counter() - t0
+    guess = initial
+    history: list[dict[str, Any]] = []
+    total_steps = config.outer_iterations + 1
+    solution = None
+    for outer in range(config.outer_iterations + 1):
+        # Pass 0 is a continuation step: a stiff, quadratic jerk prior and a convex (Huber) data
+        # loss first find the smooth motion through the data from the paper's rough guess, so
+        # that where the floor cannot tell theta from its mirror image (at rest near a
+        # vertical) the robust solve starts on the physical side, and a redescending loss
+        # (Cauchy) does not discard good data that a bad guess makes look wrong.
+        pass_config = config if outer else config.model_copy(
+            update={
+                "jerk_scale_rad_s3": config.jerk_scale_rad_s3 * 0.1,
+                "jerk_loss": JerkLoss.QUADRATIC,
+                "data_loss": DataLoss.HUBER if config.data_loss is not DataLoss.QUADRATIC else DataLoss.QUADRATIC,
+            }
+        )
+        t0 = time.perf_counter()
+        obs = observe_floor(candidates, guess, device, observe_options(config, refined=outer >= 2))
+        seconds["observe"] += time.perf_counter() - t0
+        if len(obs) < 4:
+            raise InputFileError(
+                capture.source,
+                f"only {len(obs)} profile halves show a floor; refine needs the floor in view "
+                "(check the device geometry, or refine.floor_gate_m / max_floor_range_m)",
+            )
+        t0 = time.perf_counter()
+        solution = _solve_windowed(tau, obs, guess, device, pass_config, anchor)
+        seconds["solve"] += time.perf_counter() - t0
+        history.append(
+            {"observations": len(obs), "status": solution.status, "iterations": solution.iterations,
+             "cost": solution.cost}
+        )
+        guess = ThetaSeries(t_s=tau, theta_rad=solution.theta_rad)
+        if progress:
+            progress(outer + 1, total_steps)
+    assert solution is not None
+    turns = (solution.theta_rad[-1] - solution.theta_rad[0]) / (2 * np.pi)
+    if turns < config.min_turns:
+        raise InputFileError(
+            capture.source,
+            f"the wheel turns only {turns:.2f} times in this capture; refine needs at least "
+            f"{config.min_turns:g} (refine.min_turns)",
+        )
+    problem = build_problem(tau, obs, guess, device, config, start_anchor=anchor)
+    t0 = time.perf_counter()
+    sigma, weights = _uncertainty(problem, solution.theta_rad)
+    seconds["uncertainty"] = time.perf_counter() - t0
+    _check_not_backwards(capture, problem, solution.theta_rad, config)
+    return RefineResult(
+        theta=ThetaSeries(t_s=tau, theta_rad=solution.theta_rad, sigma_rad=sigma),
+        solution=solution,
+        observations=obs,
+        data_weight=weights,
+        seconds=seconds,
+        windows=_window_count(tau.size, config),
+        outer_history=history,
+    )
+
+
+def _window_count(n: int, config: RefineConfig) -> int:
+    return max(1, int(np.ceil(n / config.window_profiles)))
+
+
+def _solve_one(problem: Problem, theta0: np.ndarray, config: RefineConfig) -> Solution:
+    if config.solver is RefineSolver.IPOPT or problem.jerk_loss is Loss.L1:
+        return solve_reference(problem, theta0)
+    return solve_gauss_newton(problem, theta0, SolverOptions(max_iterations=config.max_iterations))
+
+
+def _solve_windowed(
+    tau: np.ndarray,
+    obs: FloorObservations,
+    guess: ThetaSeries,
+    device: DeviceConfig,
+    config: RefineConfig,
+    anchor: tuple[float, float, float] | None,
+) -> Solution:
+    """Solve in windows of ``window_profiles`` with ``window_overlap_profiles`` on each side.
+
+    Each window keeps only its central part. The problem is banded and its data are local, so
+    the influence of a window's free ends decays within the overlap; tests check that the
+    joined solution equals the one-window solution.
+    """
+    n = tau.size
+    size, over = config.window_profiles, config.window_overlap_profiles
+    if n <= size + over:
+        problem = build_problem(tau, obs, guess, device, config, start_anchor=anchor)
+        return _solve_one(problem, guess.theta_rad, config)
+    theta = guess.theta_rad.copy()
+    parts: list[Solution] = []
+    for start in range(0, n, size):
+        stop = min(n, start + size)
+        lo, hi = max(0, start - over), min(n, stop + over)
+        # observations of the first and last profiles lie outside [tau_0, tau_n-1]: keep them
+        t_lo = tau[lo] if lo > 0 else -np.inf
+        t_hi = tau[hi - 1] if hi < n else np.inf
+        sel = (obs.t_s >= t_lo) & (obs.t_s <= t_hi)
+        sub_obs = obs.select(sel)
+        sub_guess = ThetaSeries(t_s=tau[lo:hi], theta_rad=theta[lo:hi])
+        sub = build_problem(
+            tau[lo:hi], sub_obs, sub_guess, device, config, start_anchor=anchor if lo == 0 else None
+        )
+        sol = _solve_one(sub, theta[lo:hi], config)
+        theta[start:stop] = sol.theta_rad[start - lo : stop - lo]
+        parts.append(sol)
+    if not config.allow_backwards:
+        theta = np.maximum.accumulate(theta)  # joins are exact to rounding; keep them monotone
+    full = build_problem(tau, obs, ThetaSeries(t_s=tau, theta_rad=theta), device, config, start_anchor=anchor)
+    W, D3 = full.interp_matrix(), full.jerk_matrix()
+    d, j = full.cost_terms(theta, W, D3)
+    worst = next((p.status for p in parts if p.status != "converged"), "converged")
+    return Solution(
+        theta_rad=theta,
+        status=worst,
+        iterations=max(p.iterations for p in parts),
+        cost=d + j,
+        cost_data=d,
+        cost_jerk=j,
+        solver=parts[0].solver + f" x{len(parts)} windows",
+        seconds=sum(p.seconds for p in parts),
+    )
+
+
+def _uncertainty(problem: Problem, theta: np.ndarray, *, block: int = 256, margin: int = 128):
+    """Standard deviation of each theta from the curvature at the solution, and data weights.
+
+    sigma_k = sqrt((H^-1)_kk), H the Gauss-Newton Hessian with the robust weights at the
+    optimum (a Laplace approximation, scaled by the fit's own residual level). The inverse of a
+    banded positive-definite matrix decays away from its diagonal, so blocks with margins give
+    its diagonal to high accuracy at O(n) cost.
+    """
+    W, D3 = problem.interp_matrix(), problem.jerk_matrix()
+    r, e = problem.residuals(theta, W, D3)
+    wd = irls_weight(problem.data_loss, r, problem.data_delta)
+    wj = irls_weight(problem.jerk_loss, e, problem.jerk_delta)
+    J = problem.data_jacobian(theta, W)
+    Dj = D3 / problem.sigma_jerk
+    H = (J.T @ sp.diags(wd) @ J + Dj.T @ sp.diags(wj) @ Dj).tocsc()
+    H = H + 1e-12 * max(float(H.diagonal().mean()), 1e-12) * sp.identity(problem.n, format="csc")
+    dof = max(r.size + e.size - problem.n, 1)
+    chi2 = float(np.sum(wd * r * r) + np.sum(wj * e * e)) / dof
+    n = problem.n
+    bands = np.zeros((4, n))  # upper banded storage for scipy.linalg.solveh_banded
+    for k in range(4):
+        bands[3 - k, k:] = H.diagonal(k)
+    diag = np.empty(n)
+    for start in range(0, n, block):
+        stop = min(n, start + block)
+        lo, hi = max(0, start - margin), min(n, stop + margin)
+        sub = bands[:, lo:hi].copy()
+        for k in range(1, 4):
+            sub[3 - k, :k] = 0.0  # entries that would reach outside the block
+        cols = np.arange(start - lo, stop - lo)
+        rhs = np.zeros((hi - lo, cols.size))
+        rhs[cols, np.arange(cols.size)] = 1.0
+        try:
+            inv_cols = solveh_banded(sub, rhs, check_finite=False)
+        except np.linalg.LinAlgError:
+            inv_cols = np.linalg.lstsq(H[lo:hi, lo:hi].toarray(), rhs, rcond=None)[0]
+        diag[start:stop] = inv_cols[cols, np.arange(cols.size)]
+    return np.sqrt(np.maximum(diag, 0.0) * max(chi2, 1.0)), wd
+
+
+def _check_not_backwards(capture: Capture, problem: Problem, theta: np.ndarray, config: RefineConfig) -> None:
+    """A wheel held still by the monotonic constraint while its floor data move says 'backwards'."""
+    if config.allow_backwards:
+        return
+    tau = problem.tau_s
+    stalled = np.r_[np.diff(theta) <= 1e-9, False]
+    W = problem.interp_matrix()
+    r, _ = problem.residuals(theta, W, problem.jerk_matrix())
+    for a, b in _intervals(tau, stalled, min_len=10):
+        inside = (problem.obs_t_s >= a) & (problem.obs_t_s <= b)
+        if inside.sum() < 10:
+            continue
+        # A real stop fits the floor; rolling back under a flat theta does not.
+        if np.median(np.abs(r[inside])) > 3 * problem.data_delta:
+            raise InputFileError(
+                capture.source,
+                f"the wheel rolls backwards between {a:.2f} s and {b:.2f} s (the floor data "
+                "disagree with a stopped wheel there); set refine.allow_backwards = true to solve it",
+            )

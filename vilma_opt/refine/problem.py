@@ -1,0 +1,163 @@
+"""The refinement problem: theta at the profile instants as a regularised robust fit.
+
+Decision variables theta_k at the instants tau_k (one per profile). The objective is
+
+    F(theta) = sum_m rho_data(r_m / s_m)  +  sum_k rho_jerk(e_k / sigma_jerk)
+
+* r_m = R0 + A_m cos(theta(t_m)) - B_m sin(theta(t_m)): the mean world height of the floor
+  points of observation m (see :mod:`~vilma_opt.refine.observe`), theta(t_m) interpolated
+  linearly between the tau_k; zero on a flat floor (Eq. 8 with z = 0).
+  s_m = sqrt(sigma_m^2 + sigma_floor^2) carries the observation's standard error and how flat
+  the floor is.
+* e_k = the third divided difference of theta over tau_k..tau_{k+3} times 6, the angular jerk
+  in rad/s^3 with the real time steps: a penalty on jumps in angular acceleration.
+* subject to theta_{k+1} >= theta_k (the wheel may stop, never roll back) unless allowed.
+
+rho_data is Huber or Cauchy (a profile that saw a car bonnet is down-weighted, not believed);
+rho_jerk is quadratic, Huber or L1. Everything here is vectorised sparse algebra; the solvers
+live in :mod:`vilma_opt.refine.solvers`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from enum import Enum
+
+import numpy as np
+import scipy.sparse as sp
+
+
+class Loss(str, Enum):
+    QUADRATIC = "quadratic"
+    HUBER = "huber"
+    L1 = "l1"
+    CAUCHY = "cauchy"
+
+
+def rho(loss: Loss, u: np.ndarray, delta: float) -> np.ndarray:
+    """Loss value per residual (already scaled to be dimensionless)."""
+    a = np.abs(u)
+    if loss is Loss.QUADRATIC:
+        return 0.5 * u * u
+    if loss is Loss.HUBER:
+        return np.where(a <= delta, 0.5 * u * u, delta * (a - 0.5 * delta))
+    if loss is Loss.L1:
+        return a
+    if loss is Loss.CAUCHY:
+        return 0.5 * delta**2 * np.log1p((u / delta) ** 2)
+    raise ValueError(loss)
+
+
+def irls_weight(loss: Loss, u: np.ndarray, delta: float, eps: float = 1e-6) -> np.ndarray:
+    """Weights w with rho'(u) = w u: each reweighted quadratic majorises the robust loss."""
+    a = np.abs(u)
+    if loss is Loss.QUADRATIC:
+        return np.ones_like(u)
+    if loss is Loss.HUBER:
+        return np.where(a <= delta, 1.0, delta / np.maximum(a, 1e-300))
+    if loss is Loss.L1:
+        return 1.0 / np.maximum(a, eps)
+    if loss is Loss.CAUCHY:
+        return 1.0 / (1.0 + (u / delta) ** 2)
+    raise ValueError(loss)
+
+
+def newton_weight(loss: Loss, u: np.ndarray, delta: float) -> np.ndarray:
+    """rho''(u) where it exists (Huber: 1 inside the corner, 0 outside); for L1 and Cauchy, whose
+    curvature vanishes or turns negative, the IRLS weight (a majoriser) instead."""
+    if loss is Loss.QUADRATIC:
+        return np.ones_like(u)
+    if loss is Loss.HUBER:
+        return (np.abs(u) <= delta).astype(float)
+    return irls_weight(loss, u, delta)
+
+
+@dataclass(frozen=True, eq=False)
+class Problem:
+    """All data of one refinement problem, in arrays ready for any solver."""
+
+    tau_s: np.ndarray  # (P,) instants of the decision variables
+    obs_t_s: np.ndarray  # (M,)
+    obs_a_m: np.ndarray  # (M,)
+    obs_b_m: np.ndarray  # (M,)
+    obs_scale_m: np.ndarray  # (M,) s_m, the residual scale (fixed for one solve)
+    r0_m: float
+    sigma_jerk: float  # rad/s^3
+    data_loss: Loss
+    data_delta: float
+    jerk_loss: Loss
+    jerk_delta: float
+    allow_backwards: bool
+    # (t_s, theta, sigma): theta(t_s) held to theta within sigma, e.g. the paper's theta(0) = 0
+    start_anchor: tuple[float, float, float] | None = None
+
+    @property
+    def n(self) -> int:
+        return int(self.tau_s.size)
+
+    def interp_matrix(self) -> sp.csr_matrix:
+        return interpolation_matrix(self.tau_s, self.obs_t_s)
+
+    def jerk_matrix(self) -> sp.csr_matrix:
+        return third_difference_matrix(self.tau_s)
+
+    def residuals(self, theta: np.ndarray, W: sp.csr_matrix, D3: sp.csr_matrix) -> tuple[np.ndarray, np.ndarray]:
+        """Scaled data residuals r_m/s_m and scaled jerks e_k/sigma_jerk."""
+        th_m = W @ theta
+        r = (self.r0_m + self.obs_a_m * np.cos(th_m) - self.obs_b_m * np.sin(th_m)) / self.obs_scale_m
+        e = (D3 @ theta) / self.sigma_jerk
+        return r, e
+
+    def cost_terms(self, theta: np.ndarray, W: sp.csr_matrix, D3: sp.csr_matrix) -> tuple[float, float]:
+        """(data, jerk) parts of F; the start anchor, when set, counts as data."""
+        r, e = self.residuals(theta, W, D3)
+        data = float(np.sum(rho(self.data_loss, r, self.data_delta)))
+        if self.start_anchor is not None:
+            data += 0.5 * float(self.anchor_residual(theta)) ** 2
+        return data, float(np.sum(rho(self.jerk_loss, e, self.jerk_delta)))
+
+    def anchor_row(self) -> sp.csr_matrix:
+        """(1, P) interpolation row of the anchor instant, scaled by 1/sigma."""
+        t, _, sigma = self.start_anchor
+        return interpolation_matrix(self.tau_s, np.array([t])) / sigma
+
+    def anchor_residual(self, theta: np.ndarray) -> float:
+        _, value, sigma = self.start_anchor
+        return float((self.anchor_row() @ theta)[0] - value / sigma)
+
+    def data_jacobian(self, theta: np.ndarray, W: sp.csr_matrix) -> sp.csr_matrix:
+        th_m = W @ theta
+        d = -(self.obs_a_m * np.sin(th_m) + self.obs_b_m * np.cos(th_m)) / self.obs_scale_m
+        return sp.diags(d) @ W
+
+
+def interpolation_matrix(tau: np.ndarray, t: np.ndarray) -> sp.csr_matrix:
+    """Sparse W with (W theta)[m] = theta linearly interpolated (or extrapolated) at t[m]."""
+    n = tau.size
+    k = np.clip(np.searchsorted(tau, t, side="right") - 1, 0, n - 2)
+    a = (t - tau[k]) / (tau[k + 1] - tau[k])
+    rows = np.repeat(np.arange(t.size), 2)
+    cols = np.column_stack([k, k + 1]).ravel()
+    vals = np.column_stack([1.0 - a, a]).ravel()
+    return sp.csr_matrix((vals, (rows, cols)), shape=(t.size, n))
+
+
+def third_difference_matrix(tau: np.ndarray) -> sp.csr_matrix:
+    """Sparse D3 with (D3 theta)[k] = 6 * theta[tau_k, .., tau_{k+3}] (the jerk, rad/s^3)."""
+    n = tau.size
+    if n < 4:
+        return sp.csr_matrix((0, n))
+    x = np.stack([tau[i : n - 3 + i] for i in range(4)], axis=1)  # (n-3, 4)
+    coef = np.ones_like(x)
+    for i in range(4):
+        for j in range(4):
+            if i != j:
+                coef[:, i] /= x[:, i] - x[:, j]
+    coef *= 6.0
+    rows = np.repeat(np.arange(n - 3), 4)
+    cols = (np.arange(n - 3)[:, None] + np.arange(4)[None, :]).ravel()
+    return sp.csr_matrix((coef.ravel(), (rows, cols)), shape=(n - 3, n))
+
+
+def first_difference_matrix(n: int) -> sp.csr_matrix:
+    return sp.diags([-np.ones(n - 1), np.ones(n - 1)], [0, 1], shape=(n - 1, n), format="csr")
