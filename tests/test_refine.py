@@ -189,3 +189,19 @@ def test_too_short_and_floorless_captures_fail(wobbly):
     guess = ThetaSeries(cap.zenith_t_s(), wobbly.truth_at(cap.zenith_t_s()))
     with pytest.raises(InputFileError, match="floorless.npz: only .* show a floor"):
         refine_theta(no_floor, guess, DEVICE)
+
+
+def test_pipeline_handles_a_start_in_any_orientation():
+    """The paper assumes theta(0) = 0; run_refine checks it and detects the phase otherwise."""
+    from vilma_opt.config import load_config
+    from vilma_opt.pipeline import run_refine
+
+    cfg = load_config(None, [f"device.upright_down_channel_distance_m={DEVICE.upright_down_channel_distance_m}",
+                             "filter.enabled=false"])
+    for theta0 in (0.0, 2.0):
+        motion = Motion(knots=((0.0, 2 * math.pi), (4.0, 2 * math.pi * 0.8)), mass_wobble=0.1, theta0_rad=theta0)
+        ac = analytic_capture(motion, 4.0, device=DEVICE, noise_m=0.002, seed=9)
+        run = run_refine(ac.capture, cfg)
+        e = _errors(run.theta, ac)
+        assert run.start_upright is (theta0 == 0.0)
+        assert _rms(e) <= 2e-3 and _p95(e) <= 5e-3, (theta0, _rms(e), _p95(e))

@@ -518,7 +518,7 @@ class RefineConfig(_Section):
         1.5, gt=0, description="Floor returns farther are not used (curved floors: keep it local)."
     )
     min_floor_points: int = Field(8, ge=3, description="Fewest floor points for one observation.")
-    outer_iterations: int = Field(3, ge=1, le=20, description="Floor re-extractions after solving.")
+    outer_iterations: int = Field(2, ge=1, le=20, description="Floor re-extractions after solving.")
     max_iterations: int = Field(50, ge=1, description="Gauss-Newton steps per solve.")
     solver: RefineSolver = Field(RefineSolver.GAUSS_NEWTON, description="gauss-newton or ipopt.")
     allow_backwards: bool = Field(False, description="Drop the monotonic constraint.")
@@ -569,7 +569,9 @@ class CompareConfig(_Section):
     icp_max_points: int = Field(
         400_000, ge=1000, description="Source points per ICP scale (a seeded random subset beyond)."
     )
-    kiss_voxel_m: float = Field(0.1, gt=0.005, le=5.0, description="KISS-ICP voxel hash map voxel size.")
+    kiss_voxels_m: tuple[float, ...] = Field(
+        (0.25, 0.1), description="KISS-ICP voxel hash map sizes, coarse to fine (its search reaches ~1 voxel)."
+    )
     kiss_max_points_per_voxel: int = Field(20, ge=1, le=1000, description="KISS-ICP map points per voxel.")
     kiss_initial_threshold_m: float = Field(
         0.5, gt=0, le=50.0, description="KISS-ICP adaptive threshold before any model deviation is seen."
@@ -618,13 +620,13 @@ class CompareConfig(_Section):
         10.0, gt=0.0, le=10_000.0, description="Drift per this many metres (evo --delta_unit m)."
     )
 
-    @field_validator("icp_voxels_m")
+    @field_validator("icp_voxels_m", "kiss_voxels_m")
     @classmethod
     def _scales(cls, v: tuple[float, ...]) -> tuple[float, ...]:
-        if not v or any(not 0.001 <= s <= 10.0 for s in v):
-            raise ValueError("icp_voxels_m needs one or more voxel sizes in [0.001, 10] m")
+        if not v or any(not 0.005 <= s <= 10.0 for s in v):
+            raise ValueError("needs one or more voxel sizes in [0.005, 10] m")
         if any(b > a for a, b in zip(v, v[1:])):
-            raise ValueError("icp_voxels_m must run from coarse to fine (non-increasing)")
+            raise ValueError("voxel sizes must run from coarse to fine (non-increasing)")
         return v
 
     @field_validator("m3c2_normal_radii_m")

@@ -10,7 +10,7 @@ from __future__ import annotations
 import json
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -36,6 +36,7 @@ class RefineRun:
     cloud: Cloud  # after filtering (all points when filtering is off)
     filtered: FilteredCloud | None
     seconds: dict[str, float] = field(default_factory=dict)
+    start_upright: bool = True  # theta(0) = 0 was held (the paper's assumption, checked)
 
     @property
     def theta(self) -> ThetaSeries:
@@ -53,6 +54,7 @@ class RefineRun:
                 "valid_points": self.capture.n_valid,
             },
             "initial_estimate": self.estimate.diagnostics(),
+            "start": "upright: theta(0) = 0 held" if self.start_upright else "detected from the first profiles",
             "refine": refine,
             "reconstruct": {"mode": ReconstructMode.PER_POINT.value},
             "cloud": {
@@ -82,17 +84,17 @@ def run_refine(
 
     t0 = time.perf_counter()
     estimate = estimate_theta(capture, config.device, config.estimate, progress=stage("estimate"))
+    guess, upright = _initial_guess(capture, config, estimate)
     seconds["estimate"] = time.perf_counter() - t0
-    guess = estimate.theta if initial is None else ThetaSeries(
-        t_s=estimate.theta.t_s, theta_rad=initial.interpolate(estimate.theta.t_s)
-    )
+    if initial is not None:
+        guess = ThetaSeries(t_s=estimate.theta.t_s, theta_rad=initial.interpolate(estimate.theta.t_s))
     t0 = time.perf_counter()
     refined = refine_theta(
         capture,
         guess,
         config.device,
         config.refine,
-        start_upright=config.estimate.initial_phase is InitialPhase.ZERO,
+        start_upright=upright,
         progress=stage("refine"),
     )
     seconds["refine"] = time.perf_counter() - t0
@@ -112,7 +114,47 @@ def run_refine(
         filtered = filter_cloud(cloud, refined.theta, config.filter, progress=stage("filter"))
         cloud = filtered.cloud
         seconds["filter"] = time.perf_counter() - t0
-    return RefineRun(capture, estimate, refined, cloud, filtered, seconds)
+    return RefineRun(capture, estimate, refined, cloud, filtered, seconds, upright)
+
+
+_UPRIGHT_START_RAD = 0.15  # a detected start this close to the zenith-up pose is taken as theta(0) = 0
+
+
+def _initial_guess(
+    capture: Capture, config: VilmaConfig, paper: ThetaEstimate
+) -> tuple[ThetaSeries, bool]:
+    """The refinement's start and whether to hold theta(0) = 0.
+
+    The paper assumes the capture starts zenith up (``estimate.initial_phase = zero``). The
+    refinement checks that assumption: it also detects the initial phase from the first
+    profiles, keeps the paper's start (and anchors theta(0) = 0) only if the detected start is
+    within 0.15 rad of upright, and otherwise starts from the detected phase, so a capture that
+    starts in any orientation still works.
+    """
+    if config.estimate.initial_phase is InitialPhase.DETECT:
+        return paper.theta, False
+    if _start_tilt_rad(capture, config, paper.theta) <= _UPRIGHT_START_RAD:
+        return paper.theta, True
+    detect_cfg = config.estimate.model_copy(update={"initial_phase": InitialPhase.DETECT})
+    return estimate_theta(capture, config.device, detect_cfg).theta, False
+
+
+def _start_tilt_rad(capture: Capture, config: VilmaConfig, guess: ThetaSeries) -> float:
+    """|theta| at the start from the exact floor geometry (not Eq. 6, whose R2 is a rounded
+    constant): the median of the first three floor observations (a wheel already rolling turns
+    ~0.06 rad per profile, so only the earliest ones describe the start)."""
+    from .refine import observe_options
+    from .refine.observe import floor_candidates, observe_floor
+
+    head = capture.select_profiles(slice(0, min(capture.n_profiles, 5)))
+    options = replace(observe_options(config.refine), gate_m=0.3)
+    obs = observe_floor(floor_candidates(head, options), guess, config.device, options)
+    if len(obs) == 0:
+        return float("inf")
+    rho = np.hypot(obs.a_m, obs.b_m)
+    upright = obs.a_m < 0  # the floor below an upright scanner: Z < -(R0 - R1)
+    tilt = np.arccos(np.clip(config.device.rolling_radius_m / np.maximum(rho, 1e-9), -1.0, 1.0))
+    return float(np.median(np.where(upright, tilt, np.pi - tilt)[:3]))
 
 
 def write_refine_outputs(run: RefineRun, out: StagedOutputDir, config: VilmaConfig) -> dict[str, float]:

@@ -8,7 +8,7 @@ from __future__ import annotations
 import typer
 
 from .. import __version__
-from . import convert, demo, estimate, info, refine, simulate
+from . import compare, convert, demo, estimate, info, refine, simulate
 
 app = typer.Typer(
     name="vilma-opt",
@@ -29,6 +29,7 @@ app.command("demo")(demo.demo_command)
 app.command("simulate")(simulate.simulate_command)
 app.command("estimate")(estimate.estimate_command)
 app.command("reconstruct")(estimate.reconstruct_command)
+app.command("compare")(compare.compare_command)
 
 
 def _version(value: bool) -> None:

@@ -29,7 +29,7 @@ from ..config import CompareConfig
 from ..errors import DataError
 from ..model import Cloud
 from .drift import Drift, drift_along_path
-from .geometry import apply_transform
+from .geometry import apply_transform, voxel_subsample
 from .metrics import CloudDistances, M3C2Distances, cloud_to_cloud, m3c2_distances
 from .pillars import PillarComparison, compare_pillars
 from .registration import Registration, read_transform, register
@@ -46,6 +46,7 @@ __all__ = [
     "TrajectoryComparison",
 ]
 
+WORK_VOXEL_M = 0.02
 _STAGES = ("registration", "distances", "m3c2", "pillars", "drift")
 
 
@@ -100,17 +101,22 @@ def compare_clouds(
         report(_STAGES.index(name) + 1, len(_STAGES))
 
     xyz = cloud.points_xyz
-    registration = register(xyz, reference.points_xyz, config, initial=initial_transform)
-    ref_xyz = apply_transform(registration.T_cloud_reference, reference.points_xyz)
+    # Every stage but the exact C2C works on one point per 2 cm voxel of each cloud: finer than
+    # any of their scales, and it bounds the cost on 10 M-point references.
+    cloud_work = xyz[voxel_subsample(xyz, WORK_VOXEL_M)]
+    ref_work = reference.points_xyz[voxel_subsample(reference.points_xyz, WORK_VOXEL_M)]
+    registration = register(cloud_work, ref_work, config, initial=initial_transform)
+    T = registration.T_cloud_reference
+    ref_work = apply_transform(T, ref_work)
     lap("registration")
-    distances = cloud_to_cloud(xyz, ref_xyz, overlap_distance_m=config.overlap_distance_m)
+    distances = cloud_to_cloud(xyz, apply_transform(T, reference.points_xyz), overlap_distance_m=config.overlap_distance_m)
     lap("distances")
-    m3c2 = m3c2_distances(xyz, ref_xyz, config)
+    m3c2 = m3c2_distances(cloud_work, ref_work, config)
     lap("m3c2")
-    pillars = compare_pillars(xyz, ref_xyz, config)
+    pillars = compare_pillars(cloud_work, ref_work, config)
     lap("pillars")
     start_y = config.align_first_m / 2 if config.align_first_m > 0 else None
-    drift = drift_along_path(xyz, ref_xyz, config, start_y_m=start_y)
+    drift = drift_along_path(cloud_work, ref_work, config, start_y_m=start_y)
     lap("drift")
     return Comparison(registration, distances, m3c2, pillars, drift, len(cloud), len(reference), timing)
 

@@ -80,7 +80,7 @@ def drift_along_path(
     cloud = _corridor(cloud_xyz, config.drift_corridor_m, margin_m=0.0)
     reference = _corridor(reference_xyz, config.drift_corridor_m, margin_m=1.0)
     cloud = cloud[voxel_subsample(cloud, _VOXEL_M)]
-    reference = reference[voxel_subsample(reference, _VOXEL_M / 2)]
+    reference = reference[voxel_subsample(reference, _VOXEL_M)]
     half = config.drift_slice_m / 2
     if len(cloud) < _MIN_POINTS or len(reference) < _MIN_POINTS:
         return _empty(config)

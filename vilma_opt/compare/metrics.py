@@ -11,8 +11,9 @@ scales (``m3c2_normal_radii_m``, the scale with the most planar fit wins) and or
 path (the line x = 0 at the wheel axis height); the distance is the mean position of the cloud
 points minus that of the reference points inside a cylinder of radius ``m3c2_cylinder_radius_m``
 and half length ``m3c2_max_distance_m`` along that normal. Positive: the cloud's surface stands in
-front of the reference's (towards the path). Both clouds are first thinned to voxels of a tenth
-of the cylinder radius, which leaves the cylinder means unchanged in practice and bounds the cost.
+front of the reference's (towards the path). :func:`~vilma_opt.compare.compare_clouds` passes
+both clouds thinned to one point per 2 cm voxel, which leaves the cylinder means unchanged in
+practice and bounds the cost.
 """
 
 from __future__ import annotations
@@ -129,8 +130,7 @@ def m3c2_distances(cloud_xyz: np.ndarray, reference_xyz: np.ndarray, config: Com
         import py4dgeo
     except ImportError:
         return M3C2Distances(False, "M3C2 skipped: py4dgeo is not installed (pip install py4dgeo)")
-    thin = config.m3c2_cylinder_radius_m / 10.0
-    cloud, reference = voxel_down(cloud_xyz, thin), voxel_down(reference_xyz, thin)
+    cloud, reference = np.asarray(cloud_xyz, np.float64), np.asarray(reference_xyz, np.float64)
     core = voxel_down(cloud_xyz, config.m3c2_core_spacing_m)
     with _quiet_py4dgeo() as notes:
         epochs = (py4dgeo.Epoch(reference), py4dgeo.Epoch(cloud))

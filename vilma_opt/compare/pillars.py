@@ -182,6 +182,8 @@ def detect_vertical_features(points_xyz: np.ndarray, config: CompareConfig) -> V
     tree = cKDTree(points[:, :2])
     pillars, walls = [], []
     for xy in _blobs(slice_xy):
+        if np.linalg.norm(np.ptp(xy, axis=0)) < config.pillar_min_size_m:
+            continue  # clutter: smaller than any pillar in every direction
         rect = _fit_rectangle(xy)
         size = sorted(2 * rect.half)
         if config.pillar_min_size_m <= size[0] and size[1] <= config.pillar_max_size_m:
@@ -259,7 +261,7 @@ def _fit_rectangle(xy: np.ndarray) -> _Rect:
     Not the minimum-area box: an L of two visible faces has a 45 deg box of the same area.
     """
 
-    xy = xy[random_subset(len(xy), 2000, 0)]
+    xy = xy[random_subset(len(xy), 1000, 0)]
 
     def fit(angle: float) -> tuple[float, np.ndarray, np.ndarray, np.ndarray]:
         axes = np.array([[math.cos(angle), math.sin(angle)], [-math.sin(angle), math.cos(angle)]])

@@ -1,7 +1,9 @@
 """Rigid registration of a cloud to a reference that lives in its own frame.
 
-Two steps. **Coarse** (no hint needed): FPFH features and RANSAC in Open3D on voxelised copies
-(Rusu et al. 2009; Open3D's global registration), or a user's initial transform, or the identity.
+Two steps. **Coarse** (no hint needed): Open3D's FPFH features (Rusu et al. 2009) of the walls,
+pillars and other upright surfaces of voxelised copies, matched mutually, and a RANSAC over those
+matches for a rotation about z and a translation (both clouds roughly upright, as our world frame
+and a levelled TLS survey are); or a user's initial transform; or the identity.
 **Fine**, with two interchangeable backends:
 
 * ``open3d``: point-to-plane ICP (Chen and Medioni 1992) at several voxel scales, coarse to fine,
@@ -42,6 +44,7 @@ from .geometry import (
     o3d_cloud,
     random_subset,
     rigid_difference,
+    rotation_angle_deg,
     voxel_down,
 )
 
@@ -55,8 +58,8 @@ class CoarseResult:
 
     method: str  # "fpfh-ransac", "initial transform" or "identity"
     T_reference_cloud: np.ndarray
-    fitness: float  # RANSAC inlier fraction of the voxelised cloud (NaN when not estimated)
-    rmse_m: float  # RANSAC inlier RMS distance (NaN when not estimated)
+    fitness: float  # upright voxels of the cloud within 1.5 voxels of the reference (NaN: not estimated)
+    rmse_m: float  # RMS distance of those (NaN when not estimated)
     seconds: float
 
 
@@ -148,7 +151,7 @@ def register(
             "raise compare.align_first_m or set it to 0 (align on the whole cloud)"
         )
     target = _crop_to(source, reference_xyz, coarse.T_reference_cloud, margin_m=3 * config.icp_voxels_m[0] + 2.0)
-    evaluator = _Evaluator(source, target, config)
+    fine = _Fine(source, target, config)
     backends: list[BackendResult] = []
     names = {
         RegistrationBackend.OPEN3D: ("open3d",),
@@ -158,9 +161,11 @@ def register(
     for name in names:
         say(f"fine registration ({name})")
         start = time.perf_counter()
-        fine = _open3d_icp if name == "open3d" else _kiss_icp
-        T, rounds = fine(source, target, coarse.T_reference_cloud, config)
-        fitness, rmse, n_pairs = evaluator.score(T)
+        if name == "open3d":
+            T, rounds = _open3d_icp(fine, coarse.T_reference_cloud, config)
+        else:
+            T, rounds = _kiss_icp(source, target, coarse.T_reference_cloud, config)
+        fitness, rmse, n_pairs = fine.score(T)
         backends.append(BackendResult(name, T, fitness, rmse, n_pairs, rounds, time.perf_counter() - start))
     agreement = None
     if len(backends) == 2:
@@ -208,46 +213,129 @@ def _coarse(cloud: np.ndarray, reference: np.ndarray, config: CompareConfig, ini
     o3d = import_open3d()
     reg = o3d.pipelines.registration
     v = config.coarse_voxel_m
-    source, target = o3d_cloud(voxel_down(cloud, v)), o3d_cloud(voxel_down(reference, v))
-    if len(source.points) < 10 or len(target.points) < 10:
-        raise DataError(f"too few points for coarse alignment at {v} m voxels; lower compare.coarse_voxel_m")
-    # Radii as in Open3D's global-registration tutorial: normals over 2 voxels, features over 5.
-    # Only non-horizontal surfaces take part: floor and ceiling match under any shift or turn in
-    # their plane and would outvote the pillars and walls that fix it.
-    features, clouds = [], []
-    for pcd in (source, target):
+    clouds, features = [], []
+    for points in (cloud, reference):
+        pcd = o3d_cloud(voxel_down(points, v))
+        # Radii as in Open3D's global-registration tutorial: normals over 2 voxels, features
+        # over 5. Only non-horizontal surfaces take part: floor and ceiling match under any
+        # shift or turn in their plane and would outvote the pillars and walls that fix it.
         pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2 * v, max_nn=30))
         upright = np.flatnonzero(np.abs(np.asarray(pcd.normals)[:, 2]) < _UPRIGHT_NZ)
         if upright.size < 10:
             raise DataError("no walls or pillars to align on (only horizontal surfaces); give --initial-transform")
         pcd = pcd.select_by_index(upright)
-        clouds.append(pcd)
-        features.append(reg.compute_fpfh_feature(pcd, o3d.geometry.KDTreeSearchParamHybrid(radius=5 * v, max_nn=100)))
-    source, target = clouds
-    o3d.utility.random.seed(config.seed)
-    result = reg.registration_ransac_based_on_feature_matching(
-        source, target, features[0], features[1], True, 1.5 * v,
-        reg.TransformationEstimationPointToPoint(False), 3,
-        [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), reg.CorrespondenceCheckerBasedOnDistance(1.5 * v)],
-        reg.RANSACConvergenceCriteria(config.ransac_max_iterations, config.ransac_confidence),
-    )
-    T = np.array(result.transformation)
-    return CoarseResult("fpfh-ransac", T, float(result.fitness), float(result.inlier_rmse), time.perf_counter() - start)
+        fpfh = reg.compute_fpfh_feature(pcd, o3d.geometry.KDTreeSearchParamHybrid(radius=5 * v, max_nn=100))
+        clouds.append(np.asarray(pcd.points))
+        features.append(np.asarray(fpfh.data).T)
+    T, fitness, rmse = _upright_ransac(clouds[0], clouds[1], features[0], features[1], 1.5 * v, config)
+    return CoarseResult("fpfh-ransac", T, fitness, rmse, time.perf_counter() - start)
 
 
-def _open3d_icp(source: np.ndarray, target: np.ndarray, T0: np.ndarray, config: CompareConfig) -> tuple[np.ndarray, int]:
+def _upright_ransac(src, tgt, f_src, f_tgt, inlier_m: float, config: CompareConfig) -> tuple[np.ndarray, float, float]:
+    """RANSAC on mutual FPFH matches for a rotation about z and a translation (4 DOF).
+
+    Both clouds are taken as roughly upright (our world frame is, and so is a levelled TLS
+    survey): Open3D's 6-DOF RANSAC (``registration_ransac_based_on_feature_matching``) finds
+    upside-down solutions in a car park, whose pillars and walls span floor to ceiling. Two
+    matches fix a hypothesis; its score is the number of matches it brings within ``inlier_m``.
+    """
+    _, j = cKDTree(f_tgt).query(f_src, workers=-1)
+    _, back = cKDTree(f_src).query(f_tgt, workers=-1)
+    mutual = np.flatnonzero(back[j] == np.arange(len(f_src)))
+    ps, pt = src[mutual], tgt[j[mutual]]
+    n = len(ps)
+    if n < 3:
+        raise DataError("coarse alignment found no matching features; give --initial-transform")
+    rng = np.random.default_rng(config.seed)
+    best = (-1, None)
+    candidates: list[tuple[int, tuple]] = []
+    done, needed = 0, config.ransac_max_iterations
+    while done < min(needed, config.ransac_max_iterations):
+        a, b = rng.integers(0, n, size=(2, 2048))
+        ds, dt = ps[b] - ps[a], pt[b] - pt[a]
+        ls, lt = np.hypot(ds[:, 0], ds[:, 1]), np.hypot(dt[:, 0], dt[:, 1])
+        ok = (ls > 4 * inlier_m) & (np.abs(ls - lt) < 0.1 * ls) & (np.abs(ds[:, 2] - dt[:, 2]) < inlier_m)
+        done += a.size
+        if not ok.any():
+            continue
+        a, b, ds, dt = a[ok], b[ok], ds[ok], dt[ok]
+        yaw = np.arctan2(dt[:, 1], dt[:, 0]) - np.arctan2(ds[:, 1], ds[:, 0])
+        c, s_ = np.cos(yaw), np.sin(yaw)
+        ms, mt = (ps[a] + ps[b]) / 2, (pt[a] + pt[b]) / 2
+        tx = mt[:, 0] - (c * ms[:, 0] - s_ * ms[:, 1])
+        ty = mt[:, 1] - (s_ * ms[:, 0] + c * ms[:, 1])
+        tz = mt[:, 2] - ms[:, 2]
+        for start in range(0, yaw.size, 256):
+            sl = slice(start, start + 256)
+            qx = c[sl, None] * ps[None, :, 0] - s_[sl, None] * ps[None, :, 1] + tx[sl, None] - pt[None, :, 0]
+            qy = s_[sl, None] * ps[None, :, 0] + c[sl, None] * ps[None, :, 1] + ty[sl, None] - pt[None, :, 1]
+            qz = ps[None, :, 2] + tz[sl, None] - pt[None, :, 2]
+            count = ((qx**2 + qy**2 + qz**2) < inlier_m**2).sum(axis=1)
+            for k in np.argsort(count)[-4:]:
+                candidates.append((int(count[k]), (yaw[sl][k], tx[sl][k], ty[sl][k], tz[sl][k])))
+            k = int(np.argmax(count))
+            if count[k] > best[0]:
+                best = (int(count[k]), candidates[-1][1])
+        w = best[0] / n
+        if w > 0:  # stop at the confidence: (1 - w^2)^k < 1 - confidence
+            needed = math.log(1 - config.ransac_confidence) / math.log(max(1 - w * w, 1e-12))
+    if best[1] is None:
+        raise DataError("coarse alignment found no consistent feature matches; give --initial-transform")
+    # Repeating structure (a pillar grid) gives many hypotheses nearly as many matches; the one
+    # that brings most of the cloud onto the reference wins among the best few dozen.
+    candidates.sort(key=lambda c: -c[0])
+    tree = cKDTree(tgt)
+    probe = src[random_subset(len(src), 20_000, config.seed)]
+
+    def overlap(params: tuple) -> float:
+        d, _ = tree.query(apply_transform(_yaw_transform(*params), probe), distance_upper_bound=inlier_m, workers=-1)
+        return float(np.isfinite(d).mean())
+
+    T = _yaw_transform(*max((c[1] for c in candidates[:64]), key=overlap))
+    # Two matched voxels fix a hypothesis only to a voxel or so: a few 4-DOF point-to-point ICP
+    # steps on the upright points (2-D Procrustes for yaw and x, y; the mean for z) settle it.
+    for gate in (2 * inlier_m, inlier_m, inlier_m, 0.5 * inlier_m, 0.5 * inlier_m):
+        moved = apply_transform(T, probe)
+        d, k = tree.query(moved, distance_upper_bound=gate, workers=-1)
+        ok = np.isfinite(d)
+        if ok.sum() < 3:
+            break
+        T = _fit_yaw(moved[ok], tgt[k[ok]]) @ T
+    d, _ = tree.query(apply_transform(T, probe), distance_upper_bound=inlier_m, workers=-1)
+    ok = np.isfinite(d)
+    return T, float(ok.mean()), float(np.sqrt(np.mean(d[ok] ** 2))) if ok.any() else math.nan
+
+
+def _yaw_transform(yaw: float, tx: float, ty: float, tz: float) -> np.ndarray:
+    T = np.eye(4)
+    T[:2, :2] = [[math.cos(yaw), -math.sin(yaw)], [math.sin(yaw), math.cos(yaw)]]
+    T[:3, 3] = (tx, ty, tz)
+    return T
+
+
+def _fit_yaw(ps: np.ndarray, pt: np.ndarray) -> np.ndarray:
+    cs, ct = ps.mean(axis=0), pt.mean(axis=0)
+    a, b = ps[:, :2] - cs[:2], pt[:, :2] - ct[:2]
+    yaw = math.atan2(np.sum(a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]), np.sum(a[:, 0] * b[:, 0] + a[:, 1] * b[:, 1]))
+    T = _yaw_transform(yaw, 0.0, 0.0, 0.0)
+    T[:3, 3] = ct - T[:3, :3] @ cs
+    return T
+
+
+def _open3d_icp(fine: _Fine, T0: np.ndarray, config: CompareConfig) -> tuple[np.ndarray, int]:
     o3d = import_open3d()
     reg = o3d.pipelines.registration
     T = np.array(T0, float)
-    fine_src, fine_tgt = voxel_down(source, config.icp_voxels_m[-1]), voxel_down(target, config.icp_voxels_m[-1])
     for k, v in enumerate(config.icp_voxels_m):
-        src = fine_src if v == config.icp_voxels_m[-1] else voxel_down(fine_src, v)
-        tgt = fine_tgt if v == config.icp_voxels_m[-1] else voxel_down(fine_tgt, v)
+        if v == fine.voxel_m:
+            src, tgt = fine.source, o3d_cloud(fine.target, fine.normals)
+        else:
+            src = voxel_down(fine.source, v)
+            tgt = o3d_cloud(voxel_down(fine.target, v))
+            tgt.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=3 * v, max_nn=30))
         src = src[random_subset(len(src), config.icp_max_points, config.seed + k)]
-        tgt_pcd = o3d_cloud(tgt)
-        tgt_pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=3 * v, max_nn=30))
         result = reg.registration_icp(
-            o3d_cloud(src), tgt_pcd, 3 * v, T,
+            o3d_cloud(src), tgt, 3 * v, T,
             reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=v)),
             reg.ICPConvergenceCriteria(1e-7, 1e-7, config.icp_max_iterations),
         )
@@ -259,47 +347,51 @@ def _kiss_icp(source: np.ndarray, target: np.ndarray, T0: np.ndarray, config: Co
     from kiss_icp.pybind import kiss_icp_pybind as kp
     from kiss_icp.voxelization import voxel_down_sample
 
-    v = config.kiss_voxel_m
     extent = float(np.linalg.norm(source.max(axis=0) - source.min(axis=0)))
-    voxel_map = kp._VoxelHashMap(voxel_size=v, max_distance=1e9, max_points_per_voxel=config.kiss_max_points_per_voxel)
-    # The map gets what KISS adds after a frame (0.5 voxel downsample), the ICP what it registers
-    # (a further 1.5 voxel downsample), as in KissICP.voxelize.
-    voxel_map._add_points(kp._Vector3dVector(voxel_down_sample(np.array(target, np.float64), 0.5 * v)))
-    points = voxel_down_sample(voxel_down_sample(np.array(source, np.float64), 0.5 * v), 1.5 * v)
-    points = kp._Vector3dVector(points)
     icp = kp._Registration(max_num_iterations=500, convergence_criterion=1e-4, max_num_threads=0)
-    # max_range scales a rotation into a model error, as KISS does with the sensor's range.
-    threshold = kp._AdaptiveThreshold(
-        initial_threshold=config.kiss_initial_threshold_m, min_motion_th=config.kiss_min_motion_m, max_range=extent / 2
-    )
     T = np.array(T0, float)
-    rounds = 0
-    for rounds in range(1, config.kiss_max_rounds + 1):
-        sigma = threshold._compute_threshold()
-        T_new = np.array(icp._align_points_to_map(points, voxel_map, T, 3.0 * sigma, sigma))
-        deviation = invert(T) @ T_new
-        threshold._update_model_deviation(deviation)
-        T = T_new
-        angle = math.acos(max(-1.0, min(1.0, (np.trace(deviation[:3, :3]) - 1) / 2)))
-        if np.linalg.norm(deviation[:3, 3]) + extent * math.sin(angle / 2) < config.kiss_min_motion_m:
-            break
-    return T, rounds
+    total = 0
+    # KISS's nearest-neighbour search looks in the 27 voxels around a point, so one map only
+    # pulls in errors up to about a voxel; coarser maps first widen the basin.
+    for v in config.kiss_voxels_m:
+        voxel_map = kp._VoxelHashMap(voxel_size=v, max_distance=1e9, max_points_per_voxel=config.kiss_max_points_per_voxel)
+        # The map gets what KISS adds after a frame (0.5 voxel downsample), the ICP what it
+        # registers (a further 1.5 voxel downsample), as in KissICP.voxelize.
+        voxel_map._add_points(kp._Vector3dVector(voxel_down_sample(np.array(target, np.float64), 0.5 * v)))
+        points = voxel_down_sample(voxel_down_sample(np.array(source, np.float64), 0.5 * v), 1.5 * v)
+        points = kp._Vector3dVector(points)
+        # max_range turns a rotation into a model error, as KISS does with the sensor's range.
+        threshold = kp._AdaptiveThreshold(
+            initial_threshold=config.kiss_initial_threshold_m, min_motion_th=config.kiss_min_motion_m, max_range=extent / 2
+        )
+        for _ in range(config.kiss_max_rounds):
+            total += 1
+            sigma = threshold._compute_threshold()
+            T_new = np.array(icp._align_points_to_map(points, voxel_map, T, 3.0 * sigma, sigma))
+            deviation = invert(T) @ T_new
+            threshold._update_model_deviation(deviation)
+            T = T_new
+            angle = math.radians(rotation_angle_deg(deviation[:3, :3]))
+            if np.linalg.norm(deviation[:3, 3]) + extent * math.sin(angle / 2) < config.kiss_min_motion_m:
+                break
+    return T, total
 
 
-class _Evaluator:
-    """One scoring rule for every backend: fitness and point-to-plane RMS at a fixed radius."""
+class _Fine:
+    """Both clouds at the finest ICP voxel, reference normals, and the one scoring rule for every
+    backend: fitness and point-to-plane RMS at ``evaluation_distance_m``."""
 
     def __init__(self, source: np.ndarray, target: np.ndarray, config: CompareConfig):
-        v = config.icp_voxels_m[-1]
-        src = voxel_down(source, v)
-        self.source = src[random_subset(len(src), config.icp_max_points, config.seed)]
+        self.voxel_m = v = config.icp_voxels_m[-1]
+        self.source = voxel_down(source, v)
         self.target = voxel_down(target, v)
         self.normals = estimate_normals(self.target, 3 * v)
         self.tree = cKDTree(self.target)
         self.radius = config.evaluation_distance_m
+        self.probe = self.source[random_subset(len(self.source), config.icp_max_points, config.seed)]
 
     def score(self, T: np.ndarray) -> tuple[float, float, int]:
-        p = apply_transform(T, self.source)
+        p = apply_transform(T, self.probe)
         d, j = self.tree.query(p, distance_upper_bound=self.radius, workers=-1)
         ok = np.isfinite(d)
         if not ok.any():

@@ -1,0 +1,229 @@
+"""Pictures of comparisons (matplotlib, Agg backend: no display needed).
+
+Only the CLI imports this module; the library never plots. Every function takes result objects
+(and point arrays where a picture needs them), writes one PNG atomically and returns its path.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+
+from .compare import Comparison
+from .compare.trajectory import ThetaComparison, TrajectoryComparison
+from .io.atomic import atomic_path
+
+_MAX_POINTS = 400_000
+_DPI = 110
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _save(fig, path: Path) -> Path:
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=_DPI, bbox_inches="tight", format="png")
+    _plt().close(fig)
+    return path
+
+
+def _thin(xyz: np.ndarray, n: int = _MAX_POINTS, seed: int = 0) -> np.ndarray:
+    if len(xyz) <= n:
+        return np.arange(len(xyz))
+    return np.sort(np.random.default_rng(seed).choice(len(xyz), n, replace=False))
+
+
+def _extent(c: np.ndarray, r: np.ndarray) -> tuple[float, float, float, float]:
+    x0, x1 = np.percentile(c[:, 0], [0.2, 99.8])
+    y0, y1 = np.percentile(c[:, 1], [0.2, 99.8])
+    return x0 - 1, x1 + 1, y0 - 1, y1 + 1
+
+
+def plot_overlay(path: Path, cloud_xyz: np.ndarray, reference_xyz: np.ndarray, comparison: Comparison) -> Path:
+    """Fig. 5a: reference grey, cloud red, from above (rolling direction to the right), with the
+    assumed straight path (black) and the traversed one from the drift dx(y) (green)."""
+    c = cloud_xyz[_thin(cloud_xyz)]
+    r = reference_xyz[_thin(reference_xyz, seed=1)]
+    fig, ax = _top_figure_landscape(c)
+    ax.scatter(r[:, 1], r[:, 0], s=0.05, c="0.6", rasterized=True, label="reference")
+    ax.scatter(c[:, 1], c[:, 0], s=0.05, c="tab:red", rasterized=True, label="cloud")
+    prof = comparison.drift.profile
+    if prof.y_m.size:
+        ax.plot([prof.y_m[0], prof.y_m[-1]], [0, 0], "k-", lw=1.2, label="assumed path")
+        ok = np.isfinite(prof.dx_m)
+        ax.plot(prof.y_m[ok], prof.dx_m[ok], "-", color="tab:green", lw=2.0, label="traversed path (x = dx)")
+    x0, x1, y0, y1 = _extent(c, r)
+    ax.set_xlim(y0, y1)
+    ax.set_ylim(x0, x1)
+    ax.set_aspect("equal")
+    ax.set_xlabel("y: distance rolled (m)")
+    ax.set_ylabel("x: lateral (m)")
+    ax.set_title("Cloud (red) over the reference (grey), from above")
+    ax.legend(loc="upper right", markerscale=40, fontsize=8)
+    return _save(fig, path)
+
+
+def _top_figure_landscape(c: np.ndarray):
+    plt = _plt()
+    x0, x1 = np.percentile(c[:, 0], [0.2, 99.8])
+    y0, y1 = np.percentile(c[:, 1], [0.2, 99.8])
+    ratio = (x1 - x0 + 2) / max(y1 - y0 + 2, 1.0)
+    fig, ax = plt.subplots(figsize=(13.0, min(max(13.0 * ratio, 3.5), 10.0)))
+    return fig, ax
+
+
+def plot_drift(path: Path, comparison: Comparison) -> Path:
+    """Fig. 5b: dx(y) dashed black on the left axis, dz(y) solid green on the right."""
+    plt = _plt()
+    prof = comparison.drift.profile
+    fig, ax = plt.subplots(figsize=(10, 4.5))
+    ax.plot(prof.y_m, prof.dx_m, "k--", lw=1.6, label="dx (lateral)")
+    ax.set_xlabel("y: distance rolled (m)")
+    ax.set_ylabel("dx (m)")
+    ax.grid(alpha=0.3)
+    ax2 = ax.twinx()
+    ax2.plot(prof.y_m, 100 * prof.dz_m, "-", color="tab:green", lw=1.6, label="dz (elevation)")
+    ax2.set_ylabel("dz (cm)", color="tab:green")
+    ax2.tick_params(axis="y", colors="tab:green")
+    lines = ax.get_lines() + ax2.get_lines()
+    ax.legend(lines, [ln.get_label() for ln in lines], loc="upper left", fontsize=9)
+    sm = comparison.drift.summary
+    ax.set_title(
+        "Deviation from the straight path (reference minus cloud): "
+        f"dx {_fmt(sm.dx_per_10m_m)} m per 10 m, dz range {_fmt(100 * sm.dz_range_m, 1)} cm"
+    )
+    return _save(fig, path)
+
+
+def _fmt(v: float, digits: int = 3) -> str:
+    return "n/a" if v is None or not math.isfinite(v) else f"{v:.{digits}f}"
+
+
+def plot_distance_histogram(path: Path, comparison: Comparison) -> Path:
+    plt = _plt()
+    d = comparison.distances
+    lim = d.overlap_distance_m
+    fig, axes = plt.subplots(1, 2 if comparison.m3c2.available else 1, figsize=(12 if comparison.m3c2.available else 7, 4.2), squeeze=False)
+    ax = axes[0, 0]
+    vals = 100 * np.clip(d.distance_m, 0, lim)
+    ax.hist(vals, bins=100, color="tab:blue")
+    for v, style, name in ((d.overlap.median_m, "-", "median"), (d.overlap.p95_m, "--", "95th pct")):
+        if math.isfinite(v):
+            ax.axvline(100 * v, color="k", ls=style, lw=1, label=f"{name} {100 * v:.1f} cm")
+    ax.set_xlabel(f"C2C distance (cm; above {100 * lim:g} cm piled in the last bin)")
+    ax.set_ylabel("cloud points")
+    ax.set_yscale("log")
+    ax.legend(fontsize=8)
+    ax.set_title(f"Cloud to reference (nearest neighbour), {100 * d.overlap_fraction:.1f} % within {100 * lim:g} cm")
+    if comparison.m3c2.available and comparison.m3c2.distance_m is not None:
+        ax = axes[0, 1]
+        m = comparison.m3c2.distance_m
+        m = m[np.isfinite(m)]
+        ax.hist(100 * m, bins=100, color="tab:orange")
+        ax.set_xlabel("M3C2 distance (cm; + = cloud in front of the reference)")
+        ax.set_ylabel("core points")
+        ax.set_title(f"M3C2 on {m.size:,} core points")
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def plot_distance_top(path: Path, cloud_xyz: np.ndarray, comparison: Comparison) -> Path:
+    """Top view of the cloud coloured by C2C distance (clipped at the overlap distance)."""
+    idx = _thin(cloud_xyz)
+    c, d = cloud_xyz[idx], comparison.distances.distance_m[idx]
+    order = np.argsort(d)  # far points drawn last, on top
+    fig, ax = _top_figure_landscape(c)
+    lim = min(comparison.distances.overlap_distance_m, max(float(np.percentile(d, 98)), 0.01))
+    sc = ax.scatter(c[order, 1], c[order, 0], c=100 * np.clip(d[order], 0, lim), s=0.1, cmap="viridis", vmin=0, vmax=100 * lim, rasterized=True)
+    fig.colorbar(sc, ax=ax, label="C2C distance (cm)", fraction=0.03, pad=0.01)
+    ax.set_aspect("equal")
+    ax.set_xlabel("y: distance rolled (m)")
+    ax.set_ylabel("x: lateral (m)")
+    ax.set_title("Cloud coloured by its distance to the reference")
+    return _save(fig, path)
+
+
+def plot_pillars(path: Path, comparison: Comparison) -> Path:
+    plt = _plt()
+    pairs = comparison.pillars.pairs
+    fig, ax = plt.subplots(figsize=(max(6, 0.6 * len(pairs) + 3), 4))
+    if pairs:
+        err = [1000 * p.error_m for p in pairs]
+        labels = [f"{p.cloud.pillar_a}-{p.cloud.pillar_b}\n{'+y' if p.cloud.normal_xy[1] > 0.5 else '-y' if p.cloud.normal_xy[1] < -0.5 else '+x' if p.cloud.normal_xy[0] > 0 else '-x'} face" for p in pairs]
+        ax.bar(range(len(err)), err, color="tab:purple")
+        ax.set_xticks(range(len(err)), labels, fontsize=8)
+        s = comparison.pillars.summary
+        ax.axhline(1000 * s.mean_error_m, color="k", lw=1, label=f"mean {1000 * s.mean_error_m:.1f} mm")
+        ax.legend(fontsize=8)
+        ax.set_title(f"Pillar-to-pillar distance: cloud minus reference (1:{s.ratio_n:.0f})")
+    else:
+        ax.text(0.5, 0.5, "no pillar pair found in both clouds", ha="center", va="center", transform=ax.transAxes)
+    ax.set_ylabel("error (mm)")
+    ax.grid(axis="y", alpha=0.3)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def plot_theta(path: Path, series: dict, comparison: ThetaComparison, truth=None) -> Path:
+    """theta(t) of each series (and the truth), and below their errors or their difference."""
+    plt = _plt()
+    fig, (ax, ax2) = plt.subplots(2, 1, figsize=(11, 7), sharex=True, gridspec_kw={"height_ratios": [2, 1]})
+    if truth is not None:
+        ax.plot(truth.t_s, truth.theta_rad, color="0.5", lw=3, label="truth")
+    for name, s in series.items():
+        ax.plot(s.t_s, s.theta_rad, lw=1, label=name)
+    ax.set_ylabel("theta (rad)")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    if comparison.errors:
+        for name, e in comparison.errors.items():
+            ax2.plot(e.t_s, 1e3 * e.error_rad, lw=1, label=f"{name} - truth")
+        ax2.set_ylabel("error (mrad)")
+    elif len(series) >= 2:
+        a, b = (series[n] for n in comparison.names[:2])
+        inside = (a.t_s >= b.t_s[0]) & (a.t_s <= b.t_s[-1])
+        ax2.plot(a.t_s[inside], 1e3 * (np.interp(a.t_s[inside], b.t_s, b.theta_rad) - a.theta_rad[inside]), lw=1,
+                 label=f"{comparison.names[1]} - {comparison.names[0]}")
+        ax2.set_ylabel("difference (mrad)")
+    ax2.set_xlabel("t (s)")
+    ax2.legend(fontsize=8)
+    ax2.grid(alpha=0.3)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def plot_trajectories(path: Path, trajectories: dict, comparison: TrajectoryComparison, truth=None) -> Path:
+    """Paths from above (x against y) and, with a truth, APE over time."""
+    plt = _plt()
+    fig, (ax, ax2) = plt.subplots(2, 1, figsize=(11, 7), gridspec_kw={"height_ratios": [1, 1]})
+    if truth is not None:
+        ax.plot(truth.positions_xyz[:, 1], truth.positions_xyz[:, 0], color="0.5", lw=3, label="truth")
+    for name, t in trajectories.items():
+        ax.plot(t.positions_xyz[:, 1], t.positions_xyz[:, 0], lw=1, label=name)
+    ax.set_xlabel("y (m)")
+    ax.set_ylabel("x (m)")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    ax.set_title("Sensor positions from above")
+    if comparison.errors:
+        for name, e in comparison.errors.items():
+            ax2.plot(e.t_s, 100 * e.ape_series_m, lw=1, label=f"{name}: RMSE {100 * e.ape_m.rmse:.1f} cm")
+        ax2.set_ylabel("APE (cm)")
+        ax2.set_title("Absolute position error (translation, no alignment)")
+    else:
+        for name, t in trajectories.items():
+            ax2.plot(t.t_s, t.positions_xyz[:, 2], lw=1, label=name)
+        ax2.set_ylabel("z (m)")
+    ax2.set_xlabel("t (s)")
+    ax2.legend(fontsize=8)
+    ax2.grid(alpha=0.3)
+    fig.tight_layout()
+    return _save(fig, path)
