@@ -90,8 +90,13 @@ def cases(*, quick: bool, seed: int = 0) -> list[Case]:
     return out
 
 
-def run_case(case: Case) -> list[dict[str, Any]]:
-    """All methods on one simulated capture; one row of metrics per method."""
+EXAMPLE_METHODS = (PAPER, "refine: jerk huber, data cauchy (default)", "isotonic + spline (GCV)",
+                   "Whittaker-Eilers + clamp", "RTS const. accel. + clamp", "l1 trend filter (trendfilter)")
+
+
+def run_case(case: Case, *, keep_series: bool = False) -> dict[str, Any]:
+    """All methods on one simulated capture: ``rows``, one of metrics per method, and with
+    ``keep_series`` the theta error over time of the main methods (``series``)."""
     from vilma_opt.config import InitialPhase, load_config
     from vilma_opt.estimate import estimate_theta
     from vilma_opt.simulate import simulate
@@ -114,7 +119,12 @@ def run_case(case: Case) -> list[dict[str, Any]]:
         if theta is not None:
             row.update(scorer.score(theta, with_theta=method != TRUTH))
         rows.append(row)
-    return rows
+    series = None
+    if keep_series:
+        truth = sim.theta_floor_truth
+        series = {m: (results[m][0].t_s, results[m][0].theta_rad - truth.interpolate(results[m][0].t_s))
+                  for m in EXAMPLE_METHODS if results.get(m, (None,))[0] is not None}
+    return {"rows": rows, "series": series}
 
 
 def _run_refine(capture, est, cfg, changes: dict, upright: bool) -> tuple[Any, float, str]:

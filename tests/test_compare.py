@@ -161,7 +161,9 @@ def test_drift_recovers_injected_heading_drift():
     ex, ey = scene.expected_path(prof.y_m[ok], start_y_m=y0, rate_rad_per_m=k)
     assert np.all(np.isfinite(prof.dx_m[ok]))
     assert_allclose(prof.dx_m[ok], ex, atol=0.01)
-    assert_allclose(prof.dy_m[ok], ey - prof.y_m[ok], atol=0.01)
+    seen = ok & np.isfinite(prof.dy_m)  # dy is NaN in slices without a surface facing y
+    assert seen.sum() >= 0.5 * ok.sum()
+    assert_allclose(prof.dy_m[seen], (ey - prof.y_m[ok])[seen[ok]], atol=0.01)
     assert_allclose(prof.dz_m[ok], 0.0, atol=0.003)
     assert_allclose(np.radians(prof.heading_deg[ok]), k * np.clip(prof.y_m[ok] - y0, 0, None), atol=0.002)
     y_all = prof.y_m
@@ -183,7 +185,7 @@ def test_compare_clouds_end_to_end_and_json(cloud_xyz, reference_xyz):
     result = compare_clouds(Cloud.from_points(cloud_xyz), Cloud.from_points(reference_xyz), CompareConfig(m3c2=False))
     dt, dr = rigid_difference(result.registration.T_reference_cloud, T_TRUE, cloud_xyz.mean(axis=0))
     assert dt < 0.002 and dr < 0.01
-    assert result.distances.overlap.median_m < 0.01
+    assert result.distances.overlap.median_m < 0.06  # set by the reference spacing (8 cm)
     s = result.pillars.summary
     assert s.n_pairs >= 4
     assert abs(s.mean_error_m) < 0.003 and s.rms_error_m < 0.005 and s.ratio_n > 1500

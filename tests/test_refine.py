@@ -75,6 +75,9 @@ def test_monotone_and_still_while_stopped(pushed):
     for a, b in ((0.05, 0.35), (6.9, 7.45)):  # pushed_motion is at rest here
         inside = (t > a) & (t < b)
         assert np.ptp(theta[inside]) < 2e-3
+    # the pushes (at 0.4 s and 3.2-3.5 s) are reported as jerk events
+    events = np.array(res.report()["jerk_event_times_s"])
+    assert np.min(np.abs(events - 0.4)) < 0.1 and np.min(np.abs(events - 3.5)) < 0.1
 
 
 def test_uncertainty_is_largest_where_floor_distance_is_flat_in_theta(wobbly):
@@ -88,6 +91,7 @@ def test_uncertainty_is_largest_where_floor_distance_is_flat_in_theta(wobbly):
     assert np.median(sigma[vertical]) > 2 * np.median(sigma[oblique])
     report = res.report()
     assert report["profiles_without_floor"] > 0 and report["no_floor_intervals_s"]
+    assert report["jerk_events"] == 0  # an off-centre mass's rhythm is not a push
 
 
 @pytest.mark.parametrize("jerk_loss", [Loss.QUADRATIC, Loss.HUBER])
@@ -105,8 +109,10 @@ def test_fast_solver_reaches_the_ipopt_optimum(pushed, jerk_loss):
     fast = solve_gauss_newton(problem, start)
     slow = solve_reference(problem, start)
     assert fast.ok and slow.ok
-    assert abs(fast.cost - slow.cost) <= 1e-8 * slow.cost  # GN stops on steps < 1e-7 rad
-    assert np.max(np.abs(fast.theta_rad - slow.theta_rad)) <= 1e-6
+    # Gauss-Newton stops once its steps fall below 1e-7 rad; where theta is weakly observed (at
+    # rest near a vertical) convergence is linear and the optimum can be ~10 steps further.
+    assert abs(fast.cost - slow.cost) <= 1e-8 * slow.cost
+    assert np.max(np.abs(fast.theta_rad - slow.theta_rad)) <= 1e-5
 
 
 def _corrupt_floor(ac, share: float, seed: int) -> Capture:

@@ -50,8 +50,14 @@ def _extent(c: np.ndarray, r: np.ndarray) -> tuple[float, float, float, float]:
 def plot_overlay(path: Path, cloud_xyz: np.ndarray, reference_xyz: np.ndarray, comparison: Comparison) -> Path:
     """Fig. 5a: reference grey, cloud red, from above (rolling direction to the right), with the
     assumed straight path (black) and the traversed one from the drift dx(y) (green)."""
-    c = cloud_xyz[_thin(cloud_xyz)]
-    r = reference_xyz[_thin(reference_xyz, seed=1)]
+    # A horizontal band between floor and ceiling: walls, pillars and cars, as in Fig. 5a.
+    floor = float(np.percentile(cloud_xyz[:, 2], 2))
+    band = (floor + 0.3, floor + 2.0)
+    c = cloud_xyz[(cloud_xyz[:, 2] > band[0]) & (cloud_xyz[:, 2] < band[1])]
+    r = reference_xyz[(reference_xyz[:, 2] > band[0]) & (reference_xyz[:, 2] < band[1])]
+    if len(c) < 100:
+        c, r = cloud_xyz, reference_xyz
+    c, r = c[_thin(c)], r[_thin(r, seed=1)]
     fig, ax = _top_figure_landscape(c)
     ax.scatter(r[:, 1], r[:, 0], s=0.05, c="0.6", rasterized=True, label="reference")
     ax.scatter(c[:, 1], c[:, 0], s=0.05, c="tab:red", rasterized=True, label="cloud")
@@ -66,7 +72,7 @@ def plot_overlay(path: Path, cloud_xyz: np.ndarray, reference_xyz: np.ndarray, c
     ax.set_aspect("equal")
     ax.set_xlabel("y: distance rolled (m)")
     ax.set_ylabel("x: lateral (m)")
-    ax.set_title("Cloud (red) over the reference (grey), from above")
+    ax.set_title("Cloud (red) over the reference (grey), from above: points 0.3-2.0 m above the floor")
     ax.legend(loc="upper right", markerscale=40, fontsize=8)
     return _save(fig, path)
 

@@ -295,7 +295,8 @@ def _pillar(xy, rect: _Rect, points, h, tree, config: CompareConfig) -> Pillar |
 
 
 def _reaches(points, h, rect: _Rect, config: CompareConfig) -> bool:
-    """Does the outline continue up to pillar_min_height_m (in 0.2 m bins, 70 % of them)?"""
+    """Does the outline continue up to pillar_min_height_m (points in 70 % of the 0.2 m bins
+    from the slice up, and within 0.2 m of that height)?"""
     uv = (points[:, :2] - rect.centre) @ rect.axes.T
     inside = np.all(np.abs(uv) <= rect.half + 0.05, axis=1)
     lo, top = config.pillar_slice_bottom_m, config.pillar_min_height_m
@@ -303,7 +304,9 @@ def _reaches(points, h, rect: _Rect, config: CompareConfig) -> bool:
     if bins.size == 0:
         return True
     occupied = np.unique(np.clip(((h[inside] - lo) / 0.2).astype(np.int64), -1, bins.size))
-    return np.count_nonzero((occupied >= 0) & (occupied < bins.size)) >= 0.7 * bins.size
+    covered = np.count_nonzero((occupied >= 0) & (occupied < bins.size)) >= 0.7 * bins.size
+    reaches_top = np.any((h[inside] >= top - 0.2) & (h[inside] <= top + 0.2))
+    return bool(covered and reaches_top)
 
 
 def _face(xy, rect: _Rect, normal, along, half_n: float, half_a: float) -> Face | None:

@@ -39,6 +39,7 @@ class RefineResult:
     solution: Solution  # of the last outer iteration (windows merged)
     observations: FloorObservations
     data_weight: np.ndarray  # robust weight of each observation at the solution (1 = trusted)
+    push_t_s: np.ndarray  # where the jerk stands out (pushes, knocks, stops): see _jerk_events
     seconds: dict[str, float]
     windows: int
     outer_history: list[dict[str, Any]] = field(default_factory=list)
@@ -62,6 +63,8 @@ class RefineResult:
             "observations": len(self.observations),
             "profiles_without_floor": int(n - seen.sum()),
             "no_floor_intervals_s": _intervals(t, ~seen, min_len=3),
+            "jerk_events": int(self.push_t_s.size),
+            "jerk_event_times_s": [round(float(x), 3) for x in self.push_t_s[:200]],
             "downweighted_observations": int(down.sum()),
             "downweighted_times_s": [round(float(x), 4) for x in self.observations.t_s[down][:200]],
             "theta_sigma_rad": {
@@ -199,6 +202,7 @@ def refine_theta(
     problem = build_problem(tau, obs, guess, device, config, start_anchor=anchor)
     t0 = time.perf_counter()
     sigma, weights = _uncertainty(problem, solution.theta_rad)
+    pushes = _jerk_events(problem, solution.theta_rad)
     seconds["uncertainty"] = time.perf_counter() - t0
     _check_not_backwards(capture, problem, solution.theta_rad, config)
     return RefineResult(
@@ -206,10 +210,22 @@ def refine_theta(
         solution=solution,
         observations=obs,
         data_weight=weights,
+        push_t_s=pushes,
         seconds=seconds,
         windows=_window_count(tau.size, config),
         outer_history=history,
     )
+
+
+def _jerk_events(problem: Problem, theta: np.ndarray) -> np.ndarray:
+    """Start instants of runs where |jerk| stands out: above 8 robust sigmas of the capture's
+    own jerk (the off-centre mass's steady rhythm) and above 100 rad/s^3 (one per push, knock
+    or stop)."""
+    jerk = problem.jerk_matrix() @ theta
+    scale = 1.4826 * np.median(np.abs(jerk - np.median(jerk))) if jerk.size else 0.0
+    over = np.abs(jerk) > max(8.0 * scale, 100.0)
+    starts = np.flatnonzero(over & ~np.r_[False, over[:-1]])
+    return problem.tau_s[starts + 1] if starts.size else np.zeros(0)
 
 
 def _window_count(n: int, config: RefineConfig) -> int:

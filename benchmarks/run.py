@@ -1,0 +1,122 @@
+"""The benchmark suite: heuristic versus optimised theta against the peers, and what every stage costs.
+
+    python benchmarks/run.py            # full: about 30-40 min on a 2-core machine
+    python benchmarks/run.py --quick    # a few minutes: one seed, short captures, small sizes
+    vilma-opt bench [--quick]           # the same, from the CLI
+
+Writes ``benchmarks/results/accuracy.md`` and ``cost.md`` (tables), ``accuracy.json`` and
+``cost.json`` (every measurement), and the PNG plots beside them, each stamped with the machine,
+the package versions and the date. Everything is seeded (``--seed``): the same seed gives the
+same captures, the same synthetic problems and the same subsets. Not part of the test run.
+
+Suites: ``accuracy`` (``benchmarks/accuracy.py``: every theta method on the same simulated
+captures), ``stages`` and ``solver`` (``benchmarks/cost.py``: every pipeline stage at 30 s, 10 min
+and 1 h, and the refine solver alone against the peers from 10^3 to 3*10^5 profiles).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
+
+import accuracy  # noqa: E402
+import cost  # noqa: E402
+import report  # noqa: E402
+
+SUITES = ("accuracy", "stages", "solver")
+
+
+def log(message: str) -> None:
+    print(message, flush=True)
+
+
+def run_accuracy(args) -> tuple[list, dict | None]:
+    cases = accuracy.cases(quick=args.quick, seed=args.seed)
+    example = next(i for i, c in enumerate(cases) if c.scene_label == "car park, sloped")
+    log(f"accuracy: {len(cases)} captures on {args.jobs} worker(s)")
+    rows, examples = [], None
+    with ProcessPoolExecutor(max_workers=args.jobs) as pool:
+        futures = [pool.submit(accuracy.run_case, c, keep_series=(i == example)) for i, c in enumerate(cases)]
+        for i, (case, fut) in enumerate(zip(cases, futures)):
+            out = fut.result()
+            rows.extend(out["rows"])
+            if out["series"]:
+                examples = {"title": f"{case.scene_label}, {case.duration_s:g} s, {1e3 * case.noise_m:g} mm noise, "
+                                     f"seed {case.seed}", "series": out["series"]}
+            best = {r["method"]: r.get("theta_rms_mrad") for r in out["rows"]}
+            log(f"  [{i + 1}/{len(cases)}] {case.scene_label}, {1e3 * case.noise_m:g} mm, seed {case.seed}, "
+                f"{case.duration_s:g} s: paper {best.get(accuracy.PAPER, float('nan')):.1f} mrad, refine "
+                f"{best.get(report.DEFAULT_REFINE, float('nan')):.2f} mrad")
+    return rows, examples
+
+
+def run_stages(args) -> list:
+    records = []
+    with tempfile.TemporaryDirectory(prefix="vilma-bench-") as tmp:
+        for k, length in enumerate(cost.lengths(quick=args.quick)):
+            log(f"stages: {length.label} at {length.beams} beams")
+            records.append(cost.run_stages(length, Path(tmp) / f"len{k}", seed=args.seed, log=log))
+    return records
+
+
+def run_solver(args) -> list:
+    sizes = [1000, 3000, 10000, 30000] if args.quick else [1000, 3000, 10000, 30000, 100000, 300000]
+    log(f"solver: {', '.join(f'{n:,}' for n in sizes)} profiles")
+    cost.run_solver_scaling([300], cap_s=1e9, seed=args.seed, log=lambda _m: None)  # imports, JIT, first calls
+    return cost.run_solver_scaling(sizes, cap_s=15.0 if args.quick else 90.0, seed=args.seed, log=log)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="One seed, short captures, small sizes (minutes).")
+    parser.add_argument("--seed", type=int, default=0, help="Seed of every capture and problem.")
+    parser.add_argument("--jobs", type=int, default=2, help="Worker processes for the accuracy suite.")
+    parser.add_argument("--only", choices=SUITES, action="append", help="Run only this suite (repeatable).")
+    parser.add_argument("--out", type=Path, default=HERE / "results", help="Results folder.")
+    args = parser.parse_args(argv)
+    suites = args.only or list(SUITES)
+    args.out.mkdir(parents=True, exist_ok=True)
+    info = report.machine()
+    command = "python benchmarks/run.py" + (" --quick" if args.quick else "") + (f" --seed {args.seed}" if args.seed else "")
+    start = time.perf_counter()
+    acc_summary = None
+    if "accuracy" in suites:
+        rows, examples = run_accuracy(args)
+        acc_summary = report.accuracy_summary(rows)
+        header = report.machine_lines(info, command=command, seconds=time.perf_counter() - start)
+        (args.out / "accuracy.json").write_text(json.dumps({"machine": info, "rows": rows}, indent=1, default=str))
+        (args.out / "accuracy.md").write_text(report.accuracy_markdown(rows, acc_summary, header, quick=args.quick))
+        report.plot_accuracy(rows, acc_summary, examples, args.out)
+    elif (args.out / "accuracy.json").exists():
+        acc_summary = report.accuracy_summary(json.loads((args.out / "accuracy.json").read_text())["rows"])
+    if "stages" in suites or "solver" in suites:
+        t0 = time.perf_counter()
+        old = _previous_cost(args.out)
+        records = run_stages(args) if "stages" in suites else old.get("stages", [])
+        solver_rows = run_solver(args) if "solver" in suites else old.get("solver", [])
+        summary = report.cost_summary(records, solver_rows)
+        header = report.machine_lines(info, command=command, seconds=time.perf_counter() - t0)
+        (args.out / "cost.json").write_text(
+            json.dumps({"machine": info, "stages": records, "solver": solver_rows}, indent=1, default=str))
+        (args.out / "cost.md").write_text(
+            report.cost_markdown(records, solver_rows, summary, header, acc_summary, quick=args.quick))
+        report.plot_cost(records, solver_rows, summary, args.out)
+    log(f"done in {(time.perf_counter() - start) / 60:.1f} min -> {args.out}")
+    return 0
+
+
+def _previous_cost(out: Path) -> dict:
+    path = out / "cost.json"
+    return json.loads(path.read_text()) if path.exists() else {}
+
+
+if __name__ == "__main__":
+    sys.exit(main())
