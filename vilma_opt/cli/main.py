@@ -8,7 +8,7 @@ from __future__ import annotations
 import typer
 
 from .. import __version__
-from . import compare, convert, demo, estimate, info, refine, simulate
+from . import bench, compare, convert, demo, estimate, info, refine, simulate
 
 app = typer.Typer(
     name="vilma-opt",
@@ -30,6 +30,7 @@ app.command("simulate")(simulate.simulate_command)
 app.command("estimate")(estimate.estimate_command)
 app.command("reconstruct")(estimate.reconstruct_command)
 app.command("compare")(compare.compare_command)
+app.command("bench")(bench.bench_command)
 
 
 def _version(value: bool) -> None:

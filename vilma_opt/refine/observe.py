@@ -94,7 +94,11 @@ class FloorCandidates:
 
 def floor_candidates(capture: Capture, options: ObserveOptions) -> FloorCandidates:
     """Every valid return within ``max_floor_range_m`` and what its floor test needs."""
-    step = _beam_step(capture.angle_rad[: min(64, capture.n_profiles)], degrees=2.0)
+    head = capture.angle_rad[: min(64, capture.n_profiles)]
+    step = _beam_step(head, degrees=2.0)
+    # Floor points closer than 0.28 deg (1067 beams over 300 deg) add nothing once the floor's
+    # own flatness dominates the error of a profile half; a Faro's 8534 beams are thinned 8:1.
+    stride = _beam_step(head, degrees=0.28) if _beam_step(head, degrees=0.28) > 2 else 1
     noise = 3.0 * np.sqrt(2.0) * options.range_noise_m
     parts = []
     for start in range(0, capture.n_profiles, options.chunk_profiles):
@@ -106,6 +110,8 @@ def floor_candidates(capture: Capture, options: ObserveOptions) -> FloorCandidat
         near = valid & (r <= options.max_floor_range_m)
         near[:, :step] = False
         near[:, near.shape[1] - step :] = False
+        if stride > 1:  # every beam's neighbours stay in use; only the centres thin out
+            near[:, np.arange(near.shape[1]) % stride != 0] = False
         p, b = np.nonzero(near)
         zp, zn = z[p, b - step], z[p, b + step]
         ds = np.hypot(x[p, b + step] - x[p, b - step], zn - zp)
