@@ -15,7 +15,7 @@ from vilma_opt.compare.drift import drift_along_path
 from vilma_opt.compare.geometry import apply_transform, invert, rigid_difference, rotation_angle_deg
 from vilma_opt.compare.metrics import cloud_to_cloud, m3c2_distances
 from vilma_opt.compare.pillars import consecutive_spacings, detect_vertical_features
-from vilma_opt.compare.registration import read_transform, register
+from vilma_opt.compare.registration import agreement_between, read_transform, register
 from vilma_opt.config import CompareConfig, load_config
 from vilma_opt.errors import ConfigError, DataError, InputFileError
 from vilma_opt.model import Cloud
@@ -56,9 +56,12 @@ def test_kiss_icp_registration_recovers_known_offset_and_agrees(both, cloud_xyz)
     assert both.agreement is not None and both.agreement.agree
 
 
-def test_backends_reported_as_disagreeing_when_they_differ(cloud_xyz, reference_xyz):
-    reg = register(cloud_xyz, reference_xyz, CompareConfig(backend="both", disagree_translation_m=1e-7))
-    assert reg.agreement is not None and not reg.agreement.agree
+def test_backends_reported_as_disagreeing_when_they_differ(both, cloud_xyz):
+    a, b = both.backends
+    centre = cloud_xyz.mean(axis=0)
+    assert agreement_between(a, b, centre, CompareConfig()).agree
+    strict = agreement_between(a, b, centre, CompareConfig(disagree_translation_m=1e-7))
+    assert not strict.agree and strict.translation_m == both.agreement.translation_m
 
 
 def test_initial_transform_replaces_coarse_step(cloud_xyz, reference_xyz):

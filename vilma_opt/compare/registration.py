@@ -169,9 +169,7 @@ def register(
         backends.append(BackendResult(name, T, fitness, rmse, n_pairs, rounds, time.perf_counter() - start))
     agreement = None
     if len(backends) == 2:
-        centre = source.mean(axis=0)
-        dt, dr = rigid_difference(backends[0].T_reference_cloud, backends[1].T_reference_cloud, centre)
-        agreement = Agreement(dt, dr, dt <= config.disagree_translation_m and dr <= config.disagree_rotation_deg)
+        agreement = agreement_between(backends[0], backends[1], source.mean(axis=0), config)
     return Registration(
         T_reference_cloud=backends[0].T_reference_cloud,
         used_backend=backends[0].backend,
@@ -181,6 +179,13 @@ def register(
         window_y_m=None if window is None else window[0],
         n_window_points=len(source),
     )
+
+
+def agreement_between(a: BackendResult, b: BackendResult, centre_xyz: np.ndarray, config: CompareConfig) -> Agreement:
+    """Do two backends agree within ``disagree_translation_m`` (at ``centre_xyz``) and
+    ``disagree_rotation_deg``?"""
+    dt, dr = rigid_difference(a.T_reference_cloud, b.T_reference_cloud, centre_xyz)
+    return Agreement(dt, dr, dt <= config.disagree_translation_m and dr <= config.disagree_rotation_deg)
 
 
 def _window(cloud_xyz: np.ndarray, config: CompareConfig) -> tuple[tuple[float, float], np.ndarray] | None:

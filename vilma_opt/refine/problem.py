@@ -134,12 +134,23 @@ class Problem:
 def interpolation_matrix(tau: np.ndarray, t: np.ndarray) -> sp.csr_matrix:
     """Sparse W with (W theta)[m] = theta linearly interpolated (or extrapolated) at t[m]."""
     n = tau.size
-    k = np.clip(np.searchsorted(tau, t, side="right") - 1, 0, n - 2)
-    a = (t - tau[k]) / (tau[k + 1] - tau[k])
+    k, a = interpolation_weights(tau, t)
     rows = np.repeat(np.arange(t.size), 2)
     cols = np.column_stack([k, k + 1]).ravel()
     vals = np.column_stack([1.0 - a, a]).ravel()
     return sp.csr_matrix((vals, (rows, cols)), shape=(t.size, n))
+
+
+def third_difference_coefficients(tau: np.ndarray) -> np.ndarray:
+    """(n-3, 4) weights with jerk_k = sum_i c[k, i] theta[k + i] = 6 * theta[tau_k .. tau_k+3]."""
+    n = tau.size
+    x = np.stack([tau[i : n - 3 + i] for i in range(4)], axis=1)  # (n-3, 4)
+    coef = np.ones_like(x)
+    for i in range(4):
+        for j in range(4):
+            if i != j:
+                coef[:, i] /= x[:, i] - x[:, j]
+    return 6.0 * coef
 
 
 def third_difference_matrix(tau: np.ndarray) -> sp.csr_matrix:
@@ -147,16 +158,48 @@ def third_difference_matrix(tau: np.ndarray) -> sp.csr_matrix:
     n = tau.size
     if n < 4:
         return sp.csr_matrix((0, n))
-    x = np.stack([tau[i : n - 3 + i] for i in range(4)], axis=1)  # (n-3, 4)
-    coef = np.ones_like(x)
-    for i in range(4):
-        for j in range(4):
-            if i != j:
-                coef[:, i] /= x[:, i] - x[:, j]
-    coef *= 6.0
+    coef = third_difference_coefficients(tau)
     rows = np.repeat(np.arange(n - 3), 4)
     cols = (np.arange(n - 3)[:, None] + np.arange(4)[None, :]).ravel()
     return sp.csr_matrix((coef.ravel(), (rows, cols)), shape=(n - 3, n))
+
+
+def interpolation_weights(tau: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(k, a): theta(t) = (1 - a) theta[k] + a theta[k + 1], the rows of interpolation_matrix."""
+    k = np.clip(np.searchsorted(tau, t, side="right") - 1, 0, tau.size - 2)
+    return k, (t - tau[k]) / (tau[k + 1] - tau[k])
+
+
+def banded_normal_matrix(
+    n: int,
+    interp: tuple[np.ndarray, np.ndarray],
+    data_weight: np.ndarray,
+    jerk_coef: np.ndarray,
+    jerk_weight: np.ndarray,
+) -> np.ndarray:
+    """J' diag(wd) J + Dj' diag(wj) Dj in upper banded storage (4, n): bands[3 - o, j] = H[j - o, j].
+
+    ``data_weight`` already holds wd * (dr/dtheta)^2 per observation, ``jerk_weight`` wj per
+    jerk row (of the scaled jerk matrix whose rows are ``jerk_coef``). O(n) with bincount.
+    """
+    k, a = interp
+    bands = np.zeros((4, n))
+    bands[3] += np.bincount(k, data_weight * (1 - a) ** 2, n) + np.bincount(k + 1, data_weight * a * a, n)
+    bands[2, 1:] += np.bincount(k + 1, data_weight * a * (1 - a), n)[1:]
+    rows = np.arange(jerk_coef.shape[0])
+    for p in range(4):
+        for q in range(p, 4):
+            contrib = np.bincount(rows + q, jerk_weight * jerk_coef[:, p] * jerk_coef[:, q], n)
+            bands[3 - (q - p)] += contrib
+    return bands
+
+
+def banded_to_sparse(bands: np.ndarray) -> sp.csc_matrix:
+    n = bands.shape[1]
+    diagonals = [bands[3 - o, o:] for o in range(4)]
+    offsets = [0, 1, 2, 3]
+    upper = sp.diags(diagonals, offsets, shape=(n, n), format="csc")
+    return (upper + sp.triu(upper, 1).T).tocsc()
 
 
 def first_difference_matrix(n: int) -> sp.csr_matrix:

@@ -19,12 +19,23 @@ descent, and the result reports both.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 import scipy.sparse as sp
 
-from .problem import Loss, Problem, first_difference_matrix, irls_weight, newton_weight, rho
+from .problem import (
+    Loss,
+    Problem,
+    banded_normal_matrix,
+    banded_to_sparse,
+    first_difference_matrix,
+    interpolation_weights,
+    irls_weight,
+    newton_weight,
+    rho,
+    third_difference_coefficients,
+)
 
 
 @dataclass(frozen=True)
@@ -48,7 +59,6 @@ class Solution:
     cost_jerk: float
     solver: str
     seconds: float
-    hessian: sp.csc_matrix | None = field(default=None, repr=False)
 
     @property
     def ok(self) -> bool:
@@ -73,8 +83,9 @@ class _StepQP:
         j = np.arange(n)
         lo, hi = np.maximum(0, j - 3), np.minimum(n - 1, j + 3)
         counts = hi - lo + 1
-        self.rows = np.concatenate([np.arange(a, b + 1) for a, b in zip(lo, hi)]) if n else np.zeros(0, int)
         self.cols = np.repeat(j, counts)
+        first = np.repeat(np.r_[0, np.cumsum(counts)[:-1]], counts)
+        self.rows = np.repeat(lo, counts) + (np.arange(counts.sum()) - first)
         self.h_sp = ca.Sparsity(n, n, np.r_[0, np.cumsum(counts)].tolist(), self.rows.tolist())
         a_mat = (first_difference_matrix(n) if constrained else sp.csr_matrix((0, n))).tocsc()
         a_mat.sort_indices()
@@ -86,10 +97,20 @@ class _StepQP:
         self.solver = ca.conic("refine_qp", solver, {"h": self.h_sp, "a": a_sp}, opts)
 
     def solve(
-        self, H: sp.spmatrix, g: np.ndarray, theta: np.ndarray, radius: float = np.inf
+        self, bands: np.ndarray, g: np.ndarray, theta: np.ndarray, radius: float = np.inf
     ) -> tuple[np.ndarray, bool]:
+        """The QP's minimiser. When the unconstrained minimiser (one banded Cholesky solve,
+        O(n)) is feasible it *is* the constrained one (a convex QP whose constraints are all
+        inactive: the KKT conditions hold with zero multipliers); otherwise the conic solver."""
         import casadi as ca
 
+        free = _banded_newton_step(bands, g)
+        if free is not None and np.max(np.abs(free)) <= radius:
+            if not self.constrained or np.min(np.diff(theta + free)) >= 0.0:
+                self.used_conic = False
+                return free, True
+        self.used_conic = True
+        H = banded_to_sparse(bands)
         data = np.asarray(H.tocsr()[self.rows, self.cols]).ravel()
         # The minimiser does not change with the scale of (H, g); O(1) numbers keep the
         # interior-point solver's tolerances meaningful (raw weights reach 1e8).
@@ -100,6 +121,23 @@ class _StepQP:
             uba=np.full(d1.size, np.inf), lbx=-radius, ubx=radius,
         )
         return np.asarray(out["x"]).ravel(), bool(self.solver.stats().get("success", False))
+
+
+def _banded_newton_step(bands: np.ndarray, g: np.ndarray) -> np.ndarray | None:
+    """-H^-1 g for the 7-band positive-definite H (upper banded storage), or None if H is not
+    positive definite."""
+    from scipy.linalg import solveh_banded
+
+    try:
+        return -solveh_banded(bands, g, check_finite=False)
+    except np.linalg.LinAlgError:
+        return None
+
+
+def _data_slope(problem: Problem, theta: np.ndarray, W) -> np.ndarray:
+    """d r_m / d theta(t_m) of each scaled data residual."""
+    th_m = W @ theta
+    return -(problem.obs_a_m * np.sin(th_m) + problem.obs_b_m * np.cos(th_m)) / problem.obs_scale_m
 
 
 def _total(problem: Problem, theta: np.ndarray, W, D3) -> tuple[float, float, float]:
@@ -118,10 +156,11 @@ def solve_gauss_newton(problem: Problem, theta0: np.ndarray, options: SolverOpti
     if problem.jerk_loss is Loss.L1 or problem.data_loss is Loss.L1:
         raise ValueError("L1 has no curvature for Gauss-Newton; solve it with solve_reference")
     Dj = D3 / problem.sigma_jerk
+    interp = interpolation_weights(problem.tau_s, problem.obs_t_s)
+    jerk_coef = third_difference_coefficients(problem.tau_s) / problem.sigma_jerk if problem.n >= 4 else np.zeros((0, 4))
     qp = _StepQP(problem.n, options.qp_solver, not problem.allow_backwards)
     cost, cd, cj = _total(problem, theta, W, D3)
     status = "max_iterations"
-    H = None
     iterations = 0
     # Start with the IRLS majoriser (every step a descent step) inside a trust region: the data
     # term is 2 pi-periodic, and a long step could land on a neighbouring turn. Switch to
@@ -136,16 +175,18 @@ def solve_gauss_newton(problem: Problem, theta0: np.ndarray, options: SolverOpti
         gj = irls_weight(problem.jerk_loss, e, problem.jerk_delta) * e
         hd = weight(problem.data_loss, r, problem.data_delta)
         hj = weight(problem.jerk_loss, e, problem.jerk_delta)
-        J = problem.data_jacobian(theta, W)
-        H = (J.T @ sp.diags(hd) @ J + Dj.T @ sp.diags(hj) @ Dj).tocsc()
-        g = J.T @ gd + Dj.T @ gj
+        dr = _data_slope(problem, theta, W)
+        bands = banded_normal_matrix(problem.n, interp, hd * dr * dr, jerk_coef, hj)
+        g = W.T @ (dr * gd) + Dj.T @ gj
         if problem.start_anchor is not None:
             row = problem.anchor_row()
-            H = H + (row.T @ row).tocsc()
+            ka = interpolation_weights(problem.tau_s, np.array([problem.start_anchor[0]]))
+            bands += banded_normal_matrix(problem.n, ka, np.array([1.0 / problem.start_anchor[2] ** 2]),
+                                          np.zeros((0, 4)), np.zeros(0))
             g = g + row.T.toarray().ravel() * problem.anchor_residual(theta)
-        mu = options.damping * max(float(H.diagonal().mean()), 1e-12)
-        H = H + mu * sp.identity(problem.n, format="csc")
-        step, qp_ok = qp.solve(H, g, theta, options.trust_radius_rad)
+        mu = options.damping * max(float(bands[3].mean()), 1e-12)
+        bands[3] += mu
+        step, qp_ok = qp.solve(bands, g, theta, options.trust_radius_rad)
         if not qp_ok and newton:
             newton = False  # a hard QP: retry with the (better conditioned) majoriser
             continue
@@ -192,7 +233,6 @@ def solve_gauss_newton(problem: Problem, theta0: np.ndarray, options: SolverOpti
         cost_jerk=cj,
         solver=f"gauss-newton+{qp.name}",
         seconds=time.perf_counter() - start,
-        hessian=H,
     )
 
 
