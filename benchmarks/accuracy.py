@@ -4,9 +4,15 @@ A case is one simulated capture (scene, range noise, seed, length). On it run
 
 * the paper's heuristic (:func:`vilma_opt.estimate.estimate_theta`);
 * the CasADi refinement (:func:`vilma_opt.refine.refine_theta`) with every loss choice kept;
-* the peers of :mod:`vilma_opt.peers`, each on the paper's raw per-profile theta (Eq. 7 with phase
-  tracking, before its noise treatment: on the development capture every peer did better on it
-  than on the treated series, whose interpolated patches are not data);
+* the same heuristic with R2 (the down channel's upright floor range) calibrated on the capture
+  itself, as a practitioner would: the median down-channel d_m of the first 20 profiles, where
+  the wheel stands upright at rest (the paper's theta(0) = 0). The simulated device's true R2 is
+  ~0.427 m, not the paper's 0.42 m, and Eq. 6's arccos is so steep at the vertical that those
+  7 mm read as 0.25 rad at rest;
+* the peers of :mod:`vilma_opt.peers`, each on the calibrated heuristic's raw per-profile theta
+  (Eq. 7 with phase tracking, before its noise treatment: on the development capture every peer
+  did better on it than on the treated series, whose interpolated patches are not data, and on
+  the calibrated than on the nominal R2);
 * two references that are not methods: the Whittaker peer with its smoothness picked on the
   truth (an oracle: the best any setting of that smoother reaches), and the truth itself (the
   floor of the cloud metrics: what heading drift and the floor's relief leave, which no theta
@@ -43,7 +49,9 @@ REFINE_VARIANTS = {  # label: RefineConfig changes
     "refine: jerk l1 (IPOPT), data cauchy": {"jerk_loss": "l1"},
     "refine: jerk huber, data huber": {"data_loss": "huber"},
 }
-PAPER = "paper's heuristic"
+PAPER = "paper's heuristic (R2 = 0.42 m, the paper's)"
+PAPER_CAL = "paper's heuristic, R2 calibrated at rest"
+CALIBRATION_PROFILES = 20
 ORACLE = "oracle: Whittaker, smoothness tuned on the truth"
 TRUTH = "truth theta (floor of the cloud metrics)"
 ORACLE_JERK_SCALES = (1.0, 3.0, 10.0, 30.0, 100.0, 300.0, 1000.0, 3000.0)
@@ -90,7 +98,7 @@ def cases(*, quick: bool, seed: int = 0) -> list[Case]:
     return out
 
 
-EXAMPLE_METHODS = (PAPER, "refine: jerk huber, data cauchy (default)", "isotonic + spline (GCV)",
+EXAMPLE_METHODS = (PAPER, PAPER_CAL, "refine: jerk huber, data cauchy (default)", "isotonic + spline (GCV)",
                    "Whittaker-Eilers + clamp", "RTS const. accel. + clamp", "l1 trend filter (trendfilter)")
 
 
@@ -106,11 +114,16 @@ def run_case(case: Case, *, keep_series: bool = False) -> dict[str, Any]:
     start = time.perf_counter()
     est = estimate_theta(sim.capture, cfg.device, cfg.estimate)
     results: dict[str, tuple[Any, float, str]] = {PAPER: (est.theta, time.perf_counter() - start, "ok")}
+    start = time.perf_counter()
+    r2 = float(np.median(est.d_down_m[:CALIBRATION_PROFILES]))
+    device_cal = cfg.device.model_copy(update={"upright_down_channel_distance_m": r2})
+    est_cal = estimate_theta(sim.capture, device_cal, cfg.estimate)
+    results[PAPER_CAL] = (est_cal.theta, time.perf_counter() - start, f"ok (R2 = {r2:.4f} m)")
     upright = cfg.estimate.initial_phase is InitialPhase.ZERO
     for label, changes in REFINE_VARIANTS.items():
         results[label] = _run_refine(sim.capture, est, cfg, changes, upright)
-    results.update(_run_peers(est))
-    results[ORACLE] = _oracle(est, sim.theta_floor_truth)
+    results.update(_run_peers(est_cal))
+    results[ORACLE] = _oracle(est_cal, sim.theta_floor_truth)
     results[TRUTH] = (sim.theta_floor_truth, 0.0, "ok")
     scorer = _Scorer(sim, cfg, case)
     rows = []

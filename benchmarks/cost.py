@@ -7,13 +7,13 @@ every 12 s, 8 TLS stations) and then every stage runs in a child process of its 
 at the Faro's 8534 beams would hold 2.9 G returns (70 GB as a capture), so the series over
 capture length (30 s, 10 min, 1 h) is run at 134 beams per profile (1/64 of the Faro's); the
 30 s capture is also run at full resolution, and the full-resolution cost of the long captures
-is the 134-beam cost of the per-point stages times the ratio measured at 30 s (linear in the
-points; the per-profile stages, estimate and refine, are measured as they are).
+is their 134-beam cost times the ratio of the two 30 s runs, stage by stage.
 
 **Solver.** Synthetic floor observations (two per profile, as the profile halves give them, on a
 flat floor, 0.3 mm height noise, none where the scan plane is within 9 deg of parallel to the
 floor) from an analytic pushed motion with an off-centre mass; the refine's solver
-(:func:`vilma_opt.refine._solve_windowed`, windows as the stage uses them, one solve from a guess
+(:func:`vilma_opt.refine._solve_windowed`, the stage's own private entry to its solver, windows as
+the stage uses them, one solve from a guess
 30 mrad off) against the peers on the same number of profiles (their input: the truth plus 20
 mrad white noise, with the no-floor gaps of a real capture). A method is not run at the next size
 when its last time, grown at its measured rate, would exceed the cap.
@@ -34,7 +34,6 @@ import numpy as np
 
 HERE = Path(__file__).resolve().parent
 PIPELINE = ("read", "estimate", "refine", "reconstruct", "filter", "write", "compare")
-PER_POINT = ("read", "reconstruct", "filter", "write", "compare")
 FULL_BEAMS = 8534
 SCALED_BEAMS = 134
 

@@ -14,8 +14,8 @@ from typing import Any
 
 import numpy as np
 
-from accuracy import ORACLE, PAPER, REFINE_VARIANTS, SCENES, TRUTH
-from cost import PER_POINT, PIPELINE, FULL_BEAMS, SCALED_BEAMS, growth_exponent
+from accuracy import ORACLE, PAPER, PAPER_CAL, REFINE_VARIANTS, SCENES, TRUTH
+from cost import PIPELINE, FULL_BEAMS, SCALED_BEAMS, growth_exponent
 
 DEFAULT_REFINE = next(iter(REFINE_VARIANTS))
 PACKAGES = ("vilma-opt", "numpy", "scipy", "casadi", "open3d", "cvxpy", "clarabel", "trendfilter", "pydantic")
@@ -96,7 +96,7 @@ def _fmt(x: float, digits: int = 1) -> str:
         return "-"
     if abs(x) >= 100:
         return f"{x:.0f}"
-    return f"{x:.{digits}f}" if abs(x) >= 1 else f"{x:.2f}"
+    return f"{x:.{digits}f}" if abs(x) >= 1 else f"{x:.2g}"
 
 
 def _by(rows, *keys):
@@ -121,7 +121,7 @@ def accuracy_summary(rows) -> dict[str, Any]:
     ratios: dict[str, dict[str, float]] = {}
     for scene in SCENES:
         per_case = _by([r for r in rows if r["scene_label"] == scene], "noise_m", "seed", "duration_s")
-        gain_paper, gain_peer = [], []
+        gain_paper, gain_cal, gain_peer = [], [], []
         for rs in per_case.values():
             by_method = {r["method"]: r.get("theta_rms_mrad") for r in rs}
             ours = by_method.get(DEFAULT_REFINE)
@@ -129,9 +129,12 @@ def accuracy_summary(rows) -> dict[str, Any]:
             if ours:
                 if by_method.get(PAPER):
                     gain_paper.append(by_method[PAPER] / ours)
+                if by_method.get(PAPER_CAL):
+                    gain_cal.append(by_method[PAPER_CAL] / ours)
                 if peers:
                     gain_peer.append(min(peers) / ours)
-        ratios[scene] = {"over_paper": _median(gain_paper), "over_best_peer": _median(gain_peer)}
+        ratios[scene] = {"over_paper": _median(gain_paper), "over_paper_calibrated": _median(gain_cal),
+                         "over_best_peer": _median(gain_peer)}
     return {"median": med, "ratios": ratios}
 
 
@@ -144,7 +147,7 @@ def _metric_names():
 
 
 def _is_peer(method: str) -> bool:
-    return method not in (PAPER, ORACLE, TRUTH) and not method.startswith("refine")
+    return method not in (PAPER, PAPER_CAL, ORACLE, TRUTH) and not method.startswith("refine")
 
 
 def accuracy_markdown(rows, summary, header: list[str], *, quick: bool) -> str:
@@ -163,9 +166,13 @@ def accuracy_markdown(rows, summary, header: list[str], *, quick: bool) -> str:
         f"{', '.join(f'{1e3 * n:g} mm' for n in noises)}; seeds {', '.join(map(str, seeds))}; lengths "
         f"{', '.join(f'{d:g} s' for d in durations)}; 1067 beams per profile at 95 Hz, pushes and an off-centre mass. "
         "Every cell is the median over the captures of that scene. theta errors are against the floor-relative truth "
-        "(what the floor shows and what the distance rolled is tied to). The peers smooth the paper's raw "
-        "per-profile theta (Eq. 7 with phase tracking, before its noise treatment; on the development capture "
-        "each did better on it than on the treated series) and end with the monotone clamp; their smoothness is "
+        "(what the floor shows and what the distance rolled is tied to). The heuristic runs twice: with the paper's "
+        "R2 = 0.42 m, and with R2 calibrated on the capture (the median down-channel range of the first 20 profiles, "
+        "the wheel upright at rest; ~0.427 m for the simulated device, whose 7 mm difference Eq. 6's arccos turns "
+        "into 0.25 rad at the vertical). The refine starts from the published one, as `vilma-opt refine` does. The "
+        "peers smooth the calibrated heuristic's raw per-profile theta (Eq. 7 with phase tracking, before its noise "
+        "treatment; on the development capture each did better on it than on the treated series or the nominal "
+        "R2) and end with the monotone clamp; their smoothness is "
         "fixed by a rule (`vilma_opt/peers.py`), never tuned on the truth, except the oracle row, which picks "
         "the Whittaker smoother's best jerk scale on the truth of each capture: the best any setting reaches.",
         "",
@@ -183,7 +190,8 @@ def accuracy_markdown(rows, summary, header: list[str], *, quick: bool) -> str:
     lines += ["", "Headline ratios (median over captures of the per-capture ratio of theta RMS):", ""]
     for s, r in summary["ratios"].items():
         lines.append(f"* {s}: the default refine is {_fmt(r['over_paper'])}x more accurate than the paper's "
-                     f"heuristic and {_fmt(r['over_best_peer'])}x more accurate than the best peer on that capture.")
+                     f"heuristic as published, {_fmt(r['over_paper_calibrated'])}x than the heuristic with R2 "
+                     f"calibrated, and {_fmt(r['over_best_peer'])}x than the best peer on that capture.")
     for scene in SCENES:
         lines += ["", *_scene_table(med, methods, scene)]
     lines += ["", *_by_condition(rows, noises, durations)]
@@ -222,7 +230,7 @@ def _scene_table(med, methods, scene) -> list[str]:
 
 
 def _by_condition(rows, noises, durations) -> list[str]:
-    show = [PAPER, DEFAULT_REFINE, *[m for m in methods_in(rows) if _is_peer(m)]]
+    show = [PAPER, PAPER_CAL, DEFAULT_REFINE, *[m for m in methods_in(rows) if _is_peer(m)]]
     groups = _by(rows, "method", "noise_m", "duration_s")
     conds = [(n, d) for n in noises for d in durations]
     out = ["## theta RMS (mrad) by range noise and length, all scenes", "",
@@ -289,16 +297,18 @@ def cost_summary(records, solver_rows) -> dict[str, Any]:
     full = next((r for r in records if r["beams"] != SCALED_BEAMS), None)
     base = next((r for r in scaled if r["duration_s"] == (full or {}).get("duration_s")), None)
     exps = {st: growth_exponent([r["duration_s"] for r in scaled], [_stage(r, st) for r in scaled]) for st in PIPELINE}
+    last = {st: growth_exponent([r["duration_s"] for r in scaled[-2:]], [_stage(r, st) for r in scaled[-2:]])
+            for st in PIPELINE}
     factor = {}
     if full and base:
-        for st in PER_POINT:
+        for st in PIPELINE:
             a, b = _stage(full, st), _stage(base, st)
             factor[st] = a / b if a and b else None
     solver_exps = {}
     for m in methods_in(solver_rows):
         pts = [(r["profiles"], r["seconds"]) for r in solver_rows if r["method"] == m and r.get("seconds")]
         solver_exps[m] = growth_exponent([p[0] for p in pts if p[0] >= 3000], [p[1] for p in pts if p[0] >= 3000])
-    return {"exponents": exps, "full_factor": factor, "solver_exponents": solver_exps, "full": full, "scaled": scaled}
+    return {"exponents": exps, "last_exponents": last, "full_factor": factor, "solver_exponents": solver_exps, "full": full, "scaled": scaled}
 
 
 def cost_markdown(records, solver_rows, summary, header, accuracy, *, quick: bool) -> str:
@@ -314,14 +324,15 @@ def cost_markdown(records, solver_rows, summary, header, accuracy, *, quick: boo
         "not counted) and the process's peak resident memory (imports and input included). "
         f"**Scaled:** the series over capture length runs at {SCALED_BEAMS} beams per profile (1/64 of the "
         f"Faro's {FULL_BEAMS}); a 1 h capture at full resolution would hold 2.9 G returns (70 GB). The 30 s "
-        f"capture also runs at {cols[0]['beams'] if full else SCALED_BEAMS} beams"
-        f"{'' if not full else ''}; the full-resolution column for the long captures multiplies the per-point "
-        f"stages ({', '.join(PER_POINT)}) by the ratio measured at 30 s (linear in points; filter's k-d tree "
-        "grows slightly faster), and keeps estimate and refine as measured (they scale with profiles).",
+        f"capture also runs at {full['beams'] if full else SCALED_BEAMS} beams; the table after the first "
+        "gives the long captures at that resolution: every stage's time times the ratio of the two 30 s runs. "
+        "Fixed costs (process start, the TLS reference's size in compare, file headers) "
+        "flatten the short end; the exponent between the two longest captures is the growth that matters.",
         "",
         "## seconds (peak memory GB) per stage",
         "",
-        "| stage | " + " | ".join(f"{r['label']} @ {r['beams']} beams" for r in cols) + " | growth exponent vs length |",
+        "| stage | " + " | ".join(f"{r['label']} @ {r['beams']} beams" for r in cols)
+        + f" | growth exponent vs length (all {SCALED_BEAMS}-beam runs / two longest) |",
         "|---|" + "---|" * (len(cols) + 1),
     ]
     for st in ("simulate", *PIPELINE):
@@ -329,8 +340,9 @@ def cost_markdown(records, solver_rows, summary, header, accuracy, *, quick: boo
         for r in cols:
             s = r["stages"].get(st, {})
             cells.append("failed" if "error" in s else (f"{s['seconds']:.2f} ({s['peak_rss_gb']:.2f})" if s else "-"))
-        e = summary["exponents"].get(st)
-        lines.append(f"| {st} | " + " | ".join(cells) + f" | {_fmt(e, 2) if e is not None else '-'} |")
+        e, e2 = summary["exponents"].get(st), summary["last_exponents"].get(st)
+        lines.append(f"| {st} | " + " | ".join(cells) + f" | {_fmt(e, 2) if e is not None else '-'} / "
+                     f"{_fmt(e2, 2) if e2 is not None else '-'} |")
     totals = [sum(_stage(r, st) or 0 for st in PIPELINE) for r in cols]
     lines.append("| **pipeline total** | " + " | ".join(f"**{t:.1f}**" for t in totals) + " | |")
     if full and summary["full_factor"]:
@@ -342,22 +354,27 @@ def cost_markdown(records, solver_rows, summary, header, accuracy, *, quick: boo
 
 
 def _extrapolated(summary, scaled) -> list[str]:
-    f = summary["full_factor"]
-    out = ["## full resolution (8534 beams), seconds: measured at 30 s, extrapolated beyond", "",
+    f, full = summary["full_factor"], summary["full"]
+    out = [f"## at {full['beams']} beams per profile, seconds: measured at 30 s, extrapolated beyond", "",
            "| stage | " + " | ".join(r["label"] for r in scaled) + " |", "|---|" + "---|" * len(scaled)]
     total = [0.0] * len(scaled)
     for st in PIPELINE:
         cells = []
         for k, r in enumerate(scaled):
-            v = _stage(r, st)
-            if v is not None and st in f and f[st]:
-                v = v * f[st]
+            if r["duration_s"] == full["duration_s"]:
+                v, mark = _stage(full, st), ""
+            else:
+                v, mark = _stage(r, st), " *"
+                v = v * f[st] if v is not None and f.get(st) else None
             total[k] += v or 0.0
-            cells.append(_fmt(v) + ("" if st not in f or r is scaled[0] else " *"))
+            cells.append(_fmt(v) + mark)
         out.append(f"| {st} | " + " | ".join(cells) + " |")
     out.append("| **total** | " + " | ".join(f"**{_fmt(t)}**" for t in total) + " |")
     factors = ", ".join(f"{st} x{_fmt(v)}" for st, v in f.items() if v)
-    out += ["", f"\\* extrapolated: the 134-beam time times the full/134 ratio at 30 s ({factors})."]
+    out += ["", f"\\* extrapolated: the {SCALED_BEAMS}-beam time times the ratio of the two 30 s runs ({factors}). "
+            "That assumes the resolution costs the same factor at every length: an upper bound for estimate and "
+            "refine, whose solver part grows with the profiles only, and a slight underestimate for the filter, "
+            "whose k-d tree grows as n log n."]
     return out
 
 

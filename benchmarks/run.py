@@ -81,9 +81,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--jobs", type=int, default=2, help="Worker processes for the accuracy suite.")
     parser.add_argument("--only", choices=SUITES, action="append", help="Run only this suite (repeatable).")
     parser.add_argument("--out", type=Path, default=HERE / "results", help="Results folder.")
+    parser.add_argument("--report-only", action="store_true", help="Rebuild the tables and plots from the JSON files.")
     args = parser.parse_args(argv)
     suites = args.only or list(SUITES)
     args.out.mkdir(parents=True, exist_ok=True)
+    if args.report_only:
+        return rebuild_reports(args.out, quick=args.quick)
     info = report.machine()
     command = "python benchmarks/run.py" + (" --quick" if args.quick else "") + (f" --seed {args.seed}" if args.seed else "")
     start = time.perf_counter()
@@ -92,7 +95,8 @@ def main(argv: list[str] | None = None) -> int:
         rows, examples = run_accuracy(args)
         acc_summary = report.accuracy_summary(rows)
         header = report.machine_lines(info, command=command, seconds=time.perf_counter() - start)
-        (args.out / "accuracy.json").write_text(json.dumps({"machine": info, "rows": rows}, indent=1, default=str))
+        (args.out / "accuracy.json").write_text(
+            json.dumps({"machine": info, "header": header, "rows": rows}, indent=1, default=str))
         (args.out / "accuracy.md").write_text(report.accuracy_markdown(rows, acc_summary, header, quick=args.quick))
         report.plot_accuracy(rows, acc_summary, examples, args.out)
     elif (args.out / "accuracy.json").exists():
@@ -105,12 +109,37 @@ def main(argv: list[str] | None = None) -> int:
         summary = report.cost_summary(records, solver_rows)
         header = report.machine_lines(info, command=command, seconds=time.perf_counter() - t0)
         (args.out / "cost.json").write_text(
-            json.dumps({"machine": info, "stages": records, "solver": solver_rows}, indent=1, default=str))
+            json.dumps({"machine": info, "header": header, "stages": records, "solver": solver_rows}, indent=1, default=str))
         (args.out / "cost.md").write_text(
             report.cost_markdown(records, solver_rows, summary, header, acc_summary, quick=args.quick))
         report.plot_cost(records, solver_rows, summary, args.out)
     log(f"done in {(time.perf_counter() - start) / 60:.1f} min -> {args.out}")
     return 0
+
+
+def rebuild_reports(out: Path, *, quick: bool) -> int:
+    """Tables and plots again from accuracy.json and cost.json (the example plot needs a run)."""
+    acc_summary = None
+    if (out / "accuracy.json").exists():
+        data = json.loads((out / "accuracy.json").read_text())
+        acc_summary = report.accuracy_summary(data["rows"])
+        header = data.get("header") or _old_header(out / "accuracy.md")
+        (out / "accuracy.md").write_text(report.accuracy_markdown(data["rows"], acc_summary, header, quick=quick))
+        report.plot_accuracy(data["rows"], acc_summary, None, out)
+    if (out / "cost.json").exists():
+        data = json.loads((out / "cost.json").read_text())
+        summary = report.cost_summary(data["stages"], data["solver"])
+        header = data.get("header") or _old_header(out / "cost.md")
+        (out / "cost.md").write_text(
+            report.cost_markdown(data["stages"], data["solver"], summary, header, acc_summary, quick=quick))
+        report.plot_cost(data["stages"], data["solver"], summary, out)
+    log(f"tables and plots rebuilt in {out}")
+    return 0
+
+
+def _old_header(md: Path) -> list[str]:
+    """The machine lines of a table written before the JSON kept them (lines 3-5)."""
+    return md.read_text().splitlines()[2:5] if md.exists() else ["(machine unknown)"]
 
 
 def _previous_cost(out: Path) -> dict:
