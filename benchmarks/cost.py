@@ -64,7 +64,7 @@ def run_stages(length: Length, work: Path, *, seed: int, log) -> dict[str, Any]:
         cmd = [sys.executable, str(HERE / "stage.py"), stage, str(work),
                "--duration", str(length.duration_s), "--beams", str(length.beams), "--seed", str(seed)]
         start = time.perf_counter()
-        proc = subprocess.run(cmd, capture_output=True, text=True)
+        proc = subprocess.run(cmd, capture_output=True, text=True, check=False)
         wall = time.perf_counter() - start
         if proc.returncode != 0:
             tail = proc.stderr.strip().splitlines()[-1:] or ["(no message)"]

@@ -13,9 +13,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-
 from accuracy import ORACLE, PAPER, PAPER_CAL, REFINE_VARIANTS, SCENES, TRUTH
-from cost import PIPELINE, FULL_BEAMS, SCALED_BEAMS, growth_exponent
+from cost import FULL_BEAMS, PIPELINE, SCALED_BEAMS, growth_exponent
 
 DEFAULT_REFINE = next(iter(REFINE_VARIANTS))
 PACKAGES = ("vilma-opt", "numpy", "scipy", "casadi", "open3d", "cvxpy", "clarabel", "trendfilter", "pydantic")
@@ -27,7 +26,7 @@ EQUAL_ACCURACY = 1.5  # a peer within this factor of the refine's theta RMS coun
 
 def machine() -> dict[str, Any]:
     info: dict[str, Any] = {
-        "date_utc": dt.datetime.now(dt.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
+        "date_utc": dt.datetime.now(dt.UTC).strftime("%Y-%m-%d %H:%M UTC"),
         "platform": platform.platform(),
         "python": platform.python_version(),
         "cores": len(os.sched_getaffinity(0)),
@@ -266,7 +265,8 @@ def plot_accuracy(rows, summary, examples, out_dir: Path) -> None:
     ax.set_ylabel("theta RMS error (mrad), median over captures")
     ax.set_title("theta error against the floor-relative truth")
     ax.grid(axis="y", which="both", alpha=0.3)
-    ax.legend()
+    ax.set_ylim(top=ax.get_ylim()[1] * 4)  # headroom for the legend
+    ax.legend(ncol=len(SCENES), loc="upper center")
     fig.tight_layout()
     fig.savefig(out_dir / "accuracy_theta.png", dpi=110)
     plt.close(fig)
@@ -304,11 +304,16 @@ def cost_summary(records, solver_rows) -> dict[str, Any]:
         for st in PIPELINE:
             a, b = _stage(full, st), _stage(base, st)
             factor[st] = a / b if a and b else None
+        o_full = full["stages"].get("refine", {}).get("seconds_inside", {}).get("observe")
+        o_base = base["stages"].get("refine", {}).get("seconds_inside", {}).get("observe")
+        observe_factor = o_full / o_base if o_full and o_base else None
+    else:
+        observe_factor = None
     solver_exps = {}
     for m in methods_in(solver_rows):
         pts = [(r["profiles"], r["seconds"]) for r in solver_rows if r["method"] == m and r.get("seconds")]
         solver_exps[m] = growth_exponent([p[0] for p in pts if p[0] >= 3000], [p[1] for p in pts if p[0] >= 3000])
-    return {"exponents": exps, "last_exponents": last, "full_factor": factor, "solver_exponents": solver_exps, "full": full, "scaled": scaled}
+    return {"exponents": exps, "last_exponents": last, "full_factor": factor, "observe_factor": observe_factor, "solver_exponents": solver_exps, "full": full, "scaled": scaled}
 
 
 def cost_markdown(records, solver_rows, summary, header, accuracy, *, quick: bool) -> str:
@@ -364,18 +369,32 @@ def _extrapolated(summary, scaled) -> list[str]:
             if r["duration_s"] == full["duration_s"]:
                 v, mark = _stage(full, st), ""
             else:
-                v, mark = _stage(r, st), " *"
-                v = v * f[st] if v is not None and f.get(st) else None
+                v, mark = _scaled_up(r, st, summary), " *"
             total[k] += v or 0.0
             cells.append(_fmt(v) + mark)
         out.append(f"| {st} | " + " | ".join(cells) + " |")
     out.append("| **total** | " + " | ".join(f"**{_fmt(t)}**" for t in total) + " |")
-    factors = ", ".join(f"{st} x{_fmt(v)}" for st, v in f.items() if v)
-    out += ["", f"\\* extrapolated: the {SCALED_BEAMS}-beam time times the ratio of the two 30 s runs ({factors}). "
-            "That assumes the resolution costs the same factor at every length: an upper bound for estimate and "
-            "refine, whose solver part grows with the profiles only, and a slight underestimate for the filter, "
-            "whose k-d tree grows as n log n."]
+    factors = ", ".join(f"{st} x{_fmt(v)}" for st, v in f.items() if v and st != "refine")
+    obs = summary.get("observe_factor")
+    out += ["", f"\\* extrapolated: the {SCALED_BEAMS}-beam time times the ratio of the two 30 s runs ({factors}); "
+            f"for refine only its floor extraction (observe) is scaled (x{_fmt(obs)}), its solves are per profile "
+            "and kept as measured. That assumes the resolution costs the same factor at every length (a slight "
+            "underestimate for the filter, whose k-d tree grows as n log n). At full resolution a 1 h cloud "
+            "(2.9 G points, about 140 GB as a Cloud) would not fit in this machine's memory: those stages would "
+            "have to stream."]
     return out
+
+
+def _scaled_up(record, stage, summary) -> float | None:
+    """A 134-beam stage time at full resolution (see the footnote of the table)."""
+    v, factor = _stage(record, stage), summary["full_factor"].get(stage)
+    if v is None or not factor:
+        return None
+    if stage != "refine":
+        return v * factor
+    inside = record["stages"]["refine"].get("seconds_inside", {})
+    observe = inside.get("observe", 0.0)
+    return v - observe + observe * (summary.get("observe_factor") or factor)
 
 
 def _facts(cols) -> list[str]:
@@ -385,6 +404,12 @@ def _facts(cols) -> list[str]:
         out.append(f"| {r['label']} @ {r['beams']} | {sim.get('profiles', 0):,} | {sim.get('valid_points', 0):,} | "
                    f"{_fmt(sim.get('rolled_m', float('nan')))} m | {ref.get('windows', '-')} | "
                    f"{_fmt(ref.get('theta_rms_mrad', float('nan')), 2)} mrad |")
+    out += ["", "The long captures stop between pushes (one every 12 s), and the off-centre mass often stops the "
+            "wheel climbing with its scan plane near parallel to the floor: no floor is in view for seconds, the "
+            "refine's theta there follows its prior alone (errors up to 0.2 rad, the solver at max_iterations; in the "
+            "run of 2026-12-13, 7 % of the 1 h capture's profiles, 85 % of them at rest with |cos theta| ~ 0.1, "
+            "and 1.6 mrad RMS elsewhere). That, not the solver, sets a long capture's theta RMS when it is far "
+            "above the 30 s one; the paper's heuristic is blind there too."]
     return out
 
 
@@ -428,12 +453,13 @@ def _speed_ratio(accuracy, solver_rows) -> list[str]:
     timed = {p: _median(med[(p, s)].get("seconds") for s in SCENES) for p in peers}
     fastest = min(timed, key=timed.get)
     best = min(peers, key=lambda p: _median(med[(p, s)]["theta_rms_mrad"] for s in SCENES))
-    acc = lambda p: _median(med[(p, s)]["theta_rms_mrad"] / ours[s]["theta_rms_mrad"] for s in SCENES)  # noqa: E731
+    acc = lambda p: _median(med[(p, s)]["theta_rms_mrad"] / ours[s]["theta_rms_mrad"] for s in SCENES)
     out.append(f"No peer comes within {EQUAL_ACCURACY}x of the refine's theta RMS on any scene, so there is no peer of "
                f"equal accuracy to race. Per capture (median over the accuracy suite) the refine takes "
                f"{_fmt(t_ours, 2)} s; the fastest peer, {fastest}, takes {_fmt(timed[fastest], 3)} s "
-               f"({_fmt(t_ours / max(timed[fastest], 1e-9))}x faster) at {_fmt(acc(fastest))}x the refine's theta RMS; "
-               f"the most accurate peer, {best}, takes {_fmt(timed[best], 2)} s at {_fmt(acc(best))}x its RMS.")
+               f"({_fmt(t_ours / max(timed[fastest], 1e-9))}x faster) at {_fmt(acc(fastest))}x the refine's theta RMS"
+               + ("; it is also the most accurate peer." if best == fastest else
+                  f"; the most accurate peer, {best}, takes {_fmt(timed[best], 2)} s at {_fmt(acc(best))}x its RMS."))
     return out
 
 

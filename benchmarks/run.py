@@ -27,9 +27,9 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 
-import accuracy  # noqa: E402
-import cost  # noqa: E402
-import report  # noqa: E402
+import accuracy
+import cost
+import report
 
 SUITES = ("accuracy", "stages", "solver")
 

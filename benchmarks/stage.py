@@ -26,7 +26,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from scenes import long_hallway_toml, steady_pushes  # noqa: E402
+from scenes import long_hallway_toml, steady_pushes
 
 CLOUD_FIELDS = ("points_xyz", "t_s", "intensity", "profile_index", "beam_index")
 

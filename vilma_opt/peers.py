@@ -148,7 +148,7 @@ def rts_constant_acceleration(
     t, y, seen = _samples(t_s, theta_rad, need=3)
     noise = robust_noise_rad(y) if noise_rad is None else float(noise_rad)
     q = jerk_scale_rad_s3**2 * float(np.median(np.diff(t))) if t.size > 1 else 1.0
-    mean, cov = _rts(t, np.where(seen, y, np.nan), q, noise**2)
+    mean, _cov = _rts(t, np.where(seen, y, np.nan), q, noise**2)
     return ThetaSeries(t_s=t, theta_rad=monotone_clamp(mean[:, 0]))
 
 

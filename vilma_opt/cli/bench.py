@@ -42,4 +42,4 @@ def bench_command(
     cmd += ["--quick"] if quick else []
     cmd += [arg for suite in only or () for arg in ("--only", suite)]
     cmd += ["--out", str(out)] if out else []
-    raise typer.Exit(subprocess.run(cmd).returncode)
+    raise typer.Exit(subprocess.run(cmd, check=False).returncode)
