@@ -108,7 +108,7 @@ class ThetaEstimate:
     def diagnostics(self) -> dict[str, Any]:
         """A small JSON-ready summary: what was patched and where the floor was not seen."""
         t = self.theta.t_s
-        gaps = [[float(t[a]), float(t[b - 1])] for a, b in _runs(self.no_floor)]
+        gaps = [[float(t[a]), float(t[b - 1])] for a, b in true_runs(self.no_floor)]
         theta = self.theta.theta_rad
         return {
             "profiles": self.n_profiles,
@@ -234,7 +234,7 @@ def estimate_theta(
     )
 
 
-def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
+def true_runs(mask: np.ndarray) -> list[tuple[int, int]]:
     """[start, stop) of every run of True."""
     m = np.concatenate([[False], np.asarray(mask, bool), [False]])
     edges = np.flatnonzero(np.diff(m.astype(np.int8)))
@@ -279,7 +279,7 @@ def _phase_runs(
     ``_MIN_PHASE_PROFILES`` are flicker and keep the phase before them.
     """
     out: list[tuple[int, int, Phase]] = []
-    for a, b in _runs(sees_floor):
+    for a, b in true_runs(sees_floor):
         up = d_up[a:b] < d_down[a:b]
         edges = [0, *(np.flatnonzero(np.diff(up.astype(np.int8))) + 1).tolist(), b - a]
         pieces = [[edges[i], edges[i + 1], bool(up[edges[i]])] for i in range(len(edges) - 1)]
@@ -380,7 +380,7 @@ def patch_unstable(
     t = np.asarray(t_s, float)
     with np.errstate(invalid="ignore"):
         stable = np.abs(accel_rad) < threshold
-    sets = [(a, b) for a, b in _runs(stable) if b - a > over_points]
+    sets = [(a, b) for a, b in true_runs(stable) if b - a > over_points]
     if not sets:
         raise InputFileError(
             source,

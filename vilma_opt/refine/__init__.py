@@ -20,14 +20,14 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-import scipy.sparse as sp
 from scipy.linalg import solveh_banded
 
 from ..config import DataLoss, DeviceConfig, JerkLoss, RefineConfig, RefineSolver
 from ..errors import InputFileError
 from ..model import Capture, ThetaSeries
+from ..estimate import true_runs
 from .observe import FloorObservations, ObserveOptions, floor_candidates, observe_floor
-from .problem import Loss, Problem, irls_weight
+from .problem import Loss, Problem, banded_to_sparse, irls_weight
 from .solvers import Solution, SolverOptions, solve_gauss_newton, solve_reference
 
 ProgressFn = Callable[[float, float], None]
@@ -79,13 +79,9 @@ class RefineResult:
 
 
 def _intervals(t: np.ndarray, mask: np.ndarray, *, min_len: int) -> list[list[float]]:
-    m = np.concatenate([[False], mask, [False]]).astype(np.int8)
-    edges = np.flatnonzero(np.diff(m))
-    out = []
-    for a, b in zip(edges[::2], edges[1::2]):
-        if b - a >= min_len:
-            out.append([round(float(t[a]), 4), round(float(t[b - 1]), 4)])
-    return out[:500]
+    """[first, last] instant of every run of at least ``min_len`` True values (at most 500)."""
+    runs = [(a, b) for a, b in true_runs(mask) if b - a >= min_len]
+    return [[round(float(t[a]), 4), round(float(t[b - 1]), 4)] for a, b in runs[:500]]
 
 
 def observe_options(config: RefineConfig, *, refined: bool = False) -> ObserveOptions:
@@ -223,9 +219,8 @@ def _jerk_events(problem: Problem, theta: np.ndarray) -> np.ndarray:
     or stop)."""
     jerk = problem.jerk_matrix() @ theta
     scale = 1.4826 * np.median(np.abs(jerk - np.median(jerk))) if jerk.size else 0.0
-    over = np.abs(jerk) > max(8.0 * scale, 100.0)
-    starts = np.flatnonzero(over & ~np.r_[False, over[:-1]])
-    return problem.tau_s[starts + 1] if starts.size else np.zeros(0)
+    starts = [a for a, _ in true_runs(np.abs(jerk) > max(8.0 * scale, 100.0))]
+    return problem.tau_s[np.array(starts, dtype=np.int64) + 1]
 
 
 def _window_count(n: int, config: RefineConfig) -> int:
@@ -304,16 +299,11 @@ def _uncertainty(problem: Problem, theta: np.ndarray, *, block: int = 256, margi
     r, e = problem.residuals(theta, W, D3)
     wd = irls_weight(problem.data_loss, r, problem.data_delta)
     wj = irls_weight(problem.jerk_loss, e, problem.jerk_delta)
-    J = problem.data_jacobian(theta, W)
-    Dj = D3 / problem.sigma_jerk
-    H = (J.T @ sp.diags(wd) @ J + Dj.T @ sp.diags(wj) @ Dj).tocsc()
-    H = H + 1e-12 * max(float(H.diagonal().mean()), 1e-12) * sp.identity(problem.n, format="csc")
+    bands = problem.normal_bands(theta, W, wd, wj)
+    bands[3] += 1e-12 * max(float(bands[3].mean()), 1e-12)
     dof = max(r.size + e.size - problem.n, 1)
     chi2 = float(np.sum(wd * r * r) + np.sum(wj * e * e)) / dof
     n = problem.n
-    bands = np.zeros((4, n))  # upper banded storage for scipy.linalg.solveh_banded
-    for k in range(4):
-        bands[3 - k, k:] = H.diagonal(k)
     diag = np.empty(n)
     for start in range(0, n, block):
         stop = min(n, start + block)
@@ -327,7 +317,8 @@ def _uncertainty(problem: Problem, theta: np.ndarray, *, block: int = 256, margi
         try:
             inv_cols = solveh_banded(sub, rhs, check_finite=False)
         except np.linalg.LinAlgError:
-            inv_cols = np.linalg.lstsq(H[lo:hi, lo:hi].toarray(), rhs, rcond=None)[0]
+            dense = banded_to_sparse(bands[:, lo:hi]).toarray()
+            inv_cols = np.linalg.lstsq(dense, rhs, rcond=None)[0]
         diag[start:stop] = inv_cols[cols, np.arange(cols.size)]
     return np.sqrt(np.maximum(diag, 0.0) * max(chi2, 1.0)), wd
 

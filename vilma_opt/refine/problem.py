@@ -125,10 +125,20 @@ class Problem:
         _, value, sigma = self.start_anchor
         return float((self.anchor_row() @ theta)[0] - value / sigma)
 
-    def data_jacobian(self, theta: np.ndarray, W: sp.csr_matrix) -> sp.csr_matrix:
+    def data_slope(self, theta: np.ndarray, W: sp.csr_matrix) -> np.ndarray:
+        """d(r_m / s_m) / d theta(t_m) of each scaled data residual (the Jacobian is diag(.) W)."""
         th_m = W @ theta
-        d = -(self.obs_a_m * np.sin(th_m) + self.obs_b_m * np.cos(th_m)) / self.obs_scale_m
-        return sp.diags(d) @ W
+        return -(self.obs_a_m * np.sin(th_m) + self.obs_b_m * np.cos(th_m)) / self.obs_scale_m
+
+    def normal_bands(self, theta: np.ndarray, W: sp.csr_matrix, data_weight: np.ndarray,
+                     jerk_weight: np.ndarray) -> np.ndarray:
+        """The Gauss-Newton matrix with these robust weights, in upper banded storage."""
+        dr = self.data_slope(theta, W)
+        jerk_coef = (
+            third_difference_coefficients(self.tau_s) / self.sigma_jerk if self.n >= 4 else np.zeros((0, 4))
+        )
+        interp = interpolation_weights(self.tau_s, self.obs_t_s)
+        return banded_normal_matrix(self.n, interp, data_weight * dr * dr, jerk_coef, jerk_weight)
 
 
 def interpolation_matrix(tau: np.ndarray, t: np.ndarray) -> sp.csr_matrix:

@@ -33,8 +33,6 @@ from .problem import (
     interpolation_weights,
     irls_weight,
     newton_weight,
-    rho,
-    third_difference_coefficients,
 )
 
 
@@ -134,12 +132,6 @@ def _banded_newton_step(bands: np.ndarray, g: np.ndarray) -> np.ndarray | None:
         return None
 
 
-def _data_slope(problem: Problem, theta: np.ndarray, W) -> np.ndarray:
-    """d r_m / d theta(t_m) of each scaled data residual."""
-    th_m = W @ theta
-    return -(problem.obs_a_m * np.sin(th_m) + problem.obs_b_m * np.cos(th_m)) / problem.obs_scale_m
-
-
 def _total(problem: Problem, theta: np.ndarray, W, D3) -> tuple[float, float, float]:
     d, j = problem.cost_terms(theta, W, D3)
     return d + j, d, j
@@ -156,8 +148,6 @@ def solve_gauss_newton(problem: Problem, theta0: np.ndarray, options: SolverOpti
     if problem.jerk_loss is Loss.L1 or problem.data_loss is Loss.L1:
         raise ValueError("L1 has no curvature for Gauss-Newton; solve it with solve_reference")
     Dj = D3 / problem.sigma_jerk
-    interp = interpolation_weights(problem.tau_s, problem.obs_t_s)
-    jerk_coef = third_difference_coefficients(problem.tau_s) / problem.sigma_jerk if problem.n >= 4 else np.zeros((0, 4))
     qp = _StepQP(problem.n, options.qp_solver, not problem.allow_backwards)
     cost, cd, cj = _total(problem, theta, W, D3)
     status = "max_iterations"
@@ -175,9 +165,8 @@ def solve_gauss_newton(problem: Problem, theta0: np.ndarray, options: SolverOpti
         gj = irls_weight(problem.jerk_loss, e, problem.jerk_delta) * e
         hd = weight(problem.data_loss, r, problem.data_delta)
         hj = weight(problem.jerk_loss, e, problem.jerk_delta)
-        dr = _data_slope(problem, theta, W)
-        bands = banded_normal_matrix(problem.n, interp, hd * dr * dr, jerk_coef, hj)
-        g = W.T @ (dr * gd) + Dj.T @ gj
+        bands = problem.normal_bands(theta, W, hd, hj)
+        g = W.T @ (problem.data_slope(theta, W) * gd) + Dj.T @ gj
         if problem.start_anchor is not None:
             row = problem.anchor_row()
             ka = interpolation_weights(problem.tau_s, np.array([problem.start_anchor[0]]))
