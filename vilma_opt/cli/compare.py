@@ -207,16 +207,15 @@ def _theta(paths, truth_path: Optional[Path], out: Path, cfg) -> None:
     from ..compare import compare_theta, to_jsonable
     from ..compare.report import theta_report
     from ..io import read_theta
-    from ..io.atomic import StagedOutputDir
 
     series = {name: read_theta(p) for name, p in _names(paths).items()}
     truth = read_theta(truth_path) if truth_path else None
     result = compare_theta(series, truth, rolling_radius_m=cfg.device.rolling_radius_m, delta_m=cfg.compare.trajectory_delta_m)
-    with StagedOutputDir(out) as stage:
-        images = {"theta": plots.plot_theta(stage.path("theta.png"), series, result, truth).name}
-        _write_json(stage.path("metrics.json"), to_jsonable(result) | {"files": [str(p) for p in paths], "truth": str(truth_path) if truth_path else None})
-        _write_report(stage, theta_report(result, images=images))
-        write_resolved_config(stage.path("config.toml"), cfg)
+    _publish_series(
+        out, cfg, paths, truth_path, to_jsonable(result),
+        lambda stage: {"theta": plots.plot_theta(stage.path("theta.png"), series, result, truth).name},
+        lambda images: theta_report(result, images=images),
+    )
     rows = []
     if result.difference_rad is not None:
         d = result.difference_rad
@@ -227,21 +226,32 @@ def _theta(paths, truth_path: Optional[Path], out: Path, cfg) -> None:
     print_summary(f"compare theta -> {out}", rows)
 
 
+def _publish_series(out: Path, cfg, paths, truth_path: Optional[Path], metrics: dict, plot, report) -> None:
+    """metrics.json, the plot, the report and config.toml of a theta or trajectory comparison."""
+    from ..io.atomic import StagedOutputDir
+
+    with StagedOutputDir(out) as stage:
+        images = plot(stage)
+        files = {"files": [str(p) for p in paths], "truth": str(truth_path) if truth_path else None}
+        _write_json(stage.path("metrics.json"), metrics | files)
+        _write_report(stage, report(images))
+        write_resolved_config(stage.path("config.toml"), cfg)
+
+
 def _trajectories(paths, truth_path: Optional[Path], out: Path, cfg) -> None:
     from .. import plots
     from ..compare import compare_trajectories, to_jsonable
     from ..compare.report import trajectory_report
     from ..io import read_trajectory
-    from ..io.atomic import StagedOutputDir
 
     trajs = {name: read_trajectory(p) for name, p in _names(paths).items()}
     truth = read_trajectory(truth_path) if truth_path else None
     result = compare_trajectories(trajs, truth, delta_m=cfg.compare.trajectory_delta_m)
-    with StagedOutputDir(out) as stage:
-        images = {"trajectory": plots.plot_trajectories(stage.path("trajectory.png"), trajs, result, truth).name}
-        _write_json(stage.path("metrics.json"), to_jsonable(result) | {"files": [str(p) for p in paths], "truth": str(truth_path) if truth_path else None})
-        _write_report(stage, trajectory_report(result, images=images))
-        write_resolved_config(stage.path("config.toml"), cfg)
+    _publish_series(
+        out, cfg, paths, truth_path, to_jsonable(result),
+        lambda stage: {"trajectory": plots.plot_trajectories(stage.path("trajectory.png"), trajs, result, truth).name},
+        lambda images: trajectory_report(result, images=images),
+    )
     rows = []
     if result.difference_m is not None:
         d = result.difference_m
