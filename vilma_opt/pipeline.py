@@ -11,6 +11,7 @@ import json
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -155,6 +156,32 @@ def _start_tilt_rad(capture: Capture, config: VilmaConfig, guess: ThetaSeries) -
     upright = obs.a_m < 0  # the floor below an upright scanner: Z < -(R0 - R1)
     tilt = np.arccos(np.clip(config.device.rolling_radius_m / np.maximum(rho, 1e-9), -1.0, 1.0))
     return float(np.median(np.where(upright, tilt, np.pi - tilt)[:3]))
+
+
+def refine_file(
+    capture_path: str | Path,
+    out_dir: str | Path,
+    config: VilmaConfig,
+    *,
+    initial: ThetaSeries | None = None,
+    progress: StageProgress | None = None,
+) -> dict[str, Any]:
+    """``vilma-opt refine`` as a library call: read, refine, write all outputs into ``out_dir``.
+
+    Outputs are staged and published together only when every stage succeeded (a failed or
+    killed run leaves the folder as it was). Returns the report written to report.json.
+    """
+    from .io import read_capture
+
+    with StagedOutputDir(out_dir) as stage:
+        t0 = time.perf_counter()
+        capture = read_capture(capture_path, config)
+        read_s = time.perf_counter() - t0
+        run = run_refine(capture, config, initial=initial, progress=progress)
+        run.seconds["read"] = read_s
+        write_refine_outputs(run, stage, config)
+        report = json.loads(stage.path("report.json").read_text())
+    return report
 
 
 def write_refine_outputs(run: RefineRun, out: StagedOutputDir, config: VilmaConfig) -> dict[str, float]:

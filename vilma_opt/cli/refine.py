@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import time
 from pathlib import Path
 from typing import Annotated, Optional
 
@@ -37,34 +36,27 @@ def refine_command(
     theta_sigma.csv, trajectory.tum, cloud.laz/.ply (per output.cloud_formats), report.json and
     config.toml into OUT; nothing is published unless every stage succeeds.
     """
-    from ..io import read_capture, read_theta
-    from ..io.atomic import StagedOutputDir
-    from ..pipeline import run_refine, write_refine_outputs
+    from ..io import read_theta
+    from ..pipeline import refine_file
 
     cfg = resolve_config(config, set_)
-    with StagedOutputDir(out) as stage, progress("refine") as update:
-        t0 = time.perf_counter()
-        cap = read_capture(capture, cfg)
-        read_s = time.perf_counter() - t0
-        start = read_theta(initial) if initial else None
-        run = run_refine(cap, cfg, initial=start, progress=lambda name, d, t: update(d, t))
-        run.seconds["read"] = read_s
-        written = write_refine_outputs(run, stage, cfg)
-    report = run.refined.report()
-    est = run.estimate.diagnostics()
+    start = read_theta(initial) if initial else None
+    with progress("refine") as update:
+        report = refine_file(capture, out, cfg, initial=start, progress=lambda name, d, t: update(d, t))
+    cap, ref, est = report["capture"], report["refine"], report["initial_estimate"]
+    sigma = ref["theta_sigma_rad"]
     print_summary(
         f"refine {capture} -> {out}",
         [
-            ("profiles", f"{cap.n_profiles:,} ({cap.duration_s:.1f} s, {cap.n_beams:,} beams)"),
-            ("turns", f"{report['turns']:.2f}"),
-            ("solver", f"{report['solver']}: {report['status']}, {report['iterations']} iterations"),
-            ("cost (data + jerk)", f"{report['cost_terms']['data']:.1f} + {report['cost_terms']['jerk']:.1f}"),
-            ("profiles without floor", f"{report['profiles_without_floor']:,}"),
-            ("down-weighted observations", f"{report['downweighted_observations']:,}"),
-            ("theta sigma (median / p95)",
-             f"{1e3 * report['theta_sigma_rad']['median']:.2f} / {1e3 * report['theta_sigma_rad']['p95']:.2f} mrad"),
+            ("profiles", f"{cap['profiles']:,} ({cap['duration_s']:.1f} s, {cap['beams']:,} beams)"),
+            ("turns", f"{ref['turns']:.2f}"),
+            ("solver", f"{ref['solver']}: {ref['status']}, {ref['iterations']} iterations"),
+            ("cost (data + jerk)", f"{ref['cost_terms']['data']:.1f} + {ref['cost_terms']['jerk']:.1f}"),
+            ("profiles without floor", f"{ref['profiles_without_floor']:,}"),
+            ("down-weighted observations", f"{ref['downweighted_observations']:,}"),
+            ("theta sigma (median / p95)", f"{1e3 * sigma['median']:.2f} / {1e3 * sigma['p95']:.2f} mrad"),
             ("paper estimate: patched", f"{est['patched_profiles']:,} profiles"),
-            ("cloud points", f"{len(run.cloud):,}"),
-            ("time", ", ".join(f"{k} {v:.2f} s" for k, v in {**run.seconds, **written}.items())),
+            ("cloud points", f"{report['cloud']['points']:,}"),
+            ("time", ", ".join(f"{k} {v:.2f} s" for k, v in report["seconds"].items())),
         ],
     )

@@ -63,7 +63,8 @@ class StagedOutputDir:
 
     def path(self, name: str) -> Path:
         """Where to write output ``name`` while the run is in progress."""
-        self._names.append(name)
+        if name not in self._names:
+            self._names.append(name)
         return self._stage / name
 
     def final_path(self, name: str) -> Path:
