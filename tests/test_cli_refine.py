@@ -48,7 +48,7 @@ def test_refine_runs_end_to_end_on_every_format(tmp_path, rolling, name):
     report = json.loads((out / "report.json").read_text())
     assert report["refine"]["status"] == "converged"
     assert set(report["refine"]["cost_terms"]) == {"data", "jerk"}
-    assert {"read", "estimate", "refine", "reconstruct", "write"} <= set(report["seconds"])
+    assert {"read", "scan", "estimate", "refine", "cloud"} <= set(report["seconds"])
     assert report["refine"]["theta_sigma_rad"]["median"] > 0
     traj = read_trajectory(out / "trajectory.tum")
     assert len(traj) == len(theta)

@@ -167,7 +167,6 @@ def estimate_theta(
     Raises :class:`InputFileError` naming the capture when the floor is never seen or theta is
     never stable.
     """
-    config = config or EstimateConfig()
     if capture.n_profiles < 3:
         raise InputFileError(
             capture.source, f"{capture.n_profiles} profiles; theta needs at least 3"
@@ -175,11 +174,34 @@ def estimate_theta(
     d_up, d_down = channel_distances(capture, device)
     if progress:
         progress(1, 4)
+    return estimate_from_channels(
+        d_up, d_down, capture.zenith_t_s(), device, config, source=capture.source, progress=progress
+    )
+
+
+def estimate_from_channels(
+    d_up: np.ndarray,
+    d_down: np.ndarray,
+    zenith_t_s: np.ndarray,
+    device: DeviceConfig,
+    config: EstimateConfig | None = None,
+    *,
+    source: str = "<memory>",
+    progress: ProgressFn | None = None,
+) -> ThetaEstimate:
+    """The paper's estimate from the per-profile channel distances (:func:`channel_distances`)
+    and each profile's zenith instant: everything after the beams are read, so a capture of any
+    length is estimated from per-profile values (the streaming pipeline computes them chunk by
+    chunk)."""
+    config = config or EstimateConfig()
+    n_profiles = int(np.asarray(d_up).size)
+    if n_profiles < 3:
+        raise InputFileError(source, f"{n_profiles} profiles; theta needs at least 3")
     limit = config.no_floor_distance_m
     sees_floor = np.minimum(d_up, d_down) <= limit
     if not sees_floor.any():
         raise InputFileError(
-            capture.source,
+            source,
             f"the floor is never seen: no profile has a range of {limit} m or less in the up or "
             f"down channel (check the device's channel widths and field of view, or "
             f"estimate.no_floor_distance_m)",
@@ -188,9 +210,9 @@ def estimate_theta(
     tilt_up = tilt_from_distance(d_up, r0, device.ptf_floor_distance_m)
     tilt_down = tilt_from_distance(d_down, r0, device.upright_down_channel_distance_m)
     segments = _segments(d_up, d_down, sees_floor, limit, config.initial_phase)
-    phase = np.zeros(capture.n_profiles, np.int8)
-    tilt = np.full(capture.n_profiles, np.nan)
-    raw = np.full(capture.n_profiles, np.nan)
+    phase = np.zeros(n_profiles, np.int8)
+    tilt = np.full(n_profiles, np.nan)
+    raw = np.full(n_profiles, np.nan)
     for seg in segments:
         upright = seg.phase is Phase.UPRIGHT
         d_sel, tilt_sel = (d_down, tilt_down) if upright else (d_up, tilt_up)
@@ -202,7 +224,7 @@ def estimate_theta(
         raw[idx] = seg.vertical_rad + sign * tilt_sel[idx]
     if progress:
         progress(2, 4)
-    t = capture.zenith_t_s()
+    t = np.asarray(zenith_t_s, np.float64)
     mono = enforce_monotonic(raw)
     accel = theta_accel(t, mono)
     anchor = 0.0 if config.initial_phase is InitialPhase.ZERO else None
@@ -213,7 +235,7 @@ def estimate_theta(
         threshold=config.max_theta_accel_rad,
         over_points=config.stable_set_over_points,
         start_anchor_rad=anchor,
-        source=capture.source,
+        source=source,
     )
     if progress:
         progress(4, 4)

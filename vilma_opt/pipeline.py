@@ -1,13 +1,25 @@
 """Whole-capture pipelines: the stages chained as the commands run them.
 
-``run_refine``: the paper's estimate as the initial guess, the CasADi refinement, per-point
-reconstruction (Eq. 8 at every beam's own time) and the Sec. 3.3 filters. Library code: no
-printing; progress through a callback, timings in the result.
+The refine pipeline: the paper's estimate as the initial guess, the CasADi refinement,
+per-point reconstruction (Eq. 8 at every beam's own time) and the Sec. 3.3 filters. Library
+code: no printing; progress through a callback, timings in the result.
+
+Memory is bounded for any capture length: the beams are read in chunks of profiles
+(:mod:`vilma_opt.source`) in two passes only --
+
+1. :func:`scan_capture`: per-profile channel distances and zenith instants (the paper's
+   estimate) and the floor candidates (the refinement; spilled to disk for streamed captures);
+2. :func:`stream_cloud`: reconstruction, filters and cloud writers, chunk by chunk;
+
+between them, everything is per profile (theta, floor observations, the windowed solver).
+``refine_to_folder`` / ``refine_file`` stream to files; ``run_refine`` runs the same stages
+and keeps the cloud in memory (for library users and tests).
 """
 
 from __future__ import annotations
 
 import json
+import shutil
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
@@ -18,19 +30,149 @@ import numpy as np
 
 from . import __version__
 from .config import InitialPhase, ReconstructMode, VilmaConfig, config_to_toml
-from .estimate import ThetaEstimate, estimate_theta
+from .errors import InputFileError
+from .estimate import ThetaEstimate, estimate_from_channels
 from .filtering import FilteredCloud, filter_cloud
-from .io import write_cloud, write_theta, write_trajectory
+from .io import write_theta, write_trajectory
 from .io.atomic import StagedOutputDir
+from .io.cloud_stream import CloudStreamWriter
 from .model import Capture, Cloud, ThetaSeries
 from .reconstruct import reconstruct, trajectory_from_theta
-from .refine import RefineResult, refine_theta
+from .refine import RefineResult, observe_options, refine_from_candidates
+from .refine.observe import CandidateStore, beam_steps, floor_candidates
+from .source import CaptureSource, MemorySource, as_source, iter_chunks, open_source
 
 StageProgress = Callable[[str, float, float], None]
+
+CHUNK_PROFILES = 512  # profiles per chunk of the streaming passes (~4.4 M beams at full resolution)
+
+
+@dataclass(frozen=True, eq=False)
+class CaptureScan:
+    """What one pass over a capture's beams gives: per-profile values and the floor candidates.
+
+    Everything later stages need from the beams before theta is known; the beams are read once
+    more only to reconstruct the cloud.
+    """
+
+    source: str
+    n_profiles: int
+    n_beams: int
+    d_up_m: np.ndarray  # (P,) the paper's up-channel distance
+    d_down_m: np.ndarray  # (P,) and down-channel distance
+    zenith_t_s: np.ndarray  # (P,) each profile's zenith instant
+    valid_per_profile: np.ndarray  # (P,) int32 usable returns of each profile
+    duration_s: float
+    candidates: CandidateStore
+    head: Capture  # the first profiles (the start checks)
+
+    @property
+    def n_valid(self) -> int:
+        return int(self.valid_per_profile.sum())
+
+
+def scan_capture(
+    source: CaptureSource,
+    config: VilmaConfig,
+    *,
+    chunk_profiles: int = CHUNK_PROFILES,
+    spill_dir: Path | None = None,
+    progress: Callable[[float, float], None] | None = None,
+) -> CaptureScan:
+    """One pass over the beams, chunk by chunk (see :class:`CaptureScan`)."""
+    from .estimate import channel_distances
+
+    n = source.n_profiles
+    if n < 3:
+        raise InputFileError(source.source, f"{n} profiles; theta needs at least 3")
+    options = observe_options(config.refine)
+    head = source.chunk(0, min(n, 64))
+    steps = beam_steps(head)
+    store = CandidateStore(spill_dir)
+    d_up, d_down, zenith = np.empty(n), np.empty(n), np.empty(n)
+    valid = np.empty(n, np.int32)
+    last_dt = 0.0
+    for a, chunk in iter_chunks(source, chunk_profiles):
+        b = a + chunk.n_profiles
+        d_up[a:b], d_down[a:b] = channel_distances(chunk, config.device)
+        zenith[a:b] = chunk.zenith_t_s()
+        valid[a:b] = chunk.valid.sum(axis=1)
+        store.add(floor_candidates(chunk, options, steps=steps, first_profile=a))
+        last_dt = float(chunk.point_dt_s[-1].max())
+        if progress:
+            progress(b, n)
+    t = source.profile_t_s
+    return CaptureScan(
+        source=source.source, n_profiles=n, n_beams=source.n_beams, d_up_m=d_up, d_down_m=d_down,
+        zenith_t_s=zenith, valid_per_profile=valid, duration_s=float(t[-1] - t[0] + last_dt),
+        candidates=store, head=head,
+    )
+
+
+@dataclass(frozen=True, eq=False)
+class ThetaRun:
+    """theta of one capture: the paper's estimate and the refinement (no cloud yet)."""
+
+    scan: CaptureScan
+    estimate: ThetaEstimate
+    refined: RefineResult
+    start_upright: bool  # theta(0) = 0 was held (the paper's assumption, checked)
+    seconds: dict[str, float]
+
+    @property
+    def theta(self) -> ThetaSeries:
+        return self.refined.theta
+
+
+def refine_source(
+    source: CaptureSource | Capture,
+    config: VilmaConfig,
+    *,
+    initial: ThetaSeries | None = None,
+    spill_dir: Path | None = None,
+    progress: StageProgress | None = None,
+) -> ThetaRun:
+    """The paper's estimate and the CasADi refinement of a capture read chunk by chunk.
+
+    Memory: per-profile arrays and the floor candidates (spilled to ``spill_dir`` when given),
+    never the whole beam grid.
+    """
+    source = as_source(source)
+    seconds: dict[str, float] = {}
+
+    def stage(name: str):
+        return (lambda done, total: progress(name, done, total)) if progress else None
+
+    t0 = time.perf_counter()
+    scan = scan_capture(source, config, spill_dir=spill_dir, progress=stage("scan"))
+    seconds["scan"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    estimate = estimate_from_channels(
+        scan.d_up_m, scan.d_down_m, scan.zenith_t_s, config.device, config.estimate, source=scan.source
+    )
+    guess, upright = _initial_guess(scan, config, estimate)
+    seconds["estimate"] = time.perf_counter() - t0
+    if initial is not None:
+        guess = ThetaSeries(t_s=estimate.theta.t_s, theta_rad=initial.interpolate(estimate.theta.t_s))
+    t0 = time.perf_counter()
+    refined = refine_from_candidates(
+        scan.candidates,
+        guess,
+        config.device,
+        config.refine,
+        source=scan.source,
+        start_t_s=float(source.profile_t_s[0]),
+        start_upright=upright,
+        progress=stage("refine"),
+    )
+    seconds["refine"] = time.perf_counter() - t0
+    return ThetaRun(scan, estimate, refined, upright, seconds)
 
 
 @dataclass(frozen=True, eq=False)
 class RefineRun:
+    """:func:`run_refine`'s result: theta and the cloud, in memory."""
+
     capture: Capture
     estimate: ThetaEstimate
     refined: RefineResult
@@ -43,32 +185,6 @@ class RefineRun:
     def theta(self) -> ThetaSeries:
         return self.refined.theta
 
-    def report(self, config: VilmaConfig) -> dict[str, Any]:
-        refine = self.refined.report()
-        return {
-            "vilma_opt": __version__,
-            "capture": {
-                "source": self.capture.source,
-                "profiles": self.capture.n_profiles,
-                "beams": self.capture.n_beams,
-                "duration_s": self.capture.duration_s,
-                "valid_points": self.capture.n_valid,
-            },
-            "initial_estimate": self.estimate.diagnostics(),
-            "start": "upright: theta(0) = 0 held" if self.start_upright else "detected from the first profiles",
-            "refine": refine,
-            "reconstruct": {"mode": ReconstructMode.PER_POINT.value},
-            "cloud": {
-                "points": len(self.cloud),
-                "filtered": self.filtered is not None,
-                "kept_fraction": self.filtered.kept_fraction if self.filtered else 1.0,
-            },
-            "seconds": self.seconds,
-            "distance_rolled_m": float(
-                config.device.rolling_radius_m * (self.theta.theta_rad[-1] - self.theta.theta_rad[0])
-            ),
-        }
-
 
 def run_refine(
     capture: Capture,
@@ -77,53 +193,40 @@ def run_refine(
     initial: ThetaSeries | None = None,
     progress: StageProgress | None = None,
 ) -> RefineRun:
-    """Estimate (paper), refine, reconstruct per point and filter one capture."""
-    seconds: dict[str, float] = {}
+    """Estimate (paper), refine, reconstruct per point and filter one capture, in memory.
+
+    The same stages as :func:`refine_to_folder` (which streams the cloud to files); tests check
+    that both give the same theta and the same cloud.
+    """
+    run = refine_source(capture, config, initial=initial, progress=progress)
+    seconds = dict(run.seconds)
 
     def stage(name: str):
         return (lambda done, total: progress(name, done, total)) if progress else None
 
     t0 = time.perf_counter()
-    estimate = estimate_theta(capture, config.device, config.estimate, progress=stage("estimate"))
-    guess, upright = _initial_guess(capture, config, estimate)
-    seconds["estimate"] = time.perf_counter() - t0
-    if initial is not None:
-        guess = ThetaSeries(t_s=estimate.theta.t_s, theta_rad=initial.interpolate(estimate.theta.t_s))
-    t0 = time.perf_counter()
-    refined = refine_theta(
-        capture,
-        guess,
-        config.device,
-        config.refine,
-        start_upright=upright,
-        progress=stage("refine"),
-    )
-    seconds["refine"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
     cloud = reconstruct(
         capture,
-        refined.theta,
+        run.theta,
         config.device,
         ReconstructMode.PER_POINT,
-        chunk_profiles=config.reconstruct.chunk_profiles,
+        chunk_profiles=CHUNK_PROFILES,
         progress=stage("reconstruct"),
     )
     seconds["reconstruct"] = time.perf_counter() - t0
     filtered = None
     if config.filter.enabled:
         t0 = time.perf_counter()
-        filtered = filter_cloud(cloud, refined.theta, config.filter, progress=stage("filter"))
+        filtered = filter_cloud(cloud, run.theta, config.filter, progress=stage("filter"))
         cloud = filtered.cloud
         seconds["filter"] = time.perf_counter() - t0
-    return RefineRun(capture, estimate, refined, cloud, filtered, seconds, upright)
+    return RefineRun(capture, run.estimate, run.refined, cloud, filtered, seconds, run.start_upright)
 
 
 _UPRIGHT_START_RAD = 0.15  # a detected start this close to the zenith-up pose is taken as theta(0) = 0
 
 
-def _initial_guess(
-    capture: Capture, config: VilmaConfig, paper: ThetaEstimate
-) -> tuple[ThetaSeries, bool]:
+def _initial_guess(scan: CaptureScan, config: VilmaConfig, paper: ThetaEstimate) -> tuple[ThetaSeries, bool]:
     """The refinement's start and whether to hold theta(0) = 0.
 
     The paper assumes the capture starts zenith up (``estimate.initial_phase = zero``). The
@@ -134,20 +237,22 @@ def _initial_guess(
     """
     if config.estimate.initial_phase is InitialPhase.DETECT:
         return paper.theta, False
-    if _start_tilt_rad(capture, config, paper.theta) <= _UPRIGHT_START_RAD:
+    if _start_tilt_rad(scan.head, config, paper.theta) <= _UPRIGHT_START_RAD:
         return paper.theta, True
     detect_cfg = config.estimate.model_copy(update={"initial_phase": InitialPhase.DETECT})
-    return estimate_theta(capture, config.device, detect_cfg).theta, False
+    detected = estimate_from_channels(
+        scan.d_up_m, scan.d_down_m, scan.zenith_t_s, config.device, detect_cfg, source=scan.source
+    )
+    return detected.theta, False
 
 
-def _start_tilt_rad(capture: Capture, config: VilmaConfig, guess: ThetaSeries) -> float:
+def _start_tilt_rad(head: Capture, config: VilmaConfig, guess: ThetaSeries) -> float:
     """|theta| at the start from the exact floor geometry (not Eq. 6, whose R2 is a rounded
     constant): the median of the first three floor observations (a wheel already rolling turns
     ~0.06 rad per profile, so only the earliest ones describe the start)."""
-    from .refine import observe_options
-    from .refine.observe import floor_candidates, observe_floor
+    from .refine.observe import observe_floor
 
-    head = capture.select_profiles(slice(0, min(capture.n_profiles, 5)))
+    head = head.select_profiles(slice(0, min(head.n_profiles, 5)))
     options = replace(observe_options(config.refine), gate_m=0.3)
     obs = observe_floor(floor_candidates(head, options), guess, config.device, options)
     if len(obs) == 0:
@@ -156,6 +261,153 @@ def _start_tilt_rad(capture: Capture, config: VilmaConfig, guess: ThetaSeries) -
     upright = obs.a_m < 0  # the floor below an upright scanner: Z < -(R0 - R1)
     tilt = np.arccos(np.clip(config.device.rolling_radius_m / np.maximum(rho, 1e-9), -1.0, 1.0))
     return float(np.median(np.where(upright, tilt, np.pi - tilt)[:3]))
+
+
+# -- the cloud, streamed --------------------------------------------------------------------
+
+
+def stream_cloud(
+    source: CaptureSource,
+    theta: ThetaSeries,
+    config: VilmaConfig,
+    writers: list[CloudStreamWriter],
+    *,
+    work_dir: Path | None = None,
+    chunk_profiles: int = CHUNK_PROFILES,
+    progress: Callable[[float, float], None] | None = None,
+) -> dict[str, Any]:
+    """Reconstruct (per point), filter and write the cloud chunk by chunk.
+
+    The sin(theta) score carries from chunk to chunk (:class:`~vilma_opt.filtering.SinThetaStream`);
+    the statistical outlier filter needs every point's neighbours, so the survivors of step one
+    are spilled to ``work_dir`` in spatial tiles and filtered tile by tile
+    (:class:`~vilma_opt.filtering.TiledOutlierFilter`), which equals the untiled filter.
+    """
+    from .filtering import SinThetaStream
+    from .reconstruct import reconstruct_chunk
+
+    fcfg = config.filter
+    sin = SinThetaStream(theta, score=fcfg.sin_score, accept_score=fcfg.sin_accept_score) if (
+        fcfg.enabled and fcfg.sin_theta) else None
+    outlier = _outlier_stage(fcfg, work_dir)
+    counts = {"reconstructed": 0, "after_sin_filter": 0}
+    for a, chunk in iter_chunks(source, chunk_profiles):
+        cloud = reconstruct_chunk(chunk, theta, config.device, ReconstructMode.PER_POINT, first_profile=a)
+        counts["reconstructed"] += len(cloud)
+        if sin is not None:
+            cloud = cloud.select(sin.keep(cloud))
+        counts["after_sin_filter"] += len(cloud)
+        if outlier is not None:
+            outlier.add(cloud)
+        else:
+            for w in writers:
+                w.write(cloud)
+        if progress:
+            progress(a + chunk.n_profiles, source.n_profiles)
+    stats: dict[str, Any] = {}
+    if outlier is not None:
+        for kept in outlier.finish():
+            for w in writers:
+                w.write(kept)
+        stats = outlier.stats()
+    for w in writers:
+        w.close()
+    points = writers[0].points if writers else None
+    return {**counts, "points": points, "outlier_filter": stats}
+
+
+class _InMemoryOutlier:
+    """Step two for clouds that fit in memory (collects the survivors, filters them at once)."""
+
+    def __init__(self, config):
+        self.config = config
+        self.parts: list[Cloud] = []
+        self.result = None
+
+    def add(self, cloud: Cloud) -> None:
+        self.parts.append(cloud)
+
+    def finish(self):
+        from .filtering import statistical_outlier_filter
+
+        cloud = Cloud.concatenate(self.parts) if self.parts else None
+        self.parts = []
+        if cloud is None or len(cloud) <= self.config.outlier_neighbors:
+            if cloud is not None:
+                yield cloud
+            return
+        c = self.config
+        self.result = statistical_outlier_filter(
+            cloud, method=c.outlier_method, neighbors=c.outlier_neighbors,
+            std_multiplier=c.outlier_std_multiplier, beam_window=c.grid_beam_window,
+            profile_window=c.grid_profile_window, cross_beams=c.grid_cross_beams,
+        )
+        yield cloud.select(self.result.keep)
+
+    def stats(self) -> dict[str, Any]:
+        if self.result is None:
+            return {}
+        return {"method": self.result.method.value, "threshold_m": self.result.threshold_m,
+                "kept": int(self.result.keep.sum()), "tiled": False}
+
+
+def _outlier_stage(fcfg, work_dir: Path | None):
+    if not (fcfg.enabled and fcfg.outlier):
+        return None
+    return _InMemoryOutlier(fcfg)
+
+
+def _cloud_origin(theta: ThetaSeries, device) -> np.ndarray:
+    """A point of the cloud's region known before the cloud (the LAS offsets): the start pose."""
+    traj = trajectory_from_theta(ThetaSeries(t_s=theta.t_s[:1], theta_rad=theta.theta_rad[:1]), device)
+    return traj.positions_xyz[0] - device.max_range_m
+
+
+def refine_to_folder(
+    source: CaptureSource | Capture,
+    stage: StagedOutputDir,
+    config: VilmaConfig,
+    *,
+    initial: ThetaSeries | None = None,
+    progress: StageProgress | None = None,
+    read_s: float = 0.0,
+) -> tuple[ThetaRun, dict[str, Any]]:
+    """Refine a capture and stream every output into ``stage`` (published by the caller's
+    context manager only if this returns). Returns theta and the report (also report.json)."""
+    source = as_source(source)
+    work = stage.path("report.json").parent / ".work"  # inside the staging folder, never published
+    work.mkdir(exist_ok=True)
+    spill = None if isinstance(source, MemorySource) else work
+    run = refine_source(source, config, initial=initial, spill_dir=spill, progress=progress)
+    seconds = {"read": read_s, **run.seconds} if read_s else dict(run.seconds)
+    t0 = time.perf_counter()
+    write_theta(stage.path("theta.csv"), run.theta)
+    write_theta(stage.path("theta_paper.csv"), run.estimate.theta)
+    write_trajectory(stage.path("trajectory.tum"), trajectory_from_theta(run.theta, config.device))
+    sigma = run.theta.sigma_rad
+    if sigma is not None:
+        np.savetxt(stage.path("theta_sigma.csv"), np.column_stack([run.theta.t_s, sigma]),
+                   fmt=("%.9f", "%.9f"), delimiter=",", header="t,sigma", comments="")
+    origin = _cloud_origin(run.theta, config.device)
+    writers: list[CloudStreamWriter] = []
+    try:
+        for fmt in config.output.cloud_formats:
+            writers.append(CloudStreamWriter(stage.path(f"cloud.{fmt.value}"), origin_xyz=origin,
+                                             las_scale_m=config.output.las_scale_m))
+        cloud = stream_cloud(
+            source, run.theta, config, writers, work_dir=work,
+            progress=(lambda d, t: progress("cloud", d, t)) if progress else None,
+        )
+    except BaseException:
+        for w in writers:
+            w.abort()
+        raise
+    seconds["cloud"] = time.perf_counter() - t0
+    report = _report(run, config, cloud, seconds)
+    stage.path("report.json").write_text(json.dumps(report, indent=2, default=_json_default) + "\n")
+    stage.path("config.toml").write_text(config_to_toml(config))
+    shutil.rmtree(work, ignore_errors=True)
+    return run, report
 
 
 def refine_file(
@@ -168,47 +420,48 @@ def refine_file(
 ) -> dict[str, Any]:
     """``vilma-opt refine`` as a library call: read, refine, write all outputs into ``out_dir``.
 
+    Native ``.npz`` captures are read chunk by chunk (any length); other formats are read whole.
     Outputs are staged and published together only when every stage succeeded (a failed or
     killed run leaves the folder as it was). Returns the report written to report.json.
     """
-    from .io import read_capture
-
     with StagedOutputDir(out_dir) as stage:
         t0 = time.perf_counter()
-        capture = read_capture(capture_path, config)
-        read_s = time.perf_counter() - t0
-        run = run_refine(capture, config, initial=initial, progress=progress)
-        run.seconds["read"] = read_s
-        write_refine_outputs(run, stage, config)
-        report = json.loads(stage.path("report.json").read_text())
+        source = open_source(capture_path, config)
+        _, report = refine_to_folder(
+            source, stage, config, initial=initial, progress=progress, read_s=time.perf_counter() - t0
+        )
     return report
 
 
-def write_refine_outputs(run: RefineRun, out: StagedOutputDir, config: VilmaConfig) -> dict[str, float]:
-    """theta.csv, theta_paper.csv, trajectory.tum, cloud files, report.json, config.toml."""
-    seconds: dict[str, float] = {}
-    t0 = time.perf_counter()
-    write_theta(out.path("theta.csv"), run.theta)
-    write_theta(out.path("theta_paper.csv"), run.estimate.theta)
-    write_trajectory(out.path("trajectory.tum"), trajectory_from_theta(run.theta, config.device))
-    for fmt in config.output.cloud_formats:
-        write_cloud(out.path(f"cloud.{fmt.value}"), run.cloud, config.output)
-    seconds["write"] = time.perf_counter() - t0
-    sigma = run.theta.sigma_rad
-    if sigma is not None:
-        np.savetxt(
-            out.path("theta_sigma.csv"),
-            np.column_stack([run.theta.t_s, sigma]),
-            fmt=("%.9f", "%.9f"),
-            delimiter=",",
-            header="t,sigma",
-            comments="",
-        )
-    report = run.report(config)
-    report["seconds"] = {**report["seconds"], **seconds}
-    out.path("report.json").write_text(json.dumps(report, indent=2, default=_json_default) + "\n")
-    out.path("config.toml").write_text(config_to_toml(config))
-    return seconds
+def _report(run: ThetaRun, config: VilmaConfig, cloud: dict[str, Any], seconds: dict[str, float]) -> dict[str, Any]:
+    scan = run.scan
+    no_returns = scan.valid_per_profile == 0
+    return {
+        "vilma_opt": __version__,
+        "capture": {
+            "source": scan.source,
+            "profiles": scan.n_profiles,
+            "beams": scan.n_beams,
+            "duration_s": scan.duration_s,
+            "valid_points": scan.n_valid,
+            "profiles_without_returns": int(no_returns.sum()),
+        },
+        "initial_estimate": run.estimate.diagnostics(),
+        "start": "upright: theta(0) = 0 held" if run.start_upright else "detected from the first profiles",
+        "refine": run.refined.report(),
+        "reconstruct": {"mode": ReconstructMode.PER_POINT.value},
+        "cloud": {
+            **cloud,
+            "filtered": bool(config.filter.enabled),
+            "kept_fraction": (cloud["points"] / cloud["reconstructed"]) if cloud.get("reconstructed") else 0.0,
+            "formats": [f.value for f in config.output.cloud_formats],
+        },
+        "floor_candidates": {"count": scan.candidates.n_candidates, "spilled": scan.candidates.spill_dir is not None},
+        "seconds": seconds,
+        "distance_rolled_m": float(
+            config.device.rolling_radius_m * (run.theta.theta_rad[-1] - run.theta.theta_rad[0])
+        ),
+    }
 
 
 def _json_default(value: Any) -> Any:

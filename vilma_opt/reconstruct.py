@@ -67,6 +67,20 @@ def reconstruct(
     return Cloud.concatenate(parts)
 
 
+def reconstruct_chunk(
+    chunk: Capture,
+    theta: ThetaSeries,
+    device: DeviceConfig,
+    mode: ReconstructMode = ReconstructMode.PAPER,
+    *,
+    first_profile: int = 0,
+) -> Cloud:
+    """:func:`reconstruct` of one chunk of a longer capture whose first profile has index
+    ``first_profile`` in the whole (the cloud's profile indices are the whole capture's)."""
+    mode = ReconstructMode(mode)
+    return _chunk(chunk, theta, device, mode, chunk.zenith_t_s(), 0, chunk.n_profiles, first_profile)
+
+
 def _chunk(
     capture: Capture,
     theta: ThetaSeries,
@@ -75,6 +89,7 @@ def _chunk(
     zenith_t: np.ndarray,
     a: int,
     b: int,
+    index_offset: int = 0,
 ) -> Cloud:
     valid = capture.valid[a:b]
     rows, cols = np.nonzero(valid)
@@ -90,7 +105,7 @@ def _chunk(
         points_xyz=points,
         t_s=t,
         intensity=capture.intensity[a:b][valid],
-        profile_index=rows.astype(np.int64) + a,
+        profile_index=rows.astype(np.int64) + a + index_offset,
         beam_index=cols.astype(np.int32),
     )
 

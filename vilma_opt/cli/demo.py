@@ -30,7 +30,7 @@ def demo_command(
 
     from ..io import write_capture, write_theta
     from ..io.atomic import StagedOutputDir
-    from ..pipeline import run_refine, write_refine_outputs
+    from ..pipeline import refine_to_folder
     from ..simulate import simulate
 
     overrides = [*(set_ or []), f"simulate.scene={scene!r}", f"simulate.duration_s={duration}",
@@ -43,8 +43,7 @@ def demo_command(
         write_theta(stage.path("truth_theta_floor.csv"), sim.theta_floor_truth)
         write_theta(stage.path("truth_theta.csv"), sim.theta_truth)
     with StagedOutputDir(out / "refine") as stage, progress("refining") as update:
-        run = run_refine(sim.capture, cfg, progress=lambda name, d, t: update(d, t))
-        write_refine_outputs(run, stage, cfg)
+        run, written = refine_to_folder(sim.capture, stage, cfg, progress=lambda name, d, t: update(d, t))
 
     truth = sim.theta_floor_truth
 
@@ -60,7 +59,7 @@ def demo_command(
             ("paper's estimate vs truth", errors(run.estimate.theta)),
             ("refined vs truth", errors(run.theta)),
             ("solver", f"{report['solver']}: {report['status']} ({run.refined.seconds['solve']:.2f} s)"),
-            ("cloud", f"{len(run.cloud):,} points in {out / 'refine'}"),
+            ("cloud", f"{written['cloud']['points']:,} points in {out / 'refine'}"),
             ("next", f"vilma-opt info {out / 'refine' / 'cloud.laz'}"),
         ],
     )

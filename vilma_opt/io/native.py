@@ -41,7 +41,11 @@ def write_native_capture(path: Path, capture: Capture) -> None:
     )
     with atomic_path(path) as tmp:
         with open(tmp, "wb") as fh:
-            np.savez(fh, header=np.array(header), **{name: getattr(capture, name) for name in _ARRAYS})
+            np.savez(
+                fh,
+                header=np.array(header),
+                **{name: np.ascontiguousarray(getattr(capture, name)) for name in _ARRAYS},
+            )
 
 
 def read_native_capture(path: Path) -> Capture:

@@ -26,7 +26,14 @@ from ..config import DataLoss, DeviceConfig, JerkLoss, RefineConfig, RefineSolve
 from ..errors import InputFileError
 from ..model import Capture, ThetaSeries
 from ..estimate import true_runs
-from .observe import FloorObservations, ObserveOptions, floor_candidates, observe_floor
+from .observe import (
+    CandidateStore,
+    FloorObservations,
+    ObserveOptions,
+    beam_steps,
+    floor_candidates,
+    observe_all,
+)
 from .problem import Loss, Problem, banded_to_sparse, irls_weight
 from .solvers import Solution, SolverOptions, solve_gauss_newton, solve_reference
 
@@ -141,16 +148,61 @@ def refine_theta(
     the start of the first profile is then held to 0 within ``config.start_anchor_sigma_rad``.
     """
     config = config or RefineConfig()
+    t0 = time.perf_counter()
+    store = collect_candidates(capture, config)
+    return refine_from_candidates(
+        store,
+        initial,
+        device,
+        config,
+        source=capture.source,
+        start_t_s=float(capture.profile_t_s[0]),
+        start_upright=start_upright,
+        progress=progress,
+        observe_s=time.perf_counter() - t0,
+    )
+
+
+def collect_candidates(
+    capture: Capture, config: RefineConfig, *, chunk_profiles: int = 2048
+) -> CandidateStore:
+    """The floor candidates of an in-memory capture, chunk by chunk (as the streaming pipeline
+    collects them)."""
+    from ..source import MemorySource, iter_chunks
+
+    options = observe_options(config)
+    steps = beam_steps(capture)
+    store = CandidateStore()
+    for a, chunk in iter_chunks(MemorySource(capture), chunk_profiles):
+        store.add(floor_candidates(chunk, options, steps=steps, first_profile=a))
+    return store
+
+
+def refine_from_candidates(
+    store: CandidateStore,
+    initial: ThetaSeries,
+    device: DeviceConfig,
+    config: RefineConfig | None = None,
+    *,
+    source: str = "<memory>",
+    start_t_s: float | None = None,
+    start_upright: bool = False,
+    progress: ProgressFn | None = None,
+    observe_s: float = 0.0,
+) -> RefineResult:
+    """:func:`refine_theta` from a capture's floor candidates (see :class:`CandidateStore`):
+    the beams are not needed again, so a capture of any length refines in bounded memory.
+
+    ``start_t_s``: the first profile's start (the instant the upright anchor holds).
+    """
+    config = config or RefineConfig()
+    tau = initial.t_s
     anchor = None
     if start_upright and config.start_anchor_sigma_rad > 0:
-        anchor = (float(capture.profile_t_s[0]), 0.0, config.start_anchor_sigma_rad)
-    tau = initial.t_s
+        anchor = (float(tau[0] if start_t_s is None else start_t_s), 0.0, config.start_anchor_sigma_rad)
     if tau.size < 8:
-        raise InputFileError(capture.source, f"{tau.size} profiles; refine needs at least 8")
-    seconds = {"observe": 0.0, "solve": 0.0, "uncertainty": 0.0}
-    t0 = time.perf_counter()
-    candidates = floor_candidates(capture, observe_options(config))
-    seconds["observe"] += time.perf_counter() - t0
+        raise InputFileError(source, f"{tau.size} profiles; refine needs at least 8")
+    seconds = {"observe": observe_s, "solve": 0.0, "uncertainty": 0.0}
     guess = initial
     history: list[dict[str, Any]] = []
     total_steps = config.outer_iterations + 1
@@ -169,11 +221,11 @@ def refine_theta(
             }
         )
         t0 = time.perf_counter()
-        obs = observe_floor(candidates, guess, device, observe_options(config, refined=outer >= 2))
+        obs = observe_all(store, guess, device, observe_options(config, refined=outer >= 2))
         seconds["observe"] += time.perf_counter() - t0
         if len(obs) < 4:
             raise InputFileError(
-                capture.source,
+                source,
                 f"only {len(obs)} profile halves show a floor; refine needs the floor in view "
                 "(check the device geometry, or refine.floor_gate_m / max_floor_range_m)",
             )
@@ -191,7 +243,7 @@ def refine_theta(
     turns = (solution.theta_rad[-1] - solution.theta_rad[0]) / (2 * np.pi)
     if turns < config.min_turns:
         raise InputFileError(
-            capture.source,
+            source,
             f"the wheel turns only {turns:.2f} times in this capture; refine needs at least "
             f"{config.min_turns:g} (refine.min_turns)",
         )
@@ -200,7 +252,7 @@ def refine_theta(
     sigma, weights = _uncertainty(problem, solution.theta_rad)
     pushes = _jerk_events(problem, solution.theta_rad)
     seconds["uncertainty"] = time.perf_counter() - t0
-    _check_not_backwards(capture, problem, solution.theta_rad, config)
+    _check_not_backwards(source, problem, solution.theta_rad, config)
     return RefineResult(
         theta=ThetaSeries(t_s=tau, theta_rad=solution.theta_rad, sigma_rad=sigma),
         solution=solution,
@@ -323,7 +375,7 @@ def _uncertainty(problem: Problem, theta: np.ndarray, *, block: int = 256, margi
     return np.sqrt(np.maximum(diag, 0.0) * max(chi2, 1.0)), wd
 
 
-def _check_not_backwards(capture: Capture, problem: Problem, theta: np.ndarray, config: RefineConfig) -> None:
+def _check_not_backwards(source: str, problem: Problem, theta: np.ndarray, config: RefineConfig) -> None:
     """A wheel held still by the monotonic constraint while its floor data move says 'backwards'."""
     if config.allow_backwards:
         return
@@ -338,7 +390,7 @@ def _check_not_backwards(capture: Capture, problem: Problem, theta: np.ndarray, 
         # A real stop fits the floor; rolling back under a flat theta does not.
         if np.median(np.abs(r[inside])) > 3 * problem.data_delta:
             raise InputFileError(
-                capture.source,
+                source,
                 f"the wheel rolls backwards between {a:.2f} s and {b:.2f} s (the floor data "
                 "disagree with a stopped wheel there); set refine.allow_backwards = true to solve it",
             )

@@ -22,7 +22,9 @@ the selection with the refined theta.
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -54,6 +56,12 @@ class FloorObservations:
 
     def select(self, mask: np.ndarray) -> FloorObservations:
         return FloorObservations(**{k: getattr(self, k)[mask] for k in self.__dataclass_fields__})
+
+    @staticmethod
+    def concatenate(parts: list[FloorObservations]) -> FloorObservations:
+        return FloorObservations(
+            **{k: np.concatenate([getattr(p, k) for p in parts]) for k in FloorObservations.__dataclass_fields__}
+        )
 
 
 @dataclass(frozen=True)
@@ -92,13 +100,30 @@ class FloorCandidates:
         return int(self.t_s.size)
 
 
-def floor_candidates(capture: Capture, options: ObserveOptions) -> FloorCandidates:
-    """Every valid return within ``max_floor_range_m`` and what its floor test needs."""
-    head = capture.angle_rad[: min(64, capture.n_profiles)]
-    step = _beam_step(head, degrees=2.0)
+def beam_steps(head: Capture) -> tuple[int, int]:
+    """(step, stride) of the floor test from a capture's first profiles: neighbours +-2 deg
+    away, and candidate centres thinned to one per 0.28 deg (see :func:`floor_candidates`)."""
+    angles = head.angle_rad[: min(64, head.n_profiles)]
+    stride = _beam_step(angles, degrees=0.28)
+    return _beam_step(angles, degrees=2.0), stride if stride > 2 else 1
+
+
+def floor_candidates(
+    capture: Capture,
+    options: ObserveOptions,
+    *,
+    steps: tuple[int, int] | None = None,
+    first_profile: int = 0,
+) -> FloorCandidates:
+    """Every valid return within ``max_floor_range_m`` and what its floor test needs.
+
+    ``capture`` may be one chunk of a longer capture: ``first_profile`` is its first profile's
+    index in the whole, and ``steps`` (:func:`beam_steps` of the whole capture's head) keeps the
+    test the same in every chunk.
+    """
     # Floor points closer than 0.28 deg (1067 beams over 300 deg) add nothing once the floor's
     # own flatness dominates the error of a profile half; a Faro's 8534 beams are thinned 8:1.
-    stride = _beam_step(head, degrees=0.28) if _beam_step(head, degrees=0.28) > 2 else 1
+    step, stride = steps or beam_steps(capture)
     noise = 3.0 * np.sqrt(2.0) * options.range_noise_m
     parts = []
     for start in range(0, capture.n_profiles, options.chunk_profiles):
@@ -119,7 +144,7 @@ def floor_candidates(capture: Capture, options: ObserveOptions) -> FloorCandidat
             straight = np.abs(zn - zp) < 0.5 * ds + noise  # False where a neighbour is missing
         parts.append(
             FloorCandidates(
-                profile=p + start, right=a[p, b] >= 0, t_s=t[p, b], z_m=z[p, b],
+                profile=p + start + first_profile, right=a[p, b] >= 0, t_s=t[p, b], z_m=z[p, b],
                 t_prev_s=t[p, b - step], t_next_s=t[p, b + step], z_prev_m=zp, z_next_m=zn,
                 ds_m=np.where(np.isfinite(ds), ds, np.inf), straight=straight,
                 order=np.zeros(0, np.int64),
@@ -129,11 +154,58 @@ def floor_candidates(capture: Capture, options: ObserveOptions) -> FloorCandidat
     merged = {k: np.concatenate([getattr(c, k) for c in parts]) for k in fields}
     # Within one profile half theta hardly changes, so a floor height is monotone in Z there:
     # sorting by (half, Z) once gives every pass its per-half quantiles without a sort.
-    seg = 2 * merged["profile"] + merged["right"]
+    seg = 2 * (merged["profile"] - first_profile) + merged["right"]
     z = merged["z_m"]
     span = (np.nanmax(z) - np.nanmin(z)) * (1 + 1e-9) if z.size else 1.0
     merged["order"] = np.argsort(seg + (z - np.nanmin(z if z.size else [0.0])) / (span or 1.0), kind="stable")
     return FloorCandidates(**merged)
+
+
+class CandidateStore:
+    """The floor candidates of a whole capture, chunk by chunk: in memory, or spilled to
+    ``spill_dir`` (one uncompressed ``.npz`` per chunk) when the capture does not fit in memory.
+
+    Candidates do not depend on theta, so they are extracted in one pass over the capture and
+    every refinement pass re-reads them instead of the beams.
+    """
+
+    def __init__(self, spill_dir: Path | None = None):
+        self.spill_dir = spill_dir
+        self._parts: list[FloorCandidates | Path] = []
+        self.n_candidates = 0
+        self.nbytes = 0
+
+    def add(self, candidates: FloorCandidates) -> None:
+        self.n_candidates += len(candidates)
+        self.nbytes += sum(getattr(candidates, k).nbytes for k in FloorCandidates.__dataclass_fields__)
+        if self.spill_dir is None:
+            self._parts.append(candidates)
+            return
+        path = self.spill_dir / f"floor_candidates_{len(self._parts):06d}.npz"
+        with open(path, "wb") as fh:
+            np.savez(fh, **{k: getattr(candidates, k) for k in FloorCandidates.__dataclass_fields__})
+        self._parts.append(path)
+
+    def __len__(self) -> int:
+        return len(self._parts)
+
+    def __iter__(self) -> Iterator[FloorCandidates]:
+        for part in self._parts:
+            if isinstance(part, FloorCandidates):
+                yield part
+            else:
+                with np.load(part) as npz:
+                    yield FloorCandidates(**{k: npz[k] for k in FloorCandidates.__dataclass_fields__})
+
+
+def observe_all(
+    store: CandidateStore, theta: ThetaSeries, device: DeviceConfig, opt: ObserveOptions
+) -> FloorObservations:
+    """:func:`observe_floor` over every chunk of ``store``, in profile order."""
+    parts = [observe_floor(c, theta, device, opt) for c in store]
+    return FloorObservations.concatenate(parts) if parts else observe_floor(
+        _NO_CANDIDATES, theta, device, opt
+    )
 
 
 def observe_floor(
@@ -160,7 +232,7 @@ def observe_floor(
         below = c.z_m * np.cos(th) < -0.05  # the floor is below the sensor, the ceiling above
         keep = flat & below & (np.abs(h) < opt.gate_m)
     idx = c.order[keep[c.order]]  # kept candidates, sorted by (half, Z)
-    seg = 2 * c.profile[idx] + c.right[idx]  # two halves per profile
+    seg = 2 * c.profile[idx] + c.right[idx]  # two halves per profile (sorted like ``order``)
     tt, th, u, h = c.t_s[idx], th[idx], offset + c.z_m[idx], h[idx]
     starts = np.flatnonzero(np.r_[True, seg[1:] != seg[:-1]]) if seg.size else np.zeros(0, int)
     counts = np.diff(np.r_[starts, seg.size])
@@ -204,3 +276,9 @@ def _beam_step(angles: np.ndarray, *, degrees: float) -> int:
     if not np.isfinite(spacing) or spacing <= 0:
         return 2
     return int(max(2, round(np.radians(degrees) / spacing)))
+
+
+_NO_CANDIDATES = FloorCandidates(
+    **{k: np.zeros(0, np.int64 if k in ("profile", "order") else bool if k in ("right", "straight") else np.float64)
+       for k in FloorCandidates.__dataclass_fields__}
+)
