@@ -163,8 +163,14 @@ def analytic_capture(
     instantaneous: bool = False,
     seed: int = 0,
     chunk_profiles: int = 256,
+    profiles: slice | None = None,
 ) -> AnalyticCapture:
-    """Trace every beam of ``duration_s`` of rolling; ``instantaneous`` records a profile at once."""
+    """Trace every beam of ``duration_s`` of rolling; ``instantaneous`` records a profile at once.
+
+    ``profiles``: only these profiles of the capture (a window, for captures generated chunk by
+    chunk); their noise then depends only on ``seed`` and each profile's index, so any split into
+    windows gives the same beams.
+    """
     device = device or small_device()
     corridor = corridor or Corridor()
     rate, n = device.profile_rate_hz, device.beams_per_profile
@@ -176,6 +182,10 @@ def analytic_capture(
         else np.arange(n) * (device.field_of_view_deg / 360) / (rate * n)
     )
     profile_t = np.arange(round(duration_s * rate)) / rate
+    rows = np.arange(profile_t.size)
+    if profiles is not None:
+        rows = rows[profiles]
+        profile_t = profile_t[profiles]
     rng = np.random.default_rng(seed)
     r0, off = device.rolling_radius_m, device.sensor_offset_m
     planes = corridor.planes()
@@ -183,31 +193,29 @@ def analytic_capture(
     for start in range(0, profile_t.size, chunk_profiles):
         t = profile_t[start : start + chunk_profiles, None] + dt[None, :]
         th = motion.theta(t)
-        sensor = np.stack(
-            [
-                np.full_like(th, corridor.sensor_x_m),
-                r0 * th + off * np.sin(th),
-                r0 + off * np.cos(th),
-            ],
-            -1,
-        )
+        sin_th, cos_th = np.sin(th), np.cos(th)
+        # sensor position and beam direction by component (no (P, B, 3) stacks: this generator
+        # also feeds the hour-long streaming benchmark)
+        sx, sy, sz = corridor.sensor_x_m, r0 * th + off * sin_th, r0 + off * cos_th
         sa, ca = np.sin(angles)[None, :], np.cos(angles)[None, :]
-        u = np.stack([np.broadcast_to(sa, th.shape), ca * np.sin(th), ca * np.cos(th)], -1)
+        ux, uy, uz = sa, ca * sin_th, ca * cos_th
         best = np.full(th.shape, np.inf)
         best_i = np.zeros(th.shape, np.float32)
         for normal, c, value in planes:
-            nu = u @ normal
+            nx, ny, nz = (float(v) for v in normal)
+            nu = nx * ux + ny * uy + nz * uz
             with np.errstate(divide="ignore", invalid="ignore"):
-                dist = (c - sensor @ normal) / nu
-            dist = np.where((dist > 0) & np.isfinite(dist), dist, np.inf)
-            closer = dist < best
+                dist = (c - (nx * sx + ny * sy + nz * sz)) / nu
+            closer = (dist > 0) & (dist < best)
             best = np.where(closer, dist, best)
             best_i = np.where(closer, np.float32(value), best_i)
         ranges.append(best)
         intens.append(best_i)
         thetas.append(th)
     r = np.concatenate(ranges)
-    if noise_m > 0:
+    if noise_m > 0 and profiles is not None:
+        r = r + np.stack([np.random.default_rng([seed, k]).normal(0.0, noise_m, n) for k in rows])
+    elif noise_m > 0:
         r = r + rng.normal(0.0, noise_m, r.shape)
     valid = np.isfinite(r) & (r >= device.min_range_m) & (r <= device.max_range_m)
     shape = r.shape

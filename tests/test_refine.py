@@ -211,3 +211,38 @@ def test_pipeline_handles_a_start_in_any_orientation():
         e = _errors(run.theta, ac)
         assert run.start_upright is (theta0 == 0.0)
         assert _rms(e) <= 2e-3 and _p95(e) <= 5e-3, (theta0, _rms(e), _p95(e))
+
+
+def test_a_stop_with_no_floor_in_view_is_bridged_and_reported_weak():
+    """The wheel rests for 2 s with the scan plane horizontal (theta = 2.5 pi): no floor in view.
+    The model bridges the stretch, the report lists it as without floor and weak, and the
+    stated uncertainty there covers the real error."""
+    w = 2 * math.pi
+    base = Motion(knots=((0.0, w), (1.5, w), (2.0, 0.0), (4.0, 0.0), (4.4, w), (6.0, w)))
+    stop = float(base.theta(np.array([3.0]))[0])
+    motion = Motion(knots=base.knots, theta0_rad=2.5 * math.pi - stop)  # rest at 2.5 pi
+    ac = analytic_capture(motion, 6.0, device=DEVICE, noise_m=0.002, seed=11)
+    cap = ac.capture
+    guess = ThetaSeries(cap.zenith_t_s(), ac.truth_at(cap.zenith_t_s()) + 0.02)
+    result = refine_theta(cap, guess, DEVICE)
+    report = result.report(0.005)
+    t = result.theta.t_s
+    rest = (t > 2.0) & (t < 4.0)
+    away = (t < 1.6) | (t > 4.3)  # the floor in view, away from the approach and the restart
+    assert any(a <= 2.0 and b >= 3.9 for a, b in report["no_floor_intervals_s"]), report["no_floor_intervals_s"]
+    assert any(a <= 2.0 and b >= 3.9 for a, b in report["weak_intervals_s"]), report["weak_intervals_s"]
+    sigma = result.theta.sigma_rad
+    assert np.median(sigma[rest]) > 100 * np.median(sigma[away])
+    err = _errors(result.theta, ac)
+    assert np.all(np.abs(err) < 3 * sigma + 1e-3)  # the stated uncertainty covers the error
+    assert _rms(err[away]) <= 1.5e-3 and np.abs(err[rest]).max() < 0.05
+
+
+def test_start_anchor_counts_in_the_uncertainty():
+    """theta(0) = 0 held by the anchor: the first profile's sigma reflects it (it did not once)."""
+    ac = analytic_capture(pushed_motion(), 4.0, device=DEVICE, noise_m=0.002, seed=12)
+    cap = ac.capture
+    guess = ThetaSeries(cap.zenith_t_s(), ac.truth_at(cap.zenith_t_s()))
+    free = refine_theta(cap, guess, DEVICE).theta.sigma_rad
+    held = refine_theta(cap, guess, DEVICE, start_upright=True).theta.sigma_rad
+    assert held[0] < free[0] / 4

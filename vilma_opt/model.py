@@ -216,10 +216,11 @@ class ThetaSeries:
         if self.t_s.size >= 2:
             slope0 = (self.theta_rad[1] - self.theta_rad[0]) / (self.t_s[1] - self.t_s[0])
             slope1 = (self.theta_rad[-1] - self.theta_rad[-2]) / (self.t_s[-1] - self.t_s[-2])
-            theta = np.where(t < self.t_s[0], self.theta_rad[0] + slope0 * (t - self.t_s[0]), theta)
-            theta = np.where(
-                t > self.t_s[-1], self.theta_rad[-1] + slope1 * (t - self.t_s[-1]), theta
-            )
+            before, after = t < self.t_s[0], t > self.t_s[-1]
+            if before.any():  # (most calls lie inside: skip the full-size temporaries)
+                theta = np.where(before, self.theta_rad[0] + slope0 * (t - self.t_s[0]), theta)
+            if after.any():
+                theta = np.where(after, self.theta_rad[-1] + slope1 * (t - self.t_s[-1]), theta)
         return theta
 
 

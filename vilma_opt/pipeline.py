@@ -43,6 +43,7 @@ from .refine.observe import CandidateStore, beam_steps, floor_candidates
 from .source import CaptureSource, MemorySource, as_source, iter_chunks, open_source
 
 StageProgress = Callable[[str, float, float], None]
+ExtraOutputs = Callable[[StagedOutputDir, "ThetaRun", dict], None]
 
 CHUNK_PROFILES = 512  # profiles per chunk of the streaming passes (~4.4 M beams at full resolution)
 
@@ -371,9 +372,13 @@ def refine_to_folder(
     initial: ThetaSeries | None = None,
     progress: StageProgress | None = None,
     read_s: float = 0.0,
+    extra_outputs: ExtraOutputs | None = None,
 ) -> tuple[ThetaRun, dict[str, Any]]:
     """Refine a capture and stream every output into ``stage`` (published by the caller's
-    context manager only if this returns). Returns theta and the report (also report.json)."""
+    context manager only if this returns). Returns theta and the report (also report.json).
+
+    ``extra_outputs(stage, run, report)`` may add files (the CLI's plots) before publishing.
+    """
     source = as_source(source)
     work = stage.path("report.json").parent / ".work"  # inside the staging folder, never published
     work.mkdir(exist_ok=True)
@@ -407,6 +412,8 @@ def refine_to_folder(
     stage.path("report.json").write_text(json.dumps(report, indent=2, default=_json_default) + "\n")
     stage.path("config.toml").write_text(config_to_toml(config))
     shutil.rmtree(work, ignore_errors=True)
+    if extra_outputs is not None:
+        extra_outputs(stage, run, report)
     return run, report
 
 
@@ -417,6 +424,7 @@ def refine_file(
     *,
     initial: ThetaSeries | None = None,
     progress: StageProgress | None = None,
+    extra_outputs: ExtraOutputs | None = None,
 ) -> dict[str, Any]:
     """``vilma-opt refine`` as a library call: read, refine, write all outputs into ``out_dir``.
 
@@ -428,7 +436,8 @@ def refine_file(
         t0 = time.perf_counter()
         source = open_source(capture_path, config)
         _, report = refine_to_folder(
-            source, stage, config, initial=initial, progress=progress, read_s=time.perf_counter() - t0
+            source, stage, config, initial=initial, progress=progress, read_s=time.perf_counter() - t0,
+            extra_outputs=extra_outputs,
         )
     return report
 
@@ -448,7 +457,7 @@ def _report(run: ThetaRun, config: VilmaConfig, cloud: dict[str, Any], seconds: 
         },
         "initial_estimate": run.estimate.diagnostics(),
         "start": "upright: theta(0) = 0 held" if run.start_upright else "detected from the first profiles",
-        "refine": run.refined.report(),
+        "refine": run.refined.report(config.refine.weak_sigma_rad),
         "reconstruct": {"mode": ReconstructMode.PER_POINT.value},
         "cloud": {
             **cloud,

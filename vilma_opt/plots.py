@@ -233,3 +233,36 @@ def plot_trajectories(path: Path, trajectories: dict, comparison: TrajectoryComp
     ax2.grid(alpha=0.3)
     fig.tight_layout()
     return _save(fig, path)
+
+
+def plot_refine(path: Path, theta, paper_theta, report: dict) -> Path:
+    """Where the refinement is strong or weak, along the capture: the angular speed (refined
+    and the paper's estimate) and theta's standard deviation, with the stretches without floor
+    and the weak ones shaded and the pushes marked."""
+    plt = _plt()
+    fig, (ax, ax2) = plt.subplots(2, 1, figsize=(11, 6.5), sharex=True, gridspec_kw={"height_ratios": [3, 2]})
+    ref = report["refine"]
+    for name, s, style in (("paper's estimate", paper_theta, dict(color="0.6", lw=0.8)),
+                           ("refined", theta, dict(color="C0", lw=1.0))):
+        if s.t_s.size > 1:
+            ax.plot(s.t_s, np.gradient(s.theta_rad, s.t_s), label=name, **style)
+    for t in ref.get("jerk_event_times_s", []):
+        ax.axvline(t, color="C3", lw=0.6, alpha=0.5)
+    ax.set_ylabel("d theta / dt (rad/s)")
+    ax.set_title(f"{report['capture']['source']}: {ref['turns']:.1f} turns; red lines: pushes / knocks "
+                 f"({ref['jerk_events']})", fontsize=9)
+    ax.legend(fontsize=8, loc="upper right")
+    ax.grid(alpha=0.3)
+    if theta.sigma_rad is not None:
+        ax2.semilogy(theta.t_s, 1e3 * np.maximum(theta.sigma_rad, 1e-6), color="C0", lw=0.8, label="theta sigma")
+    ax2.axhline(1e3 * ref["weak_sigma_rad"], color="C3", ls="--", lw=0.8, label="weak above")
+    for i, (a, b) in enumerate(ref["no_floor_intervals_s"]):
+        ax2.axvspan(a, b, color="0.8", lw=0, label="no floor in view" if i == 0 else None)
+    for i, (a, b) in enumerate(ref["weak_intervals_s"]):
+        ax2.axvspan(a, b, color="C3", alpha=0.15, lw=0, label="weak" if i == 0 else None)
+    ax2.set_ylabel("sigma (mrad)")
+    ax2.set_xlabel("t (s)")
+    ax2.legend(fontsize=8, loc="upper right")
+    ax2.grid(alpha=0.3, which="both")
+    fig.tight_layout()
+    return _save(fig, path)

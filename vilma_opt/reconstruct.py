@@ -36,10 +36,24 @@ def sensor_position_yz(
 def sensor_to_world(
     x_m: np.ndarray, z_m: np.ndarray, theta_rad: np.ndarray, device: DeviceConfig
 ) -> np.ndarray:
-    """Eq. 8 for arrays of sensor-frame (X, Z) and their theta: (..., 3) world points."""
-    y0, z0 = sensor_position_yz(theta_rad, device)
-    s, c = np.sin(theta_rad), np.cos(theta_rad)
-    return np.stack([x_m, y0 + s * z_m, z0 + c * z_m], axis=-1)
+    """Eq. 8 for arrays of sensor-frame (X, Z) and their theta: (..., 3) world points.
+
+    The same arithmetic as :func:`sensor_position_yz` plus the rotation, with each sine and
+    cosine computed once and written straight into the output (this runs on every beam).
+    """
+    r0, offset = device.rolling_radius_m, device.sensor_offset_m
+    th = np.asarray(theta_rad, dtype=np.float64)
+    x_m, z_m = np.asarray(x_m, dtype=np.float64), np.asarray(z_m, dtype=np.float64)
+    out = np.empty(np.broadcast_shapes(x_m.shape, z_m.shape, th.shape) + (3,))
+    s, c = np.sin(th), np.cos(th)
+    out[..., 0] = x_m
+    y = out[..., 1]
+    np.multiply(s, z_m, out=y)
+    y += r0 * th + offset * s
+    z = out[..., 2]
+    np.multiply(c, z_m, out=z)
+    z += r0 + offset * c
+    return out
 
 
 def reconstruct(

@@ -33,16 +33,24 @@ def refine_command(
     """Recover theta(t) by a robust, monotone CasADi optimisation and write the 3D cloud.
 
     Writes theta.csv (t,theta per profile), theta_paper.csv (the paper's estimate),
-    theta_sigma.csv, trajectory.tum, cloud.laz/.ply (per output.cloud_formats), report.json and
-    config.toml into OUT; nothing is published unless every stage succeeds.
+    theta_sigma.csv, trajectory.tum, cloud.laz/.ply (per output.cloud_formats), report.json,
+    refine.png (speed and theta sigma along the capture, weak stretches shaded) and config.toml
+    into OUT; nothing is published unless every stage succeeds.
     """
     from ..io import read_theta
     from ..pipeline import refine_file
 
     cfg = resolve_config(config, set_)
     start = read_theta(initial) if initial else None
+    def plots(stage, run, report) -> None:
+        from ..plots import plot_refine
+
+        plot_refine(stage.path("refine.png"), run.theta, run.estimate.theta, report)
+
     with progress("refine") as update:
-        report = refine_file(capture, out, cfg, initial=start, progress=lambda name, d, t: update(d, t))
+        report = refine_file(
+            capture, out, cfg, initial=start, progress=lambda name, d, t: update(d, t), extra_outputs=plots
+        )
     cap, ref, est = report["capture"], report["refine"], report["initial_estimate"]
     sigma = ref["theta_sigma_rad"]
     print_summary(

@@ -51,8 +51,9 @@ class RefineResult:
     windows: int
     outer_history: list[dict[str, Any]] = field(default_factory=list)
 
-    def report(self) -> dict[str, Any]:
-        """JSON-ready facts about the solve and where the result is weak."""
+    def report(self, weak_sigma_rad: float = 0.005) -> dict[str, Any]:
+        """JSON-ready facts about the solve and where the result is weak (theta sigma above
+        ``weak_sigma_rad``, no floor in view, floor data down-weighted)."""
         t = self.theta.t_s
         n = t.size
         seen = np.zeros(n, bool)
@@ -74,6 +75,9 @@ class RefineResult:
             "jerk_event_times_s": [round(float(x), 3) for x in self.push_t_s[:200]],
             "downweighted_observations": int(down.sum()),
             "downweighted_times_s": [round(float(x), 4) for x in self.observations.t_s[down][:200]],
+            "weak_sigma_rad": weak_sigma_rad,
+            "weak_profiles": int(np.count_nonzero(sigma > weak_sigma_rad)),
+            "weak_intervals_s": _intervals(t, sigma > weak_sigma_rad, min_len=1),
             "theta_sigma_rad": {
                 "median": float(np.nanmedian(sigma)),
                 "p95": float(np.nanpercentile(sigma, 95)),
@@ -351,7 +355,7 @@ def _uncertainty(problem: Problem, theta: np.ndarray, *, block: int = 256, margi
     r, e = problem.residuals(theta, W, D3)
     wd = irls_weight(problem.data_loss, r, problem.data_delta)
     wj = irls_weight(problem.jerk_loss, e, problem.jerk_delta)
-    bands = problem.normal_bands(theta, W, wd, wj)
+    bands = problem.normal_bands(theta, W, wd, wj) + problem.anchor_bands()
     bands[3] += 1e-12 * max(float(bands[3].mean()), 1e-12)
     dof = max(r.size + e.size - problem.n, 1)
     chi2 = float(np.sum(wd * r * r) + np.sum(wj * e * e)) / dof

@@ -121,6 +121,16 @@ class Problem:
         t, _, sigma = self.start_anchor
         return interpolation_matrix(self.tau_s, np.array([t])) / sigma
 
+    def anchor_bands(self) -> np.ndarray:
+        """(4, P) Gauss-Newton curvature of the start anchor in the normal matrix's band layout
+        (zero without an anchor): the solver's steps and the uncertainty both add it."""
+        if self.start_anchor is None:
+            return np.zeros((4, self.n))
+        ka = interpolation_weights(self.tau_s, np.array([self.start_anchor[0]]))
+        return banded_normal_matrix(
+            self.n, ka, np.array([1.0 / self.start_anchor[2] ** 2]), np.zeros((0, 4)), np.zeros(0)
+        )
+
     def anchor_residual(self, theta: np.ndarray) -> float:
         _, value, sigma = self.start_anchor
         return float((self.anchor_row() @ theta)[0] - value / sigma)

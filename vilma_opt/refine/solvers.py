@@ -27,10 +27,8 @@ import scipy.sparse as sp
 from .problem import (
     Loss,
     Problem,
-    banded_normal_matrix,
     banded_to_sparse,
     first_difference_matrix,
-    interpolation_weights,
     irls_weight,
     newton_weight,
 )
@@ -168,11 +166,8 @@ def solve_gauss_newton(problem: Problem, theta0: np.ndarray, options: SolverOpti
         bands = problem.normal_bands(theta, W, hd, hj)
         g = W.T @ (problem.data_slope(theta, W) * gd) + Dj.T @ gj
         if problem.start_anchor is not None:
-            row = problem.anchor_row()
-            ka = interpolation_weights(problem.tau_s, np.array([problem.start_anchor[0]]))
-            bands += banded_normal_matrix(problem.n, ka, np.array([1.0 / problem.start_anchor[2] ** 2]),
-                                          np.zeros((0, 4)), np.zeros(0))
-            g = g + row.T.toarray().ravel() * problem.anchor_residual(theta)
+            bands += problem.anchor_bands()
+            g = g + problem.anchor_row().T.toarray().ravel() * problem.anchor_residual(theta)
         mu = options.damping * max(float(bands[3].mean()), 1e-12)
         bands[3] += mu
         step, qp_ok = qp.solve(bands, g, theta, options.trust_radius_rad)
