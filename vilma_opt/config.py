@@ -264,6 +264,18 @@ class FilterConfig(_Section):
     grid_cross_beams: int = Field(
         6, ge=0, le=10_000, description="paper-grid: candidate beams each side in those profiles."
     )
+    tile_points: int = Field(
+        4_000_000,
+        ge=1000,
+        le=200_000_000,
+        description="Tiled (out-of-core) outlier removal: most points per tile; fuller ones split.",
+    )
+    tile_m: float = Field(
+        0.0, ge=0, le=10_000.0, description="Tiled: XY tile side, metres; 0 = from the first chunk."
+    )
+    tile_margin_m: float = Field(
+        0.0, ge=0, le=1000.0, description="Tiled: margin read around each tile, m; 0 = automatic."
+    )
 
     @model_validator(mode="after")
     def _enough_candidates(self) -> FilterConfig:
@@ -536,6 +548,14 @@ class RefineConfig(_Section):
     )
     window_profiles: int = Field(30000, ge=100, description="Profiles per solver window.")
     window_overlap_profiles: int = Field(1500, ge=10, description="Overlap on each side of a window.")
+    weak_sigma_rad: float = Field(
+        0.005,
+        gt=0,
+        description=(
+            "Report stretches where theta's standard deviation exceeds this as weak (5 mrad moves a "
+            "point 5 cm at 10 m range)."
+        ),
+    )
 
 
 class RegistrationBackend(str, Enum):
