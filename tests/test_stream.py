@@ -160,3 +160,41 @@ def test_stream_writer_round_trips_and_aborts_cleanly(tmp_path, suffix):
     w.write(parts[0])
     w.abort()
     assert not (tmp_path / f"broken.{suffix}").exists()
+
+
+def test_estimate_from_a_stream_equals_the_in_memory_estimate(npz, rolling):
+    from vilma_opt.estimate import estimate_source, estimate_theta
+
+    whole = estimate_theta(rolling.capture, DEVICE)
+    streamed = estimate_source(open_native_source(npz), DEVICE, chunk_profiles=37)
+    np.testing.assert_array_equal(streamed.theta.theta_rad, whole.theta.theta_rad)
+    np.testing.assert_array_equal(streamed.theta.t_s, whole.theta.t_s)
+    assert streamed.diagnostics() == whole.diagnostics()
+
+
+def test_reconstruct_command_streams_the_same_cloud(tmp_path, npz, rolling):
+    """`vilma-opt reconstruct` on a native capture (read in chunks) writes the in-memory
+    reconstruction, filtered by the same rules."""
+    from typer.testing import CliRunner
+
+    from vilma_opt.cli.main import app
+    from vilma_opt.filtering import filter_cloud
+    from vilma_opt.io import write_theta
+    from vilma_opt.reconstruct import reconstruct
+
+    theta = ThetaSeries(rolling.capture.zenith_t_s(), rolling.truth_at(rolling.capture.zenith_t_s()))
+    write_theta(tmp_path / "theta.csv", theta)
+    theta = read_theta(tmp_path / "theta.csv")
+    out = tmp_path / "rec"
+    sets = [x for kv in SETS for x in ("--set", kv)]
+    result = CliRunner().invoke(app, ["reconstruct", str(npz), "--theta", str(tmp_path / "theta.csv"), "--out",
+                                      str(out), "--mode", "per-point", "--set", "output.cloud_formats=['ply']",
+                                      "--set", "reconstruct.chunk_profiles=45", *sets])
+    assert result.exit_code == 0, result.output
+    cfg = load_config(None, SETS)
+    whole = reconstruct(rolling.capture, theta, DEVICE, "per-point")
+    expected = _by_index(filter_cloud(whole, theta, cfg.filter).cloud)
+    streamed = _by_index(read_cloud(out / "cloud.ply"))
+    np.testing.assert_array_equal(streamed.profile_index, expected.profile_index)
+    np.testing.assert_array_equal(streamed.beam_index, expected.beam_index)
+    np.testing.assert_allclose(streamed.points_xyz, expected.points_xyz, atol=1e-9)

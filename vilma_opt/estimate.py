@@ -179,6 +179,32 @@ def estimate_theta(
     )
 
 
+def estimate_source(
+    source,
+    device: DeviceConfig,
+    config: EstimateConfig | None = None,
+    *,
+    chunk_profiles: int = 512,
+    progress: ProgressFn | None = None,
+) -> ThetaEstimate:
+    """:func:`estimate_theta` of a :class:`~vilma_opt.source.CaptureSource` read chunk by chunk
+    (any capture length: only the per-profile channel distances are kept)."""
+    from .source import as_source, iter_chunks
+
+    source = as_source(source)
+    n = source.n_profiles
+    if n < 3:
+        raise InputFileError(source.source, f"{n} profiles; theta needs at least 3")
+    d_up, d_down, zenith = np.empty(n), np.empty(n), np.empty(n)
+    for a, chunk in iter_chunks(source, chunk_profiles):
+        b = a + chunk.n_profiles
+        d_up[a:b], d_down[a:b] = channel_distances(chunk, device)
+        zenith[a:b] = chunk.zenith_t_s()
+        if progress:
+            progress(b, n)
+    return estimate_from_channels(d_up, d_down, zenith, device, config, source=source.source)
+
+
 def estimate_from_channels(
     d_up: np.ndarray,
     d_down: np.ndarray,

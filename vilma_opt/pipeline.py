@@ -274,10 +274,11 @@ def stream_cloud(
     writers: list[CloudStreamWriter],
     *,
     work_dir: Path | None = None,
-    chunk_profiles: int = CHUNK_PROFILES,
+    mode: ReconstructMode = ReconstructMode.PER_POINT,
+    chunk_profiles: int | None = None,
     progress: Callable[[float, float], None] | None = None,
 ) -> dict[str, Any]:
-    """Reconstruct (per point), filter and write the cloud chunk by chunk.
+    """Reconstruct (Eq. 8 in ``mode``), filter and write the cloud chunk by chunk.
 
     The sin(theta) score carries from chunk to chunk (:class:`~vilma_opt.filtering.SinThetaStream`);
     the statistical outlier filter needs every point's neighbours, so the survivors of step one
@@ -292,8 +293,8 @@ def stream_cloud(
         fcfg.enabled and fcfg.sin_theta) else None
     outlier = _outlier_stage(fcfg, work_dir)
     counts = {"reconstructed": 0, "after_sin_filter": 0}
-    for a, chunk in iter_chunks(source, chunk_profiles):
-        cloud = reconstruct_chunk(chunk, theta, config.device, ReconstructMode.PER_POINT, first_profile=a)
+    for a, chunk in iter_chunks(source, chunk_profiles or CHUNK_PROFILES):
+        cloud = reconstruct_chunk(chunk, theta, config.device, mode, first_profile=a)
         counts["reconstructed"] += len(cloud)
         if sin is not None:
             cloud = cloud.select(sin.keep(cloud))
@@ -358,7 +359,29 @@ def _outlier_stage(fcfg, work_dir: Path | None):
     return _InMemoryOutlier(fcfg)
 
 
-def _cloud_origin(theta: ThetaSeries, device) -> np.ndarray:
+def scratch_dir(stage: StagedOutputDir) -> Path:
+    """A work folder inside the staging folder: removed with it, never published."""
+    work = stage.staging_dir / ".work"
+    work.mkdir(exist_ok=True)
+    return work
+
+
+def open_cloud_writers(stage: StagedOutputDir, theta: ThetaSeries, config: VilmaConfig) -> list[CloudStreamWriter]:
+    """One streaming writer per ``output.cloud_formats``, as ``cloud.<format>`` in ``stage``."""
+    origin = cloud_origin(theta, config.device)
+    writers: list[CloudStreamWriter] = []
+    try:
+        for fmt in config.output.cloud_formats:
+            writers.append(CloudStreamWriter(stage.path(f"cloud.{fmt.value}"), origin_xyz=origin,
+                                             las_scale_m=config.output.las_scale_m))
+    except BaseException:
+        for w in writers:
+            w.abort()
+        raise
+    return writers
+
+
+def cloud_origin(theta: ThetaSeries, device) -> np.ndarray:
     """A point of the cloud's region known before the cloud (the LAS offsets): the start pose."""
     traj = trajectory_from_theta(ThetaSeries(t_s=theta.t_s[:1], theta_rad=theta.theta_rad[:1]), device)
     return traj.positions_xyz[0] - device.max_range_m
@@ -380,8 +403,7 @@ def refine_to_folder(
     ``extra_outputs(stage, run, report)`` may add files (the CLI's plots) before publishing.
     """
     source = as_source(source)
-    work = stage.path("report.json").parent / ".work"  # inside the staging folder, never published
-    work.mkdir(exist_ok=True)
+    work = scratch_dir(stage)
     spill = None if isinstance(source, MemorySource) else work
     run = refine_source(source, config, initial=initial, spill_dir=spill, progress=progress)
     seconds = {"read": read_s, **run.seconds} if read_s else dict(run.seconds)
@@ -393,12 +415,8 @@ def refine_to_folder(
     if sigma is not None:
         np.savetxt(stage.path("theta_sigma.csv"), np.column_stack([run.theta.t_s, sigma]),
                    fmt=("%.9f", "%.9f"), delimiter=",", header="t,sigma", comments="")
-    origin = _cloud_origin(run.theta, config.device)
-    writers: list[CloudStreamWriter] = []
+    writers = open_cloud_writers(stage, run.theta, config)
     try:
-        for fmt in config.output.cloud_formats:
-            writers.append(CloudStreamWriter(stage.path(f"cloud.{fmt.value}"), origin_xyz=origin,
-                                             las_scale_m=config.output.las_scale_m))
         cloud = stream_cloud(
             source, run.theta, config, writers, work_dir=work,
             progress=(lambda d, t: progress("cloud", d, t)) if progress else None,

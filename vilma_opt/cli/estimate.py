@@ -57,9 +57,10 @@ def estimate_command(
     patched, where the floor was not seen) and config.toml.
     """
     from ..config import InitialPhase
-    from ..estimate import estimate_theta
-    from ..io import read_capture, write_theta
+    from ..estimate import estimate_source
+    from ..io import write_theta
     from ..io.atomic import StagedOutputDir, atomic_path
+    from ..source import open_source
 
     cfg = resolve_config(config, set_)
     if start is not None:
@@ -72,9 +73,9 @@ def estimate_command(
         )
     timer = StageTimer()
     with timer("read"):
-        cap = read_capture(capture, cfg)
+        src = open_source(capture, cfg)  # native .npz: read chunk by chunk while estimating
     with timer("estimate"), progress("estimating theta") as update:
-        est = estimate_theta(cap, cfg.device, cfg.estimate, progress=update)
+        est = estimate_source(src, cfg.device, cfg.estimate, progress=update)
     diagnostics = est.diagnostics() | {"capture": str(capture), "seconds": timer.seconds}
     with StagedOutputDir(out) as stage:
         write_theta(stage.path("theta.csv"), est.theta)
@@ -134,10 +135,11 @@ def reconstruct_command(
     """
     from ..config import ReconstructMode
     from ..errors import InputFileError
-    from ..filtering import filter_cloud
-    from ..io import read_capture, read_theta, write_cloud, write_trajectory
+    from ..io import read_theta, write_trajectory
     from ..io.atomic import StagedOutputDir, atomic_path
-    from ..reconstruct import reconstruct, trajectory_from_theta
+    from ..pipeline import open_cloud_writers, scratch_dir, stream_cloud
+    from ..reconstruct import trajectory_from_theta
+    from ..source import open_source
 
     cfg = resolve_config(config, set_)
     if mode is not None:
@@ -152,51 +154,47 @@ def reconstruct_command(
         cfg = cfg.model_copy(update={"filter": cfg.filter.model_copy(update={"enabled": filter_})})
     timer = StageTimer()
     with timer("read"):
-        cap = read_capture(capture, cfg)
+        src = open_source(capture, cfg)  # native .npz: read chunk by chunk below
         series = read_theta(theta)
-    t0, t1 = cap.profile_t_s[0], cap.profile_t_s[-1]
+    t0, t1 = src.profile_t_s[0], src.profile_t_s[-1]
     if series.t_s[-1] < t0 or series.t_s[0] > t1:
         raise InputFileError(
             theta,
             f"theta covers {series.t_s[0]:.3f} .. {series.t_s[-1]:.3f} s but the capture runs "
             f"{t0:.3f} .. {t1:.3f} s: not the theta of this capture",
         )
-    with timer("reconstruct"), progress("reconstructing") as update:
-        cloud = reconstruct(
-            cap,
-            series,
-            cfg.device,
-            cfg.reconstruct.mode,
-            chunk_profiles=cfg.reconstruct.chunk_profiles,
-            progress=update,
-        )
-    n_all = len(cloud)
-    rows = [("points", f"{n_all:,}"), ("mode", cfg.reconstruct.mode.value)]
-    report: dict = {"capture": str(capture), "theta": str(theta), "points": n_all}
-    if cfg.filter.enabled:
-        with timer("filter"), progress("filtering") as update:
-            filtered = filter_cloud(cloud, series, cfg.filter, progress=update)
-        cloud = filtered.cloud
-        report |= {
-            "sin_theta_kept": int(filtered.sin_keep.sum()),
-            "outlier_kept": int(filtered.keep.sum()),
-            "kept_fraction": filtered.kept_fraction,
-        }
-        rows += [
-            (
-                "kept by sin(theta) score",
-                f"{int(filtered.sin_keep.sum()):,} ({100 * filtered.sin_keep.mean():.1f} %)",
-            ),
-            ("kept by both filters", f"{len(cloud):,} ({100 * filtered.kept_fraction:.1f} %)"),
-        ]
-    report["seconds"] = timer.seconds
     names = [f"cloud.{fmt.value}" for fmt in cfg.output.cloud_formats]
-    with StagedOutputDir(out) as stage, timer("write"):
-        for name in names:
-            write_cloud(stage.path(name), cloud, cfg.output)
+    with StagedOutputDir(out) as stage:
+        writers = open_cloud_writers(stage, series, cfg)
+        try:
+            with timer("reconstruct"), progress("reconstructing") as update:
+                counts = stream_cloud(
+                    src, series, cfg, writers, work_dir=scratch_dir(stage), mode=cfg.reconstruct.mode,
+                    chunk_profiles=cfg.reconstruct.chunk_profiles, progress=update,
+                )
+        except BaseException:
+            for w in writers:
+                w.abort()
+            raise
+        n_all, kept = counts["reconstructed"], counts["points"] or 0
+        rows = [("points", f"{n_all:,}"), ("mode", cfg.reconstruct.mode.value)]
+        report: dict = {"capture": str(capture), "theta": str(theta), "points": n_all}
+        if cfg.filter.enabled:
+            sin_kept = counts["after_sin_filter"]
+            report |= {
+                "sin_theta_kept": sin_kept,
+                "outlier_kept": kept,
+                "kept_fraction": kept / n_all if n_all else 0.0,
+                "outlier_filter": counts["outlier_filter"],
+            }
+            rows += [
+                ("kept by sin(theta) score", f"{sin_kept:,} ({100 * sin_kept / max(n_all, 1):.1f} %)"),
+                ("kept by both filters", f"{kept:,} ({100 * kept / max(n_all, 1):.1f} %)"),
+            ]
+        report["seconds"] = timer.seconds
         write_trajectory(stage.path("trajectory.tum"), trajectory_from_theta(series, cfg.device))
+        write_resolved_config(stage.path("config.toml"), cfg)
         with atomic_path(stage.path("reconstruct.json")) as tmp:
             tmp.write_text(json.dumps(report, indent=2), encoding="utf-8")
-        write_resolved_config(stage.path("config.toml"), cfg)
     rows += [("wrote", ", ".join([*names, "trajectory.tum"]))]
     print_summary(f"cloud of {capture} -> {out}", rows)
