@@ -354,8 +354,15 @@ class _InMemoryOutlier:
 
 
 def _outlier_stage(fcfg, work_dir: Path | None):
+    """Step two: tiled and spilled to ``work_dir`` (bounded memory, the same decisions) for the
+    paper's k-d tree rule; the other methods need the whole cloud in memory."""
+    from .config import OutlierMethod
+    from .filtering import TiledOutlierFilter
+
     if not (fcfg.enabled and fcfg.outlier):
         return None
+    if work_dir is not None and OutlierMethod(fcfg.outlier_method) is OutlierMethod.PAPER_KDTREE:
+        return TiledOutlierFilter(work_dir, fcfg)
     return _InMemoryOutlier(fcfg)
 
 

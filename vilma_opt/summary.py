@@ -5,22 +5,35 @@ from __future__ import annotations
 import numpy as np
 
 from .model import Capture, Cloud
+from .source import CaptureSource
 
 
-def describe_capture(capture: Capture) -> list[tuple[str, str]]:
-    angles = capture.angle_rad[capture.valid]
-    fov = float(np.degrees(np.ptp(angles))) if angles.size else float("nan")
-    t0 = capture.profile_t_s[0]
+def describe_capture(capture: Capture | CaptureSource, chunk_profiles: int = 2048) -> list[tuple[str, str]]:
+    """Rows describing a capture, read chunk by chunk (a source of any length)."""
+    from .source import as_source, iter_chunks
+
+    src = as_source(capture)
+    lo, hi, n_valid, last_dt = np.inf, -np.inf, 0, 0.0
+    for _, chunk in iter_chunks(src, chunk_profiles):
+        angles = chunk.angle_rad[chunk.valid]
+        if angles.size:
+            lo, hi = min(lo, float(angles.min())), max(hi, float(angles.max()))
+        n_valid += chunk.n_valid
+        last_dt = float(chunk.point_dt_s[-1].max())
+    t = src.profile_t_s
+    cells = src.n_profiles * src.n_beams
+    fov = float(np.degrees(hi - lo)) if n_valid else float("nan")
+    rate = float(1.0 / np.median(np.diff(t))) if t.size > 1 else float("nan")
     return [
-        ("profiles", f"{capture.n_profiles:,}"),
-        ("beams per profile", f"{capture.n_beams:,}"),
-        ("points", f"{capture.valid.size:,} ({capture.n_valid:,} valid)"),
-        ("duration", f"{capture.duration_s:.3f} s"),
-        ("time span", f"{t0:.6f} .. {capture.profile_t_s[-1]:.6f} s"),
-        ("profile rate", f"{capture.profile_rate_hz:.3f} Hz"),
+        ("profiles", f"{src.n_profiles:,}"),
+        ("beams per profile", f"{src.n_beams:,}"),
+        ("points", f"{cells:,} ({n_valid:,} valid)"),
+        ("duration", f"{t[-1] - t[0] + last_dt:.3f} s"),
+        ("time span", f"{t[0]:.6f} .. {t[-1]:.6f} s"),
+        ("profile rate", f"{rate:.3f} Hz"),
         ("field of view (valid beams)", f"{fov:.2f} deg"),
-        ("invalid share", f"{100 * capture.invalid_fraction:.2f} %"),
-        ("source", capture.source),
+        ("invalid share", f"{100 * (1 - n_valid / cells):.2f} %"),
+        ("source", src.source),
     ]
 
 

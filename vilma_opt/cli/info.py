@@ -24,12 +24,13 @@ def info_command(
     verbose: VerboseOpt = False,
 ) -> None:
     """Describe a capture (profiles, duration, rate, beams, field of view, invalid share) or a cloud."""
-    from ..io import FileKind, guess_kind, read_capture, read_cloud
+    from ..io import FileKind, guess_kind, read_cloud
+    from ..source import open_source
     from ..summary import describe_capture, describe_cloud
 
     cfg = resolve_config(config, set_)
     kind = FileKind(as_) if as_ else guess_kind(file)
     if kind is FileKind.CAPTURE:
-        print_summary(f"capture {file}", describe_capture(read_capture(file, cfg)))
+        print_summary(f"capture {file}", describe_capture(open_source(file, cfg)))
     else:
         print_summary(f"cloud {file}", describe_cloud(read_cloud(file)))
