@@ -3,7 +3,10 @@
 A case is one simulated capture (scene, range noise, seed, length). On it run
 
 * the paper's heuristic (:func:`vilma_opt.estimate.estimate_theta`);
-* the CasADi refinement (:func:`vilma_opt.refine.refine_theta`) with every loss choice kept;
+* the CasADi refinement with every loss choice kept, as ``vilma-opt refine`` runs it
+  (:func:`vilma_opt.pipeline.refine_file`): the captures are written to a folder and every
+  variant runs over them as one :mod:`vilma_opt.batch` run on the suite's Dask cluster
+  (:func:`refine_all`); the metrics are computed from the outputs (``theta.csv``, ``report.json``);
 * the same heuristic with R2 (the down channel's upright floor range) calibrated on the capture
   itself, as a practitioner would: the median down-channel d_m of the first 20 profiles, where
   the wheel stands upright at rest (the paper's theta(0) = 0). The simulated device's true R2 is
@@ -31,9 +34,13 @@ against the truth cloud, both cropped to the pillar rows beside the aisle).
 
 from __future__ import annotations
 
+import json
+import re
 import time
 import traceback
 from dataclasses import asdict, dataclass
+from pathlib import Path
+from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
@@ -55,6 +62,9 @@ CALIBRATION_PROFILES = 20
 ORACLE = "oracle: Whittaker, smoothness tuned on the truth"
 TRUTH = "truth theta (floor of the cloud metrics)"
 ORACLE_JERK_SCALES = (1.0, 3.0, 10.0, 30.0, 100.0, 300.0, 1000.0, 3000.0)
+# See refine_config. One cloud format, not none: refine_file's report fails with
+# output.cloud_formats=[] (it divides the points written, None without a writer, by those made).
+BATCH_SETS = ("filter.enabled=false", 'output.cloud_formats=["ply"]')
 CLOUD_SUBSET = 20_000
 PILLAR_CORRIDOR_M = 5.0
 
@@ -67,6 +77,12 @@ class Case:
     duration_s: float
     beams: int
     pillars: bool  # also measure pillar distances (slow: a few seconds per cloud)
+
+    @property
+    def name(self) -> str:
+        """File name of the case's capture: ``car-park-sloped-2mm-s0-10s-1067``."""
+        scene = re.sub(r"[^a-z0-9]+", "-", self.scene_label.lower()).strip("-")
+        return f"{scene}-{1e3 * self.noise_m:g}mm-s{self.seed}-{self.duration_s:g}s-{self.beams}"
 
     def overrides(self) -> list[str]:
         scene, relief = SCENES[self.scene_label]
@@ -102,15 +118,99 @@ EXAMPLE_METHODS = (PAPER, PAPER_CAL, "refine: jerk huber, data cauchy (default)"
                    "Whittaker-Eilers + clamp", "RTS const. accel. + clamp", "l1 trend filter (trendfilter)")
 
 
-def run_case(case: Case, *, keep_series: bool = False) -> dict[str, Any]:
-    """All methods on one simulated capture: ``rows``, one of metrics per method, and with
-    ``keep_series`` the theta error over time of the main methods (``series``)."""
-    from vilma_opt.config import InitialPhase, load_config
-    from vilma_opt.estimate import estimate_theta
+def prepare_case(case: Case, folder: str) -> str:
+    """Simulate one case into ``folder``: its capture (``captures/NAME.npz``, what the refine
+    batch runs on) and the truth the scorer needs (``truth/NAME.npz``); returns the capture's path."""
+    from vilma_opt.config import load_config
+    from vilma_opt.io import write_capture
     from vilma_opt.simulate import simulate
 
     cfg = load_config(None, case.overrides())
     sim = simulate(cfg.simulate, cfg.device)
+    capture = Path(folder) / "captures" / f"{case.name}.npz"
+    write_capture(capture, sim.capture)
+    truth = Path(folder) / "truth" / f"{case.name}.npz"
+    truth.parent.mkdir(parents=True, exist_ok=True)
+    np.savez(truth, theta_t_s=sim.theta_truth.t_s, theta_rad=sim.theta_truth.theta_rad,
+             floor_t_s=sim.theta_floor_truth.t_s, floor_rad=sim.theta_floor_truth.theta_rad,
+             truth_xyz=sim.truth_cloud.points_xyz)
+    return str(capture)
+
+
+def refine_config(changes: dict, beams: int):
+    """The config of one refine variant's batch: the shipped defaults, the variant's changes,
+    and no Sec. 3.3 filter or cloud files (the suite scores theta and reconstructs its own
+    unfiltered cloud from it, as for every other method)."""
+    from vilma_opt.config import load_config
+
+    return load_config(None, [f"device.beams_per_profile={beams}", *BATCH_SETS,
+                              *(f"refine.{k}={json.dumps(v)}" for k, v in changes.items())])
+
+
+def refine_all(cases: list[Case], captures: list[str], folder: str, client, *, log=None) -> list[dict]:
+    """Every refine variant on every capture, as one ``vilma_opt.batch`` run on ``client``
+    (``REFINE/<variant>/<case>``, each through ``refine_file``). Returns per case
+    ``{variant label: (theta.csv path or None, seconds, status)}``; seconds are the refine's
+    floor extraction (scan) and solve, from its report."""
+    from vilma_opt import batch
+
+    jobs, labels = [], []
+    for k, (label, changes) in enumerate(REFINE_VARIANTS.items()):
+        for beams in sorted({c.beams for c in cases}):
+            idx = [i for i, c in enumerate(cases) if c.beams == beams]
+            out = Path(folder) / "refine" / f"v{k}-{beams}"
+            plan = batch.plan_batch([captures[i] for i in idx], out, refine_config(changes, beams))
+            jobs.extend(plan.jobs)
+            labels.extend((label, i) for i in idx)
+    done = [0]
+
+    def progress(row) -> None:
+        done[0] += 1
+        if log and (done[0] % max(1, len(jobs) // 4) == 0 or done[0] == len(jobs)):
+            log(f"  refine batch: {done[0]}/{len(jobs)} runs")
+
+    rows = batch.run_jobs(jobs, client, task=refine_task, on_result=progress)
+    results: list[dict] = [{} for _ in cases]
+    for (label, i), job, row in zip(labels, jobs, rows):
+        if row["status"] != batch.STATUS_OK:
+            results[i][label] = (None, row.get("seconds") or float("nan"), f"error: {row['message']}")
+            continue
+        report = json.loads((Path(job.out_dir) / "report.json").read_text())
+        seconds = report["seconds"].get("scan", 0.0) + report["seconds"]["refine"]
+        results[i][label] = (str(Path(job.out_dir) / "theta.csv"), seconds, report["refine"]["status"])
+    return results
+
+
+def refine_task(job):
+    """The batch's task (``vilma_opt.batch.run_capture``), then the cloud file removed: the suite
+    reconstructs its own cloud from theta, and a full run would keep ~10 GB of them."""
+    from vilma_opt import batch
+
+    row = batch.run_capture(job)
+    for path in Path(job.out_dir).glob("cloud.*"):
+        path.unlink()
+    return row
+
+
+def score_case(case: Case, folder: str, refined: dict, *, keep_series: bool = False) -> dict[str, Any]:
+    """All methods on one simulated capture: the heuristic, its calibrated variant, the peers
+    and the oracle run here, the refine variants come from the batch (``refined``, from
+    :func:`refine_all`). Returns ``rows``, one of metrics per method, and with ``keep_series``
+    the theta error over time of the main methods (``series``)."""
+    from vilma_opt.config import load_config
+    from vilma_opt.estimate import estimate_theta
+    from vilma_opt.io import read_capture, read_theta
+    from vilma_opt.model import ThetaSeries
+
+    cfg = load_config(None, case.overrides())
+    capture = read_capture(Path(folder) / "captures" / f"{case.name}.npz", cfg)
+    with np.load(Path(folder) / "truth" / f"{case.name}.npz") as t:
+        sim = SimpleNamespace(
+            capture=capture,
+            theta_truth=ThetaSeries(t_s=t["theta_t_s"], theta_rad=t["theta_rad"]),
+            theta_floor_truth=ThetaSeries(t_s=t["floor_t_s"], theta_rad=t["floor_rad"]),
+            truth_cloud=SimpleNamespace(points_xyz=t["truth_xyz"]),
+        )
     start = time.perf_counter()
     est = estimate_theta(sim.capture, cfg.device, cfg.estimate)
     results: dict[str, tuple[Any, float, str]] = {PAPER: (est.theta, time.perf_counter() - start, "ok")}
@@ -119,9 +219,9 @@ def run_case(case: Case, *, keep_series: bool = False) -> dict[str, Any]:
     device_cal = cfg.device.model_copy(update={"upright_down_channel_distance_m": r2})
     est_cal = estimate_theta(sim.capture, device_cal, cfg.estimate)
     results[PAPER_CAL] = (est_cal.theta, time.perf_counter() - start, f"ok (R2 = {r2:.4f} m)")
-    upright = cfg.estimate.initial_phase is InitialPhase.ZERO
-    for label, changes in REFINE_VARIANTS.items():
-        results[label] = _run_refine(sim.capture, est, cfg, changes, upright)
+    for label in REFINE_VARIANTS:
+        path, seconds, status = refined[label]
+        results[label] = (read_theta(path) if path else None, seconds, status)
     results.update(_run_peers(est_cal))
     results[ORACLE] = _oracle(est_cal, sim.theta_floor_truth)
     results[TRUTH] = (sim.theta_floor_truth, 0.0, "ok")
@@ -138,20 +238,6 @@ def run_case(case: Case, *, keep_series: bool = False) -> dict[str, Any]:
         series = {m: (results[m][0].t_s, results[m][0].theta_rad - truth.interpolate(results[m][0].t_s))
                   for m in EXAMPLE_METHODS if results.get(m, (None,))[0] is not None}
     return {"rows": rows, "series": series}
-
-
-def _run_refine(capture, est, cfg, changes: dict, upright: bool) -> tuple[Any, float, str]:
-    from vilma_opt.config import RefineConfig
-    from vilma_opt.errors import VilmaError
-    from vilma_opt.refine import refine_theta
-
-    config = RefineConfig.model_validate({**cfg.refine.model_dump(mode="json"), **changes})
-    start = time.perf_counter()
-    try:
-        res = refine_theta(capture, est.theta, cfg.device, config, start_upright=upright)
-    except VilmaError as exc:
-        return None, time.perf_counter() - start, f"error: {exc}"
-    return res.theta, time.perf_counter() - start, res.solution.status
 
 
 def _run_peers(est) -> dict[str, tuple[Any, float, str]]:

@@ -10,7 +10,7 @@ the package versions and the date. Everything is seeded (``--seed``): the same s
 same captures, the same synthetic problems and the same subsets. Not part of the test run.
 
 Suites: ``accuracy`` (``benchmarks/accuracy.py``: every theta method on the same simulated
-captures), ``stages`` and ``solver`` (``benchmarks/cost.py``: every pipeline stage at 30 s, 10 min
+captures; the refine runs go through ``vilma_opt.batch`` on a local Dask cluster), ``stages`` and ``solver`` (``benchmarks/cost.py``: every pipeline stage at 30 s, 10 min
 and 1 h, and the refine solver alone against the peers from 10^3 to 3*10^5 profiles).
 """
 
@@ -21,7 +21,6 @@ import json
 import sys
 import tempfile
 import time
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
@@ -39,12 +38,23 @@ def log(message: str) -> None:
 
 
 def run_accuracy(args) -> tuple[list, dict | None]:
+    """Simulate the captures, refine them with every variant as one ``vilma_opt.batch`` run, score:
+    all three on one local Dask cluster of ``--jobs`` worker processes."""
+    from vilma_opt.batch import batch_client
+
     cases = accuracy.cases(quick=args.quick, seed=args.seed)
     example = next(i for i, c in enumerate(cases) if c.scene_label == "car park, sloped")
-    log(f"accuracy: {len(cases)} captures on {args.jobs} worker(s)")
+    log(f"accuracy: {len(cases)} captures on {args.jobs} Dask worker(s)")
     rows, examples = [], None
-    with ProcessPoolExecutor(max_workers=args.jobs) as pool:
-        futures = [pool.submit(accuracy.run_case, c, keep_series=(i == example)) for i, c in enumerate(cases)]
+    with tempfile.TemporaryDirectory(prefix="vilma-accuracy-") as tmp, batch_client(workers=args.jobs) as client:
+        t0 = time.perf_counter()
+        captures = client.gather(client.map(accuracy.prepare_case, cases, folder=tmp, pure=False))
+        log(f"  simulated {len(cases)} captures in {time.perf_counter() - t0:.0f} s")
+        t0 = time.perf_counter()
+        refined = accuracy.refine_all(cases, captures, tmp, client, log=log)
+        log(f"  refined them with {len(accuracy.REFINE_VARIANTS)} variants in {time.perf_counter() - t0:.0f} s")
+        futures = [client.submit(accuracy.score_case, c, tmp, refined[i], keep_series=(i == example), pure=False)
+                   for i, c in enumerate(cases)]
         for i, (case, fut) in enumerate(zip(cases, futures)):
             out = fut.result()
             rows.extend(out["rows"])

@@ -20,7 +20,7 @@ def test_open3d_imports_through_package_path():
 def test_help_does_not_import_heavy_libraries():
     code = (
         "import sys; from vilma_opt.cli.main import app; "
-        "heavy = [m for m in ('open3d', 'casadi', 'laspy', 'pye57', 'rosbags', 'kiss_icp', 'matplotlib', 'scipy') "
+        "heavy = [m for m in ('open3d', 'casadi', 'laspy', 'pye57', 'rosbags', 'kiss_icp', 'matplotlib', 'scipy', 'dask', 'distributed') "
         "if m in sys.modules]; print(','.join(heavy))"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)

@@ -198,3 +198,11 @@ def test_reconstruct_command_streams_the_same_cloud(tmp_path, npz, rolling):
     np.testing.assert_array_equal(streamed.profile_index, expected.profile_index)
     np.testing.assert_array_equal(streamed.beam_index, expected.beam_index)
     np.testing.assert_allclose(streamed.points_xyz, expected.points_xyz, atol=1e-9)
+
+
+def test_refine_without_cloud_formats_writes_theta_only(tmp_path, npz):
+    cfg = load_config(None, [*SETS, "output.cloud_formats=[]", "filter.outlier=false"])
+    report = refine_file(npz, tmp_path / "out", cfg)
+    assert report["cloud"]["points"] > 0 and report["cloud"]["formats"] == []
+    assert not list((tmp_path / "out").glob("cloud.*"))
+    assert (tmp_path / "out" / "theta.csv").exists()

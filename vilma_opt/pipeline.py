@@ -293,6 +293,7 @@ def stream_cloud(
         fcfg.enabled and fcfg.sin_theta) else None
     outlier = _outlier_stage(fcfg, work_dir)
     counts = {"reconstructed": 0, "after_sin_filter": 0}
+    kept = 0
     for a, chunk in iter_chunks(source, chunk_profiles or CHUNK_PROFILES):
         cloud = reconstruct_chunk(chunk, theta, config.device, mode, first_profile=a)
         counts["reconstructed"] += len(cloud)
@@ -302,20 +303,21 @@ def stream_cloud(
         if outlier is not None:
             outlier.add(cloud)
         else:
+            kept += len(cloud)
             for w in writers:
                 w.write(cloud)
         if progress:
             progress(a + chunk.n_profiles, source.n_profiles)
     stats: dict[str, Any] = {}
     if outlier is not None:
-        for kept in outlier.finish():
+        for part in outlier.finish():
+            kept += len(part)
             for w in writers:
-                w.write(kept)
+                w.write(part)
         stats = outlier.stats()
     for w in writers:
         w.close()
-    points = writers[0].points if writers else None
-    return {**counts, "points": points, "outlier_filter": stats}
+    return {**counts, "points": kept, "outlier_filter": stats}
 
 
 class _InMemoryOutlier:
