@@ -6,7 +6,9 @@ Heavy libraries are imported inside the commands, never here, so ``vilma-opt --h
 from __future__ import annotations
 
 import functools
+import signal
 import sys
+import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
@@ -45,24 +47,122 @@ def out_console():
     return Console(highlight=False)
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised by the CLI's handler so a run unwinds (staging removed) as on Ctrl-C."""
+
+    def __init__(self, signum: int):
+        super().__init__(f"signal {signum}")
+        self.exit_code = 128 + signum
+
+
+@contextmanager
+def _signals_raise(caught: list[int]) -> Iterator[None]:
+    """While a command runs, SIGINT raises KeyboardInterrupt and SIGTERM (``kill``, batch
+    systems, Dask) :class:`Terminated`, so the run unwinds through its staged outputs.
+
+    The CLI layer's only signal handlers (library code installs none). A signal that arrives
+    while staged outputs are being published takes effect once the set is complete. The
+    signals that fired are appended to ``caught``: an extension that turns the exception into
+    another one (an import interrupted half-way raises ImportError) is still reported as an
+    interruption. Creating, publishing and removing a staging folder are never cut (see
+    vilma_opt.io.atomic). An inherited "ignore" is respected; the previous handlers are
+    restored on the way out.
+    """
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    from ..io.atomic import defer_until_published
+
+    def interrupt(signum: int) -> None:
+        if signum == signal.SIGINT:
+            raise KeyboardInterrupt
+        raise Terminated(signum)
+
+    def handler(signum: int, frame: Any) -> None:
+        caught.append(signum)
+        # Between two renames of a publish: let it finish (milliseconds), then interrupt.
+        if not defer_until_published(lambda: interrupt(signum)):
+            interrupt(signum)
+
+    previous: dict[int, Any] = {}
+    for name in ("SIGINT", "SIGTERM"):
+        signum = getattr(signal, name, None)
+        if signum is None:
+            continue
+        old = signal.getsignal(signum)
+        if old is not signal.SIG_IGN:
+            previous[signum] = old
+            signal.signal(signum, handler)
+    try:
+        yield
+    finally:
+        for signum, old in previous.items():
+            signal.signal(signum, old if old is not None else signal.SIG_DFL)
+
+
+_interrupted_exit: list[int] = []
+
+
+def interrupted_exit_code(since: int = 0) -> int | None:
+    """The exit code of the last command a signal interrupted in this process (after the first
+    ``since`` interruptions; see :func:`interruptions`), or None."""
+    return _interrupted_exit[-1] if len(_interrupted_exit) > since else None
+
+
+def interruptions() -> int:
+    """How many commands signals have interrupted in this process."""
+    return len(_interrupted_exit)
+
+
+def _signal_exit(signum: int) -> int:
+    return 130 if signum == getattr(signal, "SIGINT", 2) else 128 + signum
+
+
 def guarded(fn: Callable[..., Any]) -> Callable[..., Any]:
-    """Turn package errors into one line on stderr and a non-zero exit (traceback with -v)."""
+    """Turn package errors into one line on stderr and a non-zero exit (traceback with -v).
+
+    Ctrl-C exits 130 and SIGTERM 143, after the staged outputs are removed.
+    """
 
     @functools.wraps(fn)
     def wrapper(*args: Any, **kwargs: Any) -> Any:
+        from ..io.atomic import publish_count
+
         verbose = bool(kwargs.get("verbose", False))
+        published = publish_count()
+        caught: list[int] = []
+
+        def interrupted(code: int) -> typer.Exit:
+            what = (
+                "no output was published"
+                if publish_count() == published
+                else "outputs published before the signal are complete"
+            )
+            err_console().print(f"vilma-opt: interrupted; {what}", markup=False)
+            _interrupted_exit.append(code)
+            return typer.Exit(code)
+
         try:
-            return fn(*args, **kwargs)
+            try:
+                with _signals_raise(caught):
+                    return fn(*args, **kwargs)
+            except (typer.Exit, typer.Abort):
+                raise  # the command handled it (and said so) itself
+            except Exception:
+                if caught:  # e.g. ImportError: an import was interrupted half-way
+                    raise KeyboardInterrupt from None
+                raise
         except (typer.Exit, typer.Abort):
             raise
+        except KeyboardInterrupt as exc:
+            code = exc.exit_code if isinstance(exc, Terminated) else 130
+            raise interrupted(_signal_exit(caught[0]) if caught else code) from None
         except VilmaError as exc:
             if verbose:
                 raise
             err_console().print(f"vilma-opt: error: {_one_line(str(exc))}", markup=False)
             raise typer.Exit(EXIT_INPUT) from None
-        except KeyboardInterrupt:
-            err_console().print("vilma-opt: interrupted; no output was published", markup=False)
-            raise typer.Exit(130) from None
         except MemoryError:
             err_console().print("vilma-opt: error: out of memory", markup=False)
             raise typer.Exit(EXIT_INTERNAL) from None
@@ -160,6 +260,7 @@ __all__ = [
     "VerboseOpt",
     "ConfigError",
     "guarded",
+    "Terminated",
     "resolve_config",
     "write_resolved_config",
     "print_summary",

@@ -5,10 +5,14 @@ Each subcommand lives in its own module of this package and is registered here.
 
 from __future__ import annotations
 
+import contextlib
+import os
+import sys
+
 import typer
 
 from .. import __version__
-from . import bench, compare, convert, demo, estimate, info, refine, simulate
+from . import batch, bench, compare, convert, demo, estimate, info, refine, simulate
 
 app = typer.Typer(
     name="vilma-opt",
@@ -31,6 +35,7 @@ app.command("estimate")(estimate.estimate_command)
 app.command("reconstruct")(estimate.reconstruct_command)
 app.command("compare")(compare.compare_command)
 app.command("bench")(bench.bench_command)
+app.command("batch")(batch.batch_command)
 
 
 def _version(value: bool) -> None:
@@ -47,7 +52,22 @@ def _root(
 
 
 def main() -> None:
-    app()
+    from .common import interrupted_exit_code, interruptions
+
+    before = interruptions()
+    try:
+        app()
+    except SystemExit:
+        code = interrupted_exit_code(since=before)
+        if code is None:
+            raise
+        # An interrupted run has already removed its staged outputs and printed its line; leave
+        # without C++ static destructors: open3d interrupted mid-import prints "leaks" and forces
+        # exit status 1 over 130/143.
+        for stream in (sys.stdout, sys.stderr):
+            with contextlib.suppress(Exception):
+                stream.flush()
+        os._exit(code)
 
 
 if __name__ == "__main__":

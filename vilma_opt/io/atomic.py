@@ -1,22 +1,97 @@
-"""Atomic outputs: a failed or killed run never leaves a file that looks complete.
+"""Atomic outputs: a failed, interrupted or killed run never leaves a file that looks complete.
 
-Every writer writes to a hidden temporary file beside its target and renames it into place only
-after the last byte is flushed (``os.replace`` is atomic on one file system). A run that writes
-several files stages them in a hidden folder and moves them into the output folder only when
-the whole run succeeded.
+Single files
+    Every writer writes to a hidden temporary file beside its target,
+    ``.NAME.<pid>-<machine>-<random>.partial.EXT``, and renames it into place only after the
+    last byte is flushed (``os.replace`` is atomic on one file system).
+
+A run's set of files (:class:`StagedOutputDir`)
+    The files are written into a hidden ``.staging-*`` folder inside the output folder and
+    published together only when the whole run succeeded. Publishing follows one rule, so that
+    a run killed *while* publishing (between two renames) cannot leave a mix of old and new files
+    that looks complete:
+
+    **The set's report file is the completeness marker.** It is ``report.json`` when the set
+    has one, otherwise the set's last ``.json`` output (``simulation.json``,
+    ``estimate.json``, ``reconstruct.json``, ``metrics.json``), otherwise its last file.
+    Publishing (1) removes the previous run's marker from the output folder, (2) moves every
+    other file into place, (3) moves the new marker into place last. So: **marker present =
+    every file of the set is there and all of them come from the same run**; marker missing =
+    the folder holds no complete output (a run died while publishing; re-run it). Files of an
+    earlier run that the new set does not include (e.g. ``cloud.ply`` after switching to LAZ
+    only) are left as they are.
+    The CLI's signal handlers hold SIGINT and SIGTERM back during these renames (they take
+    milliseconds; see :func:`defer_until_published`), so only SIGKILL or a crash can hit step 2.
+    Two runs publishing into one folder at once take turns (a lock on the folder).
+
+Leftovers of dead runs
+    A staging folder records its owner (pid, host, boot id, pid namespace and the process's
+    start time). A new :class:`StagedOutputDir` removes the staging folders and ``.partial``
+    files in its output folder whose owner is dead on this machine (pid gone or reused, or the
+    machine rebooted). Ones whose owner cannot be checked (another host or container) are
+    removed once older than :data:`STALE_AFTER_S`; a live run's folder is never touched.
 """
 
 from __future__ import annotations
 
 import contextlib
+import functools
+import hashlib
+import json
 import os
+import re
 import shutil
+import socket
+import sys
 import tempfile
+import threading
+import time
 import uuid
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import Any
 
 from ..errors import OutputError
+
+STALE_AFTER_S = 7 * 24 * 3600.0
+"""Leftovers whose owner cannot be checked from here (another host) are stale after this."""
+ORPHAN_AFTER_S = 3600.0
+"""A staging folder without an owner record (or an old-style partial file) is stale after this."""
+OWNER_FILE = ".vilma-owner.json"
+STAGING_PREFIX = ".staging-"
+_REPORT_NAME = "report.json"
+_PARTIAL = re.compile(r"^\..+\.(?P<pid>\d+)-(?P<machine>[0-9a-f]{8})-[0-9a-f]{6}\.partial(\.[^.]*)?$")
+_OLD_PARTIAL = re.compile(r"^\..+\.[0-9a-f]{8}\.partial(\.[^.]*)?$")
+
+_published = 0
+_published_lock = threading.Lock()
+_local = threading.local()  # per thread: depth of publishing sections, callbacks deferred to their end
+
+
+def publish_count() -> int:
+    """How many :class:`StagedOutputDir` sets this process has published (the CLI's messages)."""
+    return _published
+
+
+def publishing() -> bool:
+    """Whether this thread is publishing a :class:`StagedOutputDir` (or creating or removing
+    its staging folder): a section an interruption must not cut."""
+    return getattr(_local, "depth", 0) > 0
+
+
+def defer_until_published(callback: Callable[[], None]) -> bool:
+    """For a signal handler: if this thread is publishing, run ``callback`` right after.
+
+    Returns whether it was deferred. The CLI's SIGINT/SIGTERM handler raises through this, so an
+    interruption cannot land between two renames (library code installs no handler itself).
+    """
+    if not publishing():
+        return False
+    _local.after.append(callback)
+    return True
+
+
+# --------------------------------------------------------------------------- single files
 
 
 @contextlib.contextmanager
@@ -27,8 +102,10 @@ def atomic_path(target: str | Path) -> Iterator[Path]:
         target.parent.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise OutputError(f"{target.parent}: cannot create output folder ({exc.strerror})") from None
+    _remove_stale_partials(target)
     # Keep the target's suffix: libE57 and laspy pick the format from it.
-    tmp = target.with_name(f".{target.stem}.{uuid.uuid4().hex[:8]}.partial{target.suffix}")
+    token = f"{os.getpid()}-{machine_tag()}-{uuid.uuid4().hex[:6]}"
+    tmp = target.with_name(f".{target.stem}.{token}.partial{target.suffix}")
     try:
         yield tmp
         if not tmp.exists():
@@ -42,15 +119,21 @@ def atomic_path(target: str | Path) -> Iterator[Path]:
         raise
 
 
+# --------------------------------------------------------------------------- sets of files
+
+
 class StagedOutputDir:
     """Collect a run's outputs in a hidden staging folder; publish them together on success.
 
     Use as a context manager; write files to ``stage.path(name)``. On an exception nothing is
     published and the staging folder is removed. Files already in the output folder from an
-    earlier run are only replaced by complete new ones.
+    earlier run are only replaced by complete new ones, and the set's marker file (see the
+    module doc: ``report.json``, or the set's last ``.json``) is removed first and published
+    last. ``marker`` names the marker explicitly. Creating one removes the stale staging
+    folders and partial files of dead runs in ``out_dir`` (never a live run's).
     """
 
-    def __init__(self, out_dir: str | Path):
+    def __init__(self, out_dir: str | Path, *, marker: str | None = None):
         self.out_dir = Path(out_dir)
         if self.out_dir.exists() and not self.out_dir.is_dir():
             raise OutputError(f"{self.out_dir}: exists and is not a folder")
@@ -58,31 +141,323 @@ class StagedOutputDir:
             self.out_dir.mkdir(parents=True, exist_ok=True)
         except OSError as exc:
             raise OutputError(f"{self.out_dir}: cannot create output folder ({exc.strerror})") from None
-        self._stage = Path(tempfile.mkdtemp(prefix=".staging-", dir=self.out_dir))
+        self.removed_stale: list[Path] = remove_stale(self.out_dir)
+        self._stage: Path | None = None  # created on entering (or by the first path())
         self._names: list[str] = []
+        self._marker = marker
+        self.published = False
+
+    @property
+    def staging_dir(self) -> Path:
+        return self._ensure_stage()
 
     def path(self, name: str) -> Path:
         """Where to write output ``name`` while the run is in progress."""
+        stage = self._ensure_stage()
         if name not in self._names:
             self._names.append(name)
-        return self._stage / name
+        return stage / name
+
+    def _ensure_stage(self) -> Path:
+        # Created with interruptions deferred, and removed if one arrives: a signal between
+        # mkdtemp and the owner record (or before the with block owns it) leaks nothing.
+        if self._stage is None:
+            stage = None
+            try:
+                with _publishing():
+                    stage = Path(tempfile.mkdtemp(prefix=STAGING_PREFIX, dir=self.out_dir))
+                    _write_owner(stage)
+            except BaseException as exc:
+                if stage is not None:
+                    shutil.rmtree(stage, ignore_errors=True)
+                if isinstance(exc, OSError):
+                    raise OutputError(
+                        f"{self.out_dir}: cannot create the staging folder ({exc.strerror or exc})"
+                    ) from None
+                raise
+            self._stage = stage
+        return self._stage
 
     def final_path(self, name: str) -> Path:
         return self.out_dir / name
 
+    def marker_name(self) -> str | None:
+        """The file published last (and removed first): the set is complete when it is there."""
+        if self._marker is not None:
+            return self._marker
+        if _REPORT_NAME in self._names:
+            return _REPORT_NAME
+        reports = [n for n in self._names if n.endswith(".json")]
+        if reports:
+            return reports[-1]
+        return self._names[-1] if self._names else None
+
     def __enter__(self) -> StagedOutputDir:
+        self._ensure_stage()
         return self
 
     def __exit__(self, exc_type, exc, tb) -> None:
         try:
-            if exc_type is None:
+            if exc_type is None and self._names:
                 self._publish()
         finally:
-            shutil.rmtree(self._stage, ignore_errors=True)
+            if self._stage is not None:
+                with _publishing():
+                    shutil.rmtree(self._stage, ignore_errors=True)
 
     def _publish(self) -> None:
+        global _published
         missing = [n for n in self._names if not (self._stage / n).exists()]
         if missing:
             raise OutputError(f"{self.out_dir}: outputs not produced: {', '.join(missing)}")
-        for name in self._names:
-            os.replace(self._stage / name, self.out_dir / name)
+        marker = self.marker_name()
+        if marker is not None and marker not in self._names:
+            raise OutputError(f"{self.out_dir}: the marker {marker} is not one of the outputs")
+        for name in self._names:  # on disk before any rename, so a crash cannot publish holes
+            _fsync_file(self._stage / name)
+        order = [n for n in self._names if n != marker] + ([marker] if marker else [])
+        done = 0
+        with _publishing(), _folder_lock(self.out_dir):
+            try:
+                if marker is not None:
+                    with contextlib.suppress(FileNotFoundError):
+                        (self.out_dir / marker).unlink()
+                    _fsync_dir(self.out_dir)
+                for name in order:
+                    _test_pause()
+                    os.replace(self._stage / name, self.out_dir / name)
+                    done += 1
+                _fsync_dir(self.out_dir)
+            except OSError as exc:
+                raise OutputError(
+                    f"{self.out_dir}: publishing stopped after {done} of {len(order)} files "
+                    f"({exc.strerror or exc}); the folder holds no complete output, re-run"
+                ) from None
+            self.published = True
+            with _published_lock:
+                _published += 1
+
+
+# --------------------------------------------------------------------------- leftovers
+
+
+def remove_stale(out_dir: str | Path) -> list[Path]:
+    """Remove the staging folders and partial files of dead runs in ``out_dir``; return them."""
+    out_dir = Path(out_dir)
+    removed: list[Path] = []
+    try:
+        entries = list(os.scandir(out_dir))
+    except OSError:
+        return removed
+    now = time.time()
+    for entry in entries:
+        try:
+            if entry.name.startswith(STAGING_PREFIX) and entry.is_dir(follow_symlinks=False):
+                if _staging_is_stale(Path(entry.path), now):
+                    shutil.rmtree(entry.path, ignore_errors=True)
+                    removed.append(Path(entry.path))
+            elif (
+                ".partial" in entry.name
+                and entry.is_file(follow_symlinks=False)
+                and _partial_is_stale(entry.name, entry.stat(follow_symlinks=False).st_mtime, now)
+            ):
+                os.unlink(entry.path)
+                removed.append(Path(entry.path))
+        except OSError:
+            continue  # another run removed it first, or it is not ours to remove
+    return removed
+
+
+def _remove_stale_partials(target: Path) -> None:
+    """Stale temporaries of earlier writes of ``target`` (cheap: one folder listing)."""
+    head, tail = f".{target.stem}.", f".partial{target.suffix}"
+    now = time.time()
+    with contextlib.suppress(OSError):
+        for entry in os.scandir(target.parent):
+            name = entry.name
+            if name.startswith(head) and name.endswith(tail) and entry.is_file(follow_symlinks=False):
+                with contextlib.suppress(OSError):
+                    if _partial_is_stale(name, entry.stat(follow_symlinks=False).st_mtime, now):
+                        os.unlink(entry.path)
+
+
+def _partial_is_stale(name: str, mtime: float, now: float) -> bool:
+    m = _PARTIAL.match(name)
+    if m:
+        if m["machine"] == machine_tag() and not pid_alive(int(m["pid"])):
+            return True
+        return now - mtime > STALE_AFTER_S
+    if _OLD_PARTIAL.match(name):
+        return now - mtime > ORPHAN_AFTER_S
+    return False  # not one of ours
+
+
+def _staging_is_stale(stage: Path, now: float) -> bool:
+    owner = read_owner(stage)
+    if owner is not None:
+        try:
+            return _owner_is_stale(owner, stage, now)
+        except (TypeError, ValueError):
+            pass  # a damaged record: as if there were none
+    # Being created this instant, or left by an older vilma-opt.
+    return now - stage.stat().st_mtime > ORPHAN_AFTER_S
+
+
+def _owner_is_stale(owner: dict[str, Any], stage: Path, now: float) -> bool:
+    me = machine()
+    if owner.get("host") == me["host"]:
+        if owner.get("boot_id") and me["boot_id"] and owner["boot_id"] != me["boot_id"]:
+            return True  # the machine rebooted since: its processes are gone
+        if owner.get("boot_id") == me["boot_id"] and owner.get("pid_ns") == me["pid_ns"]:
+            pid = int(owner.get("pid", -1))
+            if not pid_alive(pid):
+                return True
+            start, now_start = owner.get("process_start"), process_start(pid)
+            return start is not None and now_start is not None and start != now_start  # reused
+    created = float(owner.get("created_unix", stage.stat().st_mtime))
+    return now - created > STALE_AFTER_S
+
+
+# --------------------------------------------------------------------------- owners
+
+
+@functools.cache
+def machine() -> dict[str, Any]:
+    """Where this process runs: host name, boot id and pid namespace (the last two on Linux)."""
+
+    def read(fn):
+        try:
+            return fn().strip()
+        except OSError:
+            return None
+
+    return {
+        "host": socket.gethostname(),
+        "boot_id": read(lambda: Path("/proc/sys/kernel/random/boot_id").read_text()),
+        "pid_ns": read(lambda: os.readlink("/proc/self/ns/pid")),
+    }
+
+
+@functools.cache
+def machine_tag() -> str:
+    """8 hex digits naming :func:`machine` (in partial files' names)."""
+    return hashlib.sha1(json.dumps(machine(), sort_keys=True).encode()).hexdigest()[:8]
+
+
+def _proc_stat(pid: int) -> list[str] | None:
+    """/proc/PID/stat fields from the state on (Linux), or None."""
+    try:
+        text = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return None
+    return text.rsplit(")", 1)[-1].split()
+
+
+def process_start(pid: int) -> int | None:
+    """The process's start time in clock ticks since boot (Linux), or None."""
+    fields = _proc_stat(pid)
+    try:
+        return int(fields[19]) if fields else None
+    except (IndexError, ValueError):
+        return None
+
+
+def pid_alive(pid: int) -> bool:
+    """Whether process ``pid`` exists on this machine (a zombie counts as dead)."""
+    if pid <= 0:
+        return False
+    if os.name == "nt":  # os.kill(pid, 0) would send CTRL_C_EVENT there
+        return True
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except OSError:
+        pass  # EPERM: it exists, owned by someone else
+    fields = _proc_stat(pid)
+    return not (fields and fields[0] in ("Z", "X"))
+
+
+def _write_owner(stage: Path) -> None:
+    record = machine() | {
+        "pid": os.getpid(),
+        "process_start": process_start(os.getpid()),
+        "created_unix": time.time(),
+        "command": " ".join(sys.argv)[:500],
+    }
+    tmp = stage / f"{OWNER_FILE}.tmp"
+    tmp.write_text(json.dumps(record, indent=2) + "\n", encoding="utf-8")
+    os.replace(tmp, stage / OWNER_FILE)
+
+
+def read_owner(stage: str | Path) -> dict[str, Any] | None:
+    """The owner record of a staging folder, or None when it has none (or it is unreadable)."""
+    try:
+        owner = json.loads((Path(stage) / OWNER_FILE).read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+    return owner if isinstance(owner, dict) else None
+
+
+# --------------------------------------------------------------------------- helpers
+
+
+@contextlib.contextmanager
+def _publishing() -> Iterator[None]:
+    """Mark a publishing section; callbacks deferred by :func:`defer_until_published` run at its end."""
+    depth = getattr(_local, "depth", 0)
+    if depth == 0:
+        _local.after = []
+    _local.depth = depth + 1
+    try:
+        yield
+    finally:
+        _local.depth -= 1
+        if _local.depth == 0:
+            after, _local.after = _local.after, []
+            for callback in after:
+                callback()  # a deferred interruption raises here, after the last rename
+
+
+@contextlib.contextmanager
+def _folder_lock(folder: Path) -> Iterator[None]:
+    """An exclusive flock on the folder itself while publishing: two runs publishing into one
+    folder at once cannot interleave their renames (the kernel drops it if the holder dies)."""
+    try:
+        import fcntl
+
+        fd = os.open(folder, os.O_RDONLY)
+    except (ImportError, OSError):
+        yield
+        return
+    try:
+        with contextlib.suppress(OSError):
+            fcntl.flock(fd, fcntl.LOCK_EX)
+        yield
+    finally:
+        os.close(fd)  # releases the lock
+
+
+def _fsync_file(path: Path) -> None:
+    with contextlib.suppress(OSError), open(path, "rb") as fh:
+        os.fsync(fh.fileno())
+
+
+def _fsync_dir(path: Path) -> None:
+    if os.name == "nt":
+        return
+    with contextlib.suppress(OSError):
+        fd = os.open(path, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+
+
+def _test_pause() -> None:
+    # Internal test hook (tests/test_interrupt.py): sleep before each rename while publishing so
+    # a test can kill the process between two renames. Not a user setting.
+    value = os.environ.get("VILMA_OPT_TEST_PAUSE_PUBLISH")
+    if value:
+        with contextlib.suppress(ValueError):
+            time.sleep(max(0.0, min(float(value), 60.0)))
