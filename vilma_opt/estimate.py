@@ -171,6 +171,9 @@ def estimate_theta(
         raise InputFileError(
             capture.source, f"{capture.n_profiles} profiles; theta needs at least 3"
         )
+    from .source import usable_beams
+
+    capture = usable_beams(capture, device)
     d_up, d_down = channel_distances(capture, device)
     if progress:
         progress(1, 4)
@@ -196,7 +199,7 @@ def estimate_source(
     if n < 3:
         raise InputFileError(source.source, f"{n} profiles; theta needs at least 3")
     d_up, d_down, zenith = np.empty(n), np.empty(n), np.empty(n)
-    for a, chunk in iter_chunks(source, chunk_profiles):
+    for a, chunk in iter_chunks(source, chunk_profiles, device=device):
         b = a + chunk.n_profiles
         d_up[a:b], d_down[a:b] = channel_distances(chunk, device)
         zenith[a:b] = chunk.zenith_t_s()

@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 
 from . import __version__
-from .config import InitialPhase, ReconstructMode, VilmaConfig, config_to_toml
+from .config import InitialPhase, ReconstructMode, RollingDirection, VilmaConfig, config_to_toml
 from .errors import InputFileError
 from .estimate import ThetaEstimate, estimate_from_channels
 from .filtering import FilteredCloud, filter_cloud
@@ -40,7 +40,7 @@ from .model import Capture, Cloud, ThetaSeries
 from .reconstruct import reconstruct, trajectory_from_theta
 from .refine import RefineResult, observe_options, refine_from_candidates
 from .refine.observe import CandidateStore, beam_steps, floor_candidates
-from .source import CaptureSource, MemorySource, as_source, iter_chunks, open_source
+from .source import CaptureSource, MemorySource, as_source, iter_chunks, open_source, usable_beams
 
 StageProgress = Callable[[str, float, float], None]
 ExtraOutputs = Callable[[StagedOutputDir, "ThetaRun", dict], None]
@@ -87,13 +87,13 @@ def scan_capture(
     if n < 3:
         raise InputFileError(source.source, f"{n} profiles; theta needs at least 3")
     options = observe_options(config.refine)
-    head = source.chunk(0, min(n, 64))
+    head = usable_beams(source.chunk(0, min(n, 64)), config.device)
     steps = beam_steps(head)
     store = CandidateStore(spill_dir)
     d_up, d_down, zenith = np.empty(n), np.empty(n), np.empty(n)
     valid = np.empty(n, np.int32)
     last_dt = 0.0
-    for a, chunk in iter_chunks(source, chunk_profiles):
+    for a, chunk in iter_chunks(source, chunk_profiles, device=config.device):
         b = a + chunk.n_profiles
         d_up[a:b], d_down[a:b] = channel_distances(chunk, config.device)
         zenith[a:b] = chunk.zenith_t_s()
@@ -167,7 +167,16 @@ def refine_source(
         progress=stage("refine"),
     )
     seconds["refine"] = time.perf_counter() - t0
+    if config.input.rolling_direction is RollingDirection.BACKWARD:
+        # The data of a backward roll equal a forward roll's through the mirror image of the
+        # scene (theta -> -theta, y -> -y): solved as that, then turned back.
+        refined = replace(refined, theta=_reversed(refined.theta))
+        estimate = replace(estimate, theta=_reversed(estimate.theta))
     return ThetaRun(scan, estimate, refined, upright, seconds)
+
+
+def _reversed(theta: ThetaSeries) -> ThetaSeries:
+    return ThetaSeries(t_s=theta.t_s, theta_rad=-theta.theta_rad, sigma_rad=theta.sigma_rad)
 
 
 @dataclass(frozen=True, eq=False)
@@ -207,7 +216,7 @@ def run_refine(
 
     t0 = time.perf_counter()
     cloud = reconstruct(
-        capture,
+        usable_beams(capture, config.device),
         run.theta,
         config.device,
         ReconstructMode.PER_POINT,
@@ -294,7 +303,7 @@ def stream_cloud(
     outlier = _outlier_stage(fcfg, work_dir)
     counts = {"reconstructed": 0, "after_sin_filter": 0}
     kept = 0
-    for a, chunk in iter_chunks(source, chunk_profiles or CHUNK_PROFILES):
+    for a, chunk in iter_chunks(source, chunk_profiles or CHUNK_PROFILES, device=config.device):
         cloud = reconstruct_chunk(chunk, theta, config.device, mode, first_profile=a)
         counts["reconstructed"] += len(cloud)
         if sin is not None:
@@ -381,7 +390,8 @@ def open_cloud_writers(stage: StagedOutputDir, theta: ThetaSeries, config: Vilma
     writers: list[CloudStreamWriter] = []
     try:
         for fmt in config.output.cloud_formats:
-            writers.append(CloudStreamWriter(stage.path(f"cloud.{fmt.value}"), origin_xyz=origin,
+            name = f"cloud.{fmt.value}"
+            writers.append(CloudStreamWriter(stage.path(name), origin_xyz=origin, label=stage.final_path(name),
                                              las_scale_m=config.output.las_scale_m))
     except BaseException:
         for w in writers:

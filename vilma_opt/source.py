@@ -19,6 +19,7 @@ beams chunk by chunk. Sources:
 from __future__ import annotations
 
 import json
+import tokenize
 import zipfile
 from collections.abc import Iterator
 from pathlib import Path
@@ -60,17 +61,37 @@ class MemorySource:
         return self.capture.select_profiles(slice(start, stop))
 
 
+def usable_beams(chunk: Capture, device) -> Capture:
+    """``chunk`` with returns outside the device's range limits marked invalid.
+
+    A return nearer than ``device.min_range_m`` or farther than ``max_range_m`` is not one the
+    scanner can measure (a glitch, or a placeholder such as 1e9); the bag reader applies the
+    same limits from the messages. Every pipeline stage sees the beams through this.
+    """
+    with np.errstate(invalid="ignore"):
+        outside = chunk.valid & ((chunk.range_m < device.min_range_m) | (chunk.range_m > device.max_range_m))
+    if not outside.any():
+        return chunk
+    return Capture(
+        profile_t_s=chunk.profile_t_s, angle_rad=chunk.angle_rad, range_m=chunk.range_m,
+        intensity=chunk.intensity, valid=chunk.valid & ~outside, point_dt_s=chunk.point_dt_s,
+        source=chunk.source, meta=chunk.meta,
+    )
+
+
 def as_source(capture: Capture | CaptureSource) -> CaptureSource:
     return MemorySource(capture) if isinstance(capture, Capture) else capture
 
 
 def iter_chunks(
-    source: CaptureSource, chunk_profiles: int, start: int = 0, stop: int | None = None
+    source: CaptureSource, chunk_profiles: int, start: int = 0, stop: int | None = None, *, device=None
 ) -> Iterator[tuple[int, Capture]]:
-    """(first profile, chunk) over profiles [start, stop) in chunks of ``chunk_profiles``."""
+    """(first profile, chunk) over profiles [start, stop) in chunks of ``chunk_profiles``;
+    with ``device``, through :func:`usable_beams`."""
     stop = source.n_profiles if stop is None else min(stop, source.n_profiles)
     for a in range(start, stop, chunk_profiles):
-        yield a, source.chunk(a, min(a + chunk_profiles, stop))
+        chunk = source.chunk(a, min(a + chunk_profiles, stop))
+        yield a, chunk if device is None else usable_beams(chunk, device)
 
 
 class NativeSource:
@@ -119,6 +140,8 @@ def open_native_source(path: str | Path) -> NativeSource:
             if "header" not in infos:
                 raise InputFileError(path, f"not a {FORMAT} file (no header array)")
             header = json.loads(str(np.load(zf.open(infos["header"]), allow_pickle=False)))
+            if not isinstance(header, dict):
+                raise InputFileError(path, f"not a {FORMAT} file (its header is not a JSON object)")
             if header.get("format") != FORMAT:
                 raise InputFileError(path, f"not a {FORMAT} file (format {header.get('format')!r})")
             if int(header.get("version", 0)) > VERSION:
@@ -131,8 +154,12 @@ def open_native_source(path: str | Path) -> NativeSource:
             arrays = {name: _map_member(path, zf, infos[name]) for name in NativeSource._BEAM_ARRAYS}
     except InputFileError:
         raise
-    except (zipfile.BadZipFile, EOFError, ValueError, OSError, KeyError, json.JSONDecodeError) as exc:
+    except (zipfile.BadZipFile, EOFError, ValueError, OSError, KeyError, TypeError, AttributeError,
+            SyntaxError, tokenize.TokenError, json.JSONDecodeError) as exc:
+        # (np.lib.format parses .npy headers with ast/tokenize: a damaged one raises those)
         raise InputFileError(path, f"not a readable .npz capture (truncated or corrupt?): {exc}") from None
+    if profile_t.dtype.kind not in "fiu":
+        raise InputFileError(path, f"profile_t_s holds {profile_t.dtype}, not numbers")
     profile_t = np.asarray(profile_t, np.float64)
     shape = arrays["range_m"].shape
     for name, arr in arrays.items():

@@ -42,13 +42,22 @@ _COUNT_WIDTH = 20  # digits of the patched vertex count
 class CloudStreamWriter:
     """Append chunks of a cloud to one file; see the module docstring."""
 
-    def __init__(self, path: Path, *, origin_xyz: np.ndarray | None = None, las_scale_m: float = 1e-4):
+    def __init__(
+        self,
+        path: Path,
+        *,
+        origin_xyz: np.ndarray | None = None,
+        las_scale_m: float = 1e-4,
+        label: Path | None = None,
+    ):
+        """``label``: the name errors give (the published path, when ``path`` is staged)."""
         self.path = Path(path)
+        self.label = Path(label) if label is not None else self.path
         self.points = 0
         suffix = self.path.suffix.lower()
         self._kind = {".las": "las", ".laz": "las", ".ply": "ply", ".e57": "memory", ".pcd": "memory"}.get(suffix)
         if self._kind is None:
-            raise OutputError(f"{path}: cannot write a cloud as {suffix}; use .las .laz .ply .pcd .e57")
+            raise OutputError(f"{self.label}: cannot write a cloud as {suffix}; use .las .laz .ply .pcd .e57")
         self._parts: list[Cloud] = []
         self._fh = None
         self._las = None
@@ -58,7 +67,7 @@ class CloudStreamWriter:
             elif self._kind == "ply":
                 self._open_ply()
         except OSError as exc:
-            raise OutputError(f"{path}: cannot write ({exc.strerror or exc})") from None
+            raise OutputError(f"{self.label}: cannot write ({exc.strerror or exc})") from None
 
     # -- LAS / LAZ ---------------------------------------------------------------------------
     def _open_las(self, origin_xyz: np.ndarray | None, scale_m: float) -> None:
@@ -89,7 +98,7 @@ class CloudStreamWriter:
         rel = np.abs(cloud.points_xyz - self._header.offsets)
         if rel.size and rel.max() >= self._limit:
             raise OutputError(
-                f"{self.path}: a point lies {rel.max():.0f} m from the LAS offset, beyond what scale "
+                f"{self.label}: a point lies {rel.max():.0f} m from the LAS offset, beyond what scale "
                 f"{self._header.scales[0]} m can encode"
             )
         record = laspy.ScaleAwarePointRecord.zeros(len(cloud), header=self._header)
@@ -136,7 +145,7 @@ class CloudStreamWriter:
             else:
                 self._parts.append(cloud)
         except OSError as exc:
-            raise OutputError(f"{self.path}: cannot write ({exc.strerror or exc})") from None
+            raise OutputError(f"{self.label}: cannot write ({exc.strerror or exc})") from None
         self.points += len(cloud)
 
     def close(self) -> None:
@@ -156,7 +165,7 @@ class CloudStreamWriter:
                 self._parts = []
                 write_cloud(self.path, cloud)
         except OSError as exc:
-            raise OutputError(f"{self.path}: cannot write ({exc.strerror or exc})") from None
+            raise OutputError(f"{self.label}: cannot write ({exc.strerror or exc})") from None
 
     def abort(self) -> None:
         """Close and remove a half-written file."""

@@ -153,7 +153,36 @@ def _open_scan(path: Path, node: libe57.StructureNode, index: int) -> _Scan:
     if state not in fields:  # a file may flag validity in the other system's field
         other = ({"cartesianInvalidState", "sphericalInvalidState"} - {state}).pop()
         state = other if other in fields else None
-    return _Scan(index, node, points, fields, int(points.childCount()), coords, state)
+    n_points = int(points.childCount())
+    _check_record_count(path, index, n_points, _record_bits(proto))
+    return _Scan(index, node, points, fields, n_points, coords, state)
+
+
+def _record_bits(proto: libe57.StructureNode) -> int:
+    """Fewest bits one record of the prototype takes in the file (bitpack codec)."""
+    bits = 0
+    for i in range(proto.childCount()):
+        child = proto.get(i)
+        kind = child.type()
+        if kind == libe57.NodeType.E57_FLOAT:
+            single = libe57.FloatNode(child).precision() == libe57.E57_SINGLE
+            bits += 32 if single else 64
+        elif kind in (libe57.NodeType.E57_INTEGER, libe57.NodeType.E57_SCALED_INTEGER):
+            cast = libe57.IntegerNode if kind == libe57.NodeType.E57_INTEGER else libe57.ScaledIntegerNode
+            node = cast(child)
+            bits += max(int(node.maximum()) - int(node.minimum()), 0).bit_length()
+    return bits
+
+
+def _check_record_count(path: Path, index: int, n_points: int, bits: int) -> None:
+    """A damaged recordCount must not size the buffers: it cannot exceed what the file holds."""
+    size = path.stat().st_size
+    if n_points < 0 or n_points * max(bits, 1) > 8 * size:
+        raise InputFileError(
+            path,
+            f"data3D scan {index} claims {n_points} points, more than the file's {size} bytes can "
+            "hold (corrupt recordCount?)",
+        )
 
 
 @contextlib.contextmanager
@@ -225,6 +254,9 @@ def _local_points(chunk: dict, scan: _Scan) -> _Points:
         cos_el = np.cos(el)
         # A direction-only point (state 1) has no usable range: its angle comes from az/el alone.
         direction = (cos_el * np.cos(az), cos_el * np.sin(az), np.sin(el))
+        # E57 ranges are >= 0; a negative one would put the point behind the scanner: not a
+        # usable coordinate (reported like NaN for a point marked valid).
+        r = np.where(r < 0, np.nan, r)
         xyz = (direction[0] * r, direction[1] * r, direction[2] * r)
     else:
         xyz = direction = tuple(chunk[n] for n in _CARTESIAN)
@@ -521,7 +553,8 @@ def _check_beams(
         raise InputFileError(
             path,
             f"{sink.n_bad} points marked valid have NaN or infinite coordinates (first in profile "
-            f"{sink.first_bad // grid.n_beams})",
+            f"{sink.first_bad // grid.n_beams})"
+            + ("; a sphericalRange must be finite and >= 0" if scan.spherical else ""),
         )
     if not sink.valid.any():
         raise InputFileError(path, f"data3D scan {scan.index} holds no valid points")
@@ -681,7 +714,7 @@ def _read_cloud_scan(path: Path, imf: libe57.ImageFile, scan: _Scan, sink: _Clou
                 raise InputFileError(
                     path,
                     f"{int(bad.sum())} points marked valid in data3D scan {scan.index} have NaN or "
-                    "infinite coordinates",
+                    "infinite coordinates" + (" or a negative sphericalRange" if scan.spherical else ""),
                 )
             if not identity:
                 xyz[:] = xyz @ rotation.T + translation

@@ -48,13 +48,41 @@ def write_native_capture(path: Path, capture: Capture) -> None:
             )
 
 
+def _check_members(path: Path) -> None:
+    """Each member's .npy header must describe exactly the bytes the member holds.
+
+    numpy allocates the array a header announces before reading (and before the zip CRC is
+    checked at the member's end), so a damaged shape would ask for terabytes.
+    """
+    with zipfile.ZipFile(path) as zf:
+        for info in zf.infolist():
+            with zf.open(info) as fh:
+                version = np.lib.format.read_magic(fh)
+                if version == (1, 0):
+                    shape, _, dtype = np.lib.format.read_array_header_1_0(fh)
+                else:
+                    shape, _, dtype = np.lib.format.read_array_header_2_0(fh)
+                if dtype.hasobject:
+                    raise InputFileError(path, f"array {info.filename} holds Python objects")
+                expected = fh.tell() + int(np.prod(shape, dtype=object)) * dtype.itemsize
+                if expected != info.file_size:
+                    raise InputFileError(
+                        path,
+                        f"array {info.filename} announces shape {shape} of {dtype} "
+                        f"({expected} bytes) but holds {info.file_size} bytes (truncated or corrupt)",
+                    )
+
+
 def read_native_capture(path: Path) -> Capture:
     try:
+        _check_members(path)
         with np.load(path, allow_pickle=False) as npz:
             names = set(npz.files)
             if "header" not in names:
                 raise InputFileError(path, f"not a {FORMAT} file (no header array)")
             header = json.loads(str(npz["header"]))
+            if not isinstance(header, dict):
+                raise InputFileError(path, f"not a {FORMAT} file (header is not a JSON object)")
             if header.get("format") != FORMAT:
                 raise InputFileError(path, f"not a {FORMAT} file (format {header.get('format')!r})")
             if int(header.get("version", 0)) > VERSION:
@@ -67,12 +95,20 @@ def read_native_capture(path: Path) -> Capture:
             arrays = {name: npz[name] for name in _ARRAYS}
     except InputFileError:
         raise
-    except (zipfile.BadZipFile, EOFError, ValueError, OSError, KeyError, json.JSONDecodeError) as exc:
-        raise InputFileError(path, f"not a readable .npz capture (truncated or corrupt?): {exc}") from None
+    except (zipfile.BadZipFile, zipfile.LargeZipFile, EOFError, ValueError, TypeError, OSError,
+            KeyError, NotImplementedError, RuntimeError, json.JSONDecodeError) as exc:
+        text = " ".join(str(exc).split())[:200]
+        raise InputFileError(path, f"not a readable .npz capture (truncated or corrupt?): {text}") from None
+    meta = header.get("meta", {})
+    if not isinstance(meta, dict):
+        raise InputFileError(path, f"not a {FORMAT} file (header is not a JSON object with meta)")
     try:
-        return Capture(**arrays, source=str(path), meta=header.get("meta", {}))
-    except DataError as exc:
+        capture = Capture(**arrays, source=str(path), meta=meta)
+    except (DataError, ValueError, TypeError) as exc:
         raise InputFileError(path, str(exc)) from None
+    if capture.n_valid == 0:  # as the E57 and bag readers: nothing to work with
+        raise InputFileError(path, f"the capture's {capture.n_profiles} profiles hold no valid beams")
+    return capture
 
 
 def _jsonable(meta: object) -> object:

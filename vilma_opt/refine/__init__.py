@@ -153,7 +153,7 @@ def refine_theta(
     """
     config = config or RefineConfig()
     t0 = time.perf_counter()
-    store = collect_candidates(capture, config)
+    store = collect_candidates(capture, config, device=device)
     return refine_from_candidates(
         store,
         initial,
@@ -168,7 +168,7 @@ def refine_theta(
 
 
 def collect_candidates(
-    capture: Capture, config: RefineConfig, *, chunk_profiles: int = 2048
+    capture: Capture, config: RefineConfig, *, device: DeviceConfig | None = None, chunk_profiles: int = 2048
 ) -> CandidateStore:
     """The floor candidates of an in-memory capture, chunk by chunk (as the streaming pipeline
     collects them)."""
@@ -177,7 +177,7 @@ def collect_candidates(
     options = observe_options(config)
     steps = beam_steps(capture)
     store = CandidateStore()
-    for a, chunk in iter_chunks(MemorySource(capture), chunk_profiles):
+    for a, chunk in iter_chunks(MemorySource(capture), chunk_profiles, device=device):
         store.add(floor_candidates(chunk, options, steps=steps, first_profile=a))
     return store
 

@@ -1,0 +1,1 @@
+"""Robustness: a generated bad-input corpus, property tests and a seeded fuzz run (issue 8)."""
