@@ -425,6 +425,7 @@ def refine_to_folder(
     work = scratch_dir(stage)
     spill = None if isinstance(source, MemorySource) else work
     run = refine_source(source, config, initial=initial, spill_dir=spill, progress=progress)
+    run.scan.candidates.release()  # theta is solved: free their memory or disk for the cloud pass
     seconds = {"read": read_s, **run.seconds} if read_s else dict(run.seconds)
     t0 = time.perf_counter()
     write_theta(stage.path("theta.csv"), run.theta)

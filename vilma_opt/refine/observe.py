@@ -189,6 +189,13 @@ class CandidateStore:
     def __len__(self) -> int:
         return len(self._parts)
 
+    def release(self) -> None:
+        """Drop the candidates (and their spill files) once theta is solved."""
+        for part in self._parts:
+            if isinstance(part, Path):
+                part.unlink(missing_ok=True)
+        self._parts = []
+
     def __iter__(self) -> Iterator[FloorCandidates]:
         for part in self._parts:
             if isinstance(part, FloorCandidates):
