@@ -227,11 +227,25 @@ class _Member:
         return data.reshape((max(stop - start, 0), *self.shape[1:]))
 
 
+# E57 captures with more points than this are read chunk by chunk (vilma_opt.io.e57_stream);
+# smaller ones are read whole, which decodes the file once instead of two or three times.
+E57_STREAM_MIN_POINTS = 20_000_000
+
+
 def open_source(path: str | Path, config=None) -> CaptureSource:
-    """The capture at ``path`` as a source: native files chunk by chunk, others read whole."""
+    """The capture at ``path`` as a source: native files and large E57 captures chunk by chunk,
+    others read whole."""
     path = Path(path)
     if path.suffix.lower() == ".npz" and path.is_file():
         return open_native_source(path)
+    if path.suffix.lower() == ".e57" and path.is_file():
+        from .config import VilmaConfig
+        from .io.e57_stream import e57_point_count, open_e57_source
+
+        cfg = config or VilmaConfig()
+        count = e57_point_count(path, cfg.input)
+        if count is not None and count > E57_STREAM_MIN_POINTS:
+            return open_e57_source(path, cfg.device, cfg.input)
     from .io import read_capture
 
     return MemorySource(read_capture(path, config))
