@@ -62,7 +62,7 @@ def main(n_profiles: int = 1061) -> None:
         return paper_outlier_rule(mean, std, 0.15)[0], mean
 
     timed(
-        "paper-kdtree (default: Open3D nanoflann k-d tree, float32)",
+        "paper-kdtree (default: Open3D k-d tree candidates, float64 distances)",
         lambda: paper(OutlierMethod.PAPER_KDTREE),
     )
     timed("scipy cKDTree, float64, paper rule (exact reference)", scipy_exact)
@@ -70,7 +70,7 @@ def main(n_profiles: int = 1061) -> None:
     timed("Open3D remove_statistical_outlier (its own rule)", lambda: paper(OutlierMethod.OPEN3D))
     exact_keep, exact_mean = results["scipy cKDTree, float64, paper rule (exact reference)"]
     grid_mean = results["paper-grid (scan-grid candidates)"][1]
-    fast_mean = results["paper-kdtree (default: Open3D nanoflann k-d tree, float32)"][1]
+    fast_mean = results["paper-kdtree (default: Open3D k-d tree candidates, float64 distances)"][1]
     ratio = grid_mean / exact_mean
 
     t = time.perf_counter()
@@ -101,7 +101,8 @@ def main(n_profiles: int = 1061) -> None:
         "",
         (
             "paper-kdtree mu_p vs exact: max relative difference "
-            f"{np.max(np.abs(fast_mean / exact_mean - 1)):.2e} (float32 coordinates)."
+            f"{np.max(np.abs(fast_mean / exact_mean - 1)):.2e} (float32 search, float64 distances "
+            "of the candidates, float32 near-ties re-asked: exact)."
         ),
         "",
         (
@@ -115,7 +116,10 @@ def main(n_profiles: int = 1061) -> None:
     ]
     out = ROOT / "benchmarks" / "results" / "filter.md"
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text("\n".join(lines), encoding="utf-8")
+    old = out.read_text(encoding="utf-8") if out.exists() else ""
+    tiled = "## Tiled (out-of-core) outlier removal"  # benchmarks/bench_filter_tiled.py's section
+    keep = "\n" + old[old.index(tiled) :] if tiled in old else ""
+    out.write_text("\n".join(lines) + keep, encoding="utf-8")
     print("\n".join(lines))
 
 
