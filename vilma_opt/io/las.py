@@ -265,6 +265,9 @@ def _decompress_forked(path: Path, buffer: bytearray) -> tuple[int, bool, int, s
             os.close(err_r)
             # Rust prints a panic to fd 2: the user's terminal must only see our one error line
             os.environ["RUST_BACKTRACE"] = "0"
+            import faulthandler
+
+            faulthandler.disable()  # a crash here is expected on corrupt data, reported by the parent
             null = os.open(os.devnull, os.O_WRONLY)
             os.dup2(null, 2)
             import laspy
