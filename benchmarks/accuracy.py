@@ -50,11 +50,15 @@ SCENES = {  # label: (scene, floor relief scale)
     "car park, flat": ("carpark", 0.0),
     "car park, sloped": ("carpark", 1.0),
 }
+SLOPE_HEADING = "refine --model slope-heading"
 REFINE_VARIANTS = {  # label: RefineConfig changes
     "refine: jerk huber, data cauchy (default)": {},
     "refine: jerk quadratic, data cauchy": {"jerk_loss": "quadratic"},
     "refine: jerk l1 (IPOPT), data cauchy": {"jerk_loss": "l1"},
     "refine: jerk huber, data huber": {"data_loss": "huber"},
+    # issue 9: theta jointly with the floor's pitch and roll, heading, drift and elevation; its
+    # cloud is placed by those states (slope_states.csv), not by Eq. 8
+    SLOPE_HEADING: {"model": "slope-heading"},
 }
 PAPER = "paper's heuristic (R2 = 0.42 m, the paper's)"
 PAPER_CAL = "paper's heuristic, R2 calibrated at rest"
@@ -176,7 +180,7 @@ def refine_all(cases: list[Case], captures: list[str], folder: str, client, *, l
             results[i][label] = (None, row.get("seconds") or float("nan"), f"error: {row['message']}")
             continue
         report = json.loads((Path(job.out_dir) / "report.json").read_text())
-        seconds = report["seconds"].get("scan", 0.0) + report["seconds"]["refine"]
+        seconds = report["seconds"].get("scan", 0.0) + report["seconds"]["refine"] + report["seconds"].get("slope", 0.0)
         results[i][label] = (str(Path(job.out_dir) / "theta.csv"), seconds, report["refine"]["status"])
     return results
 
@@ -219,9 +223,12 @@ def score_case(case: Case, folder: str, refined: dict, *, keep_series: bool = Fa
     device_cal = cfg.device.model_copy(update={"upright_down_channel_distance_m": r2})
     est_cal = estimate_theta(sim.capture, device_cal, cfg.estimate)
     results[PAPER_CAL] = (est_cal.theta, time.perf_counter() - start, f"ok (R2 = {r2:.4f} m)")
+    states: dict[str, Path] = {}
     for label in REFINE_VARIANTS:
         path, seconds, status = refined[label]
         results[label] = (read_theta(path) if path else None, seconds, status)
+        if path and (Path(path).parent / "slope_states.csv").exists():
+            states[label] = Path(path).parent / "slope_states.csv"
     results.update(_run_peers(est_cal))
     results[ORACLE] = _oracle(est_cal, sim.theta_floor_truth)
     results[TRUTH] = (sim.theta_floor_truth, 0.0, "ok")
@@ -230,7 +237,7 @@ def score_case(case: Case, folder: str, refined: dict, *, keep_series: bool = Fa
     for method, (theta, seconds, status) in results.items():
         row = {**asdict(case), "method": method, "seconds": seconds, "status": status}
         if theta is not None:
-            row.update(scorer.score(theta, with_theta=method != TRUTH))
+            row.update(scorer.score(theta, with_theta=method != TRUTH, states=states.get(method)))
         rows.append(row)
     series = None
     if keep_series:
@@ -280,21 +287,33 @@ class _Scorer:
         self.subset = np.sort(rng.choice(sim.capture.n_valid, min(CLOUD_SUBSET, sim.capture.n_valid), replace=False))
         self.truth_corridor = truth_xyz[np.abs(truth_xyz[:, 0]) < PILLAR_CORRIDOR_M] if case.pillars else None
 
-    def score(self, theta, *, with_theta: bool) -> dict[str, float]:
+    def score(self, theta, *, with_theta: bool, states: Path | None = None) -> dict[str, float]:
         out: dict[str, float] = {}
+        model = None
+        if states is not None:  # the slope-heading model: its states place the cloud
+            from vilma_opt import slope
+
+            model = slope.read_states_csv(states, theta, self.cfg.device)
         if with_theta:
-            out.update(self._theta_metrics(theta))
-        out.update(self._cloud_metrics(theta))
+            out.update(self._theta_metrics(theta, model))
+        out.update(self._cloud_metrics(theta, model))
         return out
 
-    def _theta_metrics(self, theta) -> dict[str, float]:
+    def _theta_metrics(self, theta, model=None) -> dict[str, float]:
         from vilma_opt.compare.trajectory import theta_errors
         from vilma_opt.reconstruct import sensor_position_yz
 
         floor = self.sim.theta_floor_truth.interpolate(theta.t_s)
         world = self.sim.theta_truth.interpolate(theta.t_s)
         e = theta.theta_rad - floor
-        ew = theta.theta_rad - world
+        # the world's theta: theta itself for the flat-floor model; theta + pitch(s) for the
+        # slope-heading model, whose theta is floor-relative and whose pitch turns the floor
+        world_est = theta.theta_rad
+        if model is not None:
+            from vilma_opt.slope.kinematics import PITCH
+
+            world_est = world_est + model.states.at(model.r0_m * theta.theta_rad)[:, PITCH]
+        ew = world_est - world
         y_est = sensor_position_yz(theta.theta_rad, self.cfg.device)[0]
         y_true = sensor_position_yz(floor, self.cfg.device)[0]
         along = y_est - y_true
@@ -313,11 +332,16 @@ class _Scorer:
             "drift_10m_max_mm": 1e3 * drift.max,
         }
 
-    def _cloud_metrics(self, theta) -> dict[str, float]:
+    def _cloud_metrics(self, theta, model=None) -> dict[str, float]:
         from vilma_opt.config import ReconstructMode
         from vilma_opt.reconstruct import reconstruct
 
-        cloud = reconstruct(self.sim.capture, theta, self.cfg.device, ReconstructMode.PER_POINT)
+        if model is not None:
+            from vilma_opt import slope
+
+            cloud = slope.reconstruct(self.sim.capture, model)
+        else:
+            cloud = reconstruct(self.sim.capture, theta, self.cfg.device, ReconstructMode.PER_POINT)
         d, _ = self.tree.query(cloud.points_xyz[self.subset])
         out = {"cloud_median_mm": 1e3 * float(np.median(d)), "cloud_p95_mm": 1e3 * float(np.percentile(d, 95))}
         if self.truth_corridor is not None:

@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import resource
 import sys
 import threading
@@ -172,9 +171,9 @@ def _markdown(path: Path, r: dict) -> None:
         f"| profiles x beams | {r['profiles']:,} x {r['beams_per_profile']:,} = {r['beams'] / 1e9:.2f} G beams |",
         f"| valid points / written (after the sin filter) | {r['valid_points']:,} / {r['points_written']:,} |",
         f"| peak memory (ru_maxrss) | {r['peak_rss_mb']:.0f} MB |",
-        f"| peak RSS by stage | " + ", ".join(f"{k} {v:.0f} MB" for k, v in r["peak_rss_mb_by_stage"].items()) + " |",
+        "| peak RSS by stage | " + ", ".join(f"{k} {v:.0f} MB" for k, v in r["peak_rss_mb_by_stage"].items()) + " |",
         f"| wall time | {r['wall_s']:.0f} s ({r['wall_s'] / 60:.1f} min) |",
-        f"| stages | " + ", ".join(f"{k} {v:.0f} s" for k, v in s.items()) + " |",
+        "| stages | " + ", ".join(f"{k} {v:.0f} s" for k, v in s.items()) + " |",
         f"| throughput | {r['beams_per_s'] / 1e6:.2f} M beams/s in, {r['points_written_per_s'] / 1e6:.2f} M points/s written |",
         f"| floor candidates (spilled) | {r['floor_candidates']['count']:,} |",
         f"| solver | {r['solver']['solver']}: {r['solver']['status']}, {r['solver']['iterations']} iterations |",

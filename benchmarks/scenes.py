@@ -13,9 +13,12 @@ import math
 from pathlib import Path
 
 
-def long_hallway_toml(path: Path, length_m: float) -> Path:
-    """Write a scene TOML: the built-in hallway stretched to ``length_m``; returns ``path``."""
+def long_hallway_toml(path: Path, length_m: float, *, half_width_m: float = 1.1) -> Path:
+    """Write a scene TOML: the built-in hallway stretched to ``length_m`` (and widened to
+    ``half_width_m`` either side of the path; the built-in's is 1.1 m); returns ``path``."""
     end = math.ceil(length_m + 20.0)
+    w = half_width_m
+    fx = w + 0.5  # the floor reaches under the walls
     doors_r = ", ".join(
         f"{{ at_m = {4.5 + 13.0 * k:.1f}, width_m = 1.0, depth_m = 0.15 }}" for k in range(int((end - 2) // 13))
     )
@@ -29,7 +32,7 @@ description = "the built-in hallway stretched to {end} m"
 xy_m = [0.0, 0.0]
 heading_deg = 0.0
 [floor]
-x_m = [-1.6, 1.6]
+x_m = [{-fx}, {fx}]
 y_m = [-4.6, {end + 0.6}]
 cell_m = 0.5
 reflectivity = 0.45
@@ -40,24 +43,24 @@ cell_m = 2.0
 reflectivity = 0.75
 texture = 0.05
 [[wall]]
-from_m = [1.1, -4.5]
-to_m = [1.1, {end + 0.5}]
+from_m = [{w}, -4.5]
+to_m = [{w}, {end + 0.5}]
 thickness_m = 0.25
 reflectivity = 0.7
 doors = [{doors_r}]
 [[wall]]
-from_m = [-1.1, {end + 0.5}]
-to_m = [-1.1, -4.5]
+from_m = [{-w}, {end + 0.5}]
+to_m = [{-w}, -4.5]
 thickness_m = 0.25
 reflectivity = 0.7
 doors = [{doors_l}]
 [[wall]]
-from_m = [-1.6, -4.0]
-to_m = [1.6, -4.0]
+from_m = [{-fx}, -4.0]
+to_m = [{fx}, -4.0]
 thickness_m = 0.25
 [[wall]]
-from_m = [1.6, {end}]
-to_m = [-1.6, {end}]
+from_m = [{fx}, {end}]
+to_m = [{-fx}, {end}]
 thickness_m = 0.25
 [[box]]
 xy_m = [0.0, -2.0]
@@ -67,7 +70,7 @@ reflectivity = 0.95
 repeat = {int(end // 3) + 1}
 step_m = [0.0, 3.0]
 [[box]]
-xy_m = [1.05, 7.0]
+xy_m = [{w - 0.05}, 7.0]
 size_m = [0.1, 1.2, 0.6]
 above_floor_m = 0.15
 reflectivity = 0.8

@@ -20,7 +20,7 @@ from vilma_opt.refine import build_problem, refine_theta
 from vilma_opt.refine.problem import Loss
 from vilma_opt.refine.solvers import solve_gauss_newton, solve_reference
 
-from .analytic import Motion, analytic_capture, constant_speed, pushed_motion, small_device
+from .analytic import Motion, analytic_capture, pushed_motion, small_device
 
 CFG = VilmaConfig()
 DEVICE = small_device(601)

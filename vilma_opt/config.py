@@ -527,6 +527,13 @@ class RefineSolver(str, Enum):
     IPOPT = "ipopt"  # the slow reference: IPOPT on the exact problem
 
 
+class RefineModel(str, Enum):
+    """The trajectory model ``vilma-opt refine`` fits (``--model``)."""
+
+    THETA = "theta"  # the paper's: theta(t) on a flat floor, rolling straight (Eq. 5 and 8)
+    SLOPE_HEADING = "slope-heading"  # theta plus floor pitch and roll, heading, drift, elevation ([slope])
+
+
 class RefineConfig(_Section):
     """The CasADi refinement of theta(t) (``vilma-opt refine``)."""
 
@@ -577,6 +584,115 @@ class RefineConfig(_Section):
             "point 5 cm at 10 m range)."
         ),
     )
+    model: RefineModel = Field(
+        RefineModel.THETA,
+        description="theta (flat floor, straight line) or slope-heading (the [slope] section).",
+    )
+
+
+class SlopeSource(str, Enum):
+    """What the slope-heading model may observe (``vilma-opt refine --model slope-heading``)."""
+
+    FLOOR = "floor"  # the floor line near the wheel: theta relative to the floor
+    CEILING = "ceiling"  # horizontal surfaces above (a ceiling, beam soffits): world theta, roll, height
+    VERTICALS = "verticals"  # planar vertical faces (pillars, walls) stay vertical: pitch and roll
+    REGISTRATION = "registration"  # per-turn sweeps registered point-to-plane: heading, drift, all
+
+
+class SlopeConfig(_Section):
+    """The slope-heading trajectory model (``refine.model = "slope-heading"``, issue 9): theta
+    plus the floor's pitch and roll, the heading, and the contact's lateral drift and elevation
+    along the distance rolled (see :mod:`vilma_opt.slope`)."""
+
+    sources: tuple[SlopeSource, ...] = Field(
+        (SlopeSource.FLOOR, SlopeSource.CEILING, SlopeSource.VERTICALS, SlopeSource.REGISTRATION),
+        description="Observation sources used; the floor is always needed.",
+    )
+    knot_step_m: float = Field(0.25, gt=0.01, le=10.0, description="Knot spacing of the slow states along s.")
+    outer_iterations: int = Field(4, ge=1, le=20, description="Re-associations (levels, pairs) and solves.")
+    max_iterations: int = Field(30, ge=1, le=1000, description="Gauss-Newton steps per solve.")
+    robust_delta: float = Field(3.0, gt=0, description="Cauchy corner of every data term, in sigmas.")
+    range_noise_m: float = Field(0.002, gt=0, le=0.1, description="Range noise floor of the surface fits.")
+    surface_beam_step_deg: float = Field(0.28, gt=0, le=10.0, description="Floor/ceiling candidates: one per this angle.")
+    floor_gate_m: float = Field(0.05, gt=0, le=1.0, description="Floor returns: |height| under the 1-DoF theta.")
+    floor_max_range_m: float = Field(1.5, gt=0, le=20.0, description="Floor returns farther are not used.")
+    floor_max_lateral_m: float = Field(
+        1.5, gt=0, le=20.0, description="Floor returns farther sideways are not used."
+    )
+    floor_flatness_m: float = Field(0.002, gt=0, le=0.1, description="Floor shape the model does not follow.")
+    ceiling_min_height_m: float = Field(1.9, gt=0, le=50.0, description="Ceiling returns: this high above the contact.")
+    ceiling_max_range_m: float = Field(6.0, gt=0, le=100.0, description="Ceiling returns farther are not used.")
+    ceiling_clip_m: float = Field(0.2, gt=0, le=5.0, description="First clip of a ceiling line about its median.")
+    ceiling_flatness_m: float = Field(0.003, gt=0, le=0.1, description="How far a ceiling level departs from a plane.")
+    level_min_share: float = Field(
+        0.05, gt=0, le=1.0, description="A horizontal level needs this share of the ceiling observations."
+    )
+    level_gate_m: float = Field(0.02, gt=0, le=1.0, description="Ceiling observations this close join a level.")
+    level_tilt_sigma_rad: float = Field(
+        1e-4, gt=0, le=1.0,
+        description="Prior on a level's tilt: ~0 holds ceilings level; ~0.05 for ramps (vertical faces decide).",
+    )
+    min_surface_points: int = Field(15, ge=3, le=10_000, description="Fewest returns of one surface line.")
+    max_line_spread_m: float = Field(
+        0.006, gt=0, le=1.0, description="Surface lines whose returns scatter more are left out (two levels)."
+    )
+    sweep_turns: float = Field(1.0, gt=0.1, le=10.0, description="Turns of the wheel per sweep.")
+    sweep_beam_step_deg: float = Field(0.5, gt=0, le=10.0, description="Sweep samples: one beam per this angle.")
+    sweep_min_range_m: float = Field(0.6, ge=0, le=100.0, description="Sweep returns nearer are not used.")
+    sweep_max_range_m: float = Field(15.0, gt=0, le=500.0, description="Sweep returns farther are not used.")
+    sweep_voxel_m: float = Field(0.15, gt=0.01, le=5.0, description="Sweep subsample: one return per voxel.")
+    sweep_max_points: int = Field(8000, ge=100, le=1_000_000, description="Most samples kept per sweep.")
+    registration_lags: tuple[int, ...] = Field((1, 2), description="Register sweep k with sweeps k + lag.")
+    registration_gates_m: tuple[float, ...] = Field(
+        (0.3, 0.15, 0.08, 0.05), description="Pair distance gate per outer iteration (last one repeats)."
+    )
+    registration_max_pairs: int = Field(1500, ge=10, le=1_000_000, description="Point pairs per sweep pair.")
+    registration_sigma_m: float = Field(
+        0.03, gt=0, le=1.0, description="Point-to-plane residual scale (pairs of one surface err together)."
+    )
+    max_incidence_deg: float = Field(
+        70.0, gt=0, le=90.0, description="Pairs: returns hitting their surface more obliquely are left out."
+    )
+    vertical_max_tilt_deg: float = Field(4.0, gt=0, le=45.0, description="Faces this near vertical are priors.")
+    vertical_min_height_m: float = Field(0.3, gt=0, le=10.0, description="Paired face points differ this in height.")
+    vertical_max_dtheta_rad: float = Field(
+        0.5, gt=0, le=7.0, description="Face pairs: both returns seen within this turn (tilt, not drift)."
+    )
+    vertical_max_pairs: int = Field(1500, ge=10, le=1_000_000, description="Face pairs per sweep.")
+    vertical_sigma_m: float = Field(0.015, gt=0, le=1.0, description="Face-pair residual scale.")
+    pitch_curvature_sigma: float = Field(0.05, gt=0, description="Prior: pitch's second derivative, rad/m^2.")
+    roll_curvature_sigma: float = Field(0.05, gt=0, description="Prior: roll's second derivative, rad/m^2.")
+    heading_curvature_sigma: float = Field(0.01, gt=0, description="Prior: heading's second derivative, rad/m^2.")
+    absolute_sigma_rad: float = Field(0.2, gt=0, description="Weak prior on pitch and roll where nothing sees them.")
+    kinematic_sigma_m: float = Field(1e-5, gt=0, le=0.01, description="Tie of lateral and elevation to the angles.")
+    window_m: float = Field(
+        30.0, ge=5.0, le=100_000.0, description="Longer paths are solved in windows this long (bounded memory)."
+    )
+    window_overlap_m: float = Field(8.0, ge=1.0, le=1000.0, description="Overlap on each side of a window.")
+
+    @field_validator("registration_lags")
+    @classmethod
+    def _lags(cls, v: tuple[int, ...]) -> tuple[int, ...]:
+        if any(k < 1 or k > 50 for k in v):
+            raise ValueError("registration lags must lie in [1, 50]")
+        return v
+
+    @field_validator("registration_gates_m")
+    @classmethod
+    def _gates(cls, v: tuple[float, ...]) -> tuple[float, ...]:
+        if not v or any(not 0.001 <= g <= 10.0 for g in v):
+            raise ValueError("registration_gates_m needs one or more gates in [0.001, 10] m")
+        return v
+
+    @model_validator(mode="after")
+    def _floor_needed(self) -> SlopeConfig:
+        if SlopeSource.FLOOR not in self.sources:
+            raise ValueError("slope.sources must include 'floor' (theta is relative to the floor)")
+        if self.sweep_min_range_m >= self.sweep_max_range_m:
+            raise ValueError("need sweep_min_range_m < sweep_max_range_m")
+        if self.window_overlap_m >= self.window_m:
+            raise ValueError("need window_overlap_m < window_m")
+        return self
 
 
 class RegistrationBackend(str, Enum):
@@ -699,6 +815,7 @@ class VilmaConfig(_Section):
     reconstruct: ReconstructConfig = ReconstructConfig()
     filter: FilterConfig = FilterConfig()
     refine: RefineConfig = RefineConfig()
+    slope: SlopeConfig = SlopeConfig()
     compare: CompareConfig = CompareConfig()
 
 

@@ -29,8 +29,15 @@ from typing import Any
 import numpy as np
 
 from . import __version__
-from .config import InitialPhase, ReconstructMode, RollingDirection, VilmaConfig, config_to_toml
-from .errors import InputFileError
+from .config import (
+    InitialPhase,
+    ReconstructMode,
+    RefineModel,
+    RollingDirection,
+    VilmaConfig,
+    config_to_toml,
+)
+from .errors import ConfigError, InputFileError
 from .estimate import ThetaEstimate, estimate_from_channels
 from .filtering import FilteredCloud, filter_cloud
 from .io import write_theta, write_trajectory
@@ -119,10 +126,11 @@ class ThetaRun:
     refined: RefineResult
     start_upright: bool  # theta(0) = 0 was held (the paper's assumption, checked)
     seconds: dict[str, float]
+    slope: Any = None  # refine.model = "slope-heading": the vilma_opt.slope result (theta and states)
 
     @property
     def theta(self) -> ThetaSeries:
-        return self.refined.theta
+        return self.slope.theta if self.slope is not None else self.refined.theta
 
 
 def refine_source(
@@ -172,7 +180,27 @@ def refine_source(
         # scene (theta -> -theta, y -> -y): solved as that, then turned back.
         refined = replace(refined, theta=_reversed(refined.theta))
         estimate = replace(estimate, theta=_reversed(estimate.theta))
-    return ThetaRun(scan, estimate, refined, upright, seconds)
+    run = ThetaRun(scan, estimate, refined, upright, seconds)
+    if config.refine.model is RefineModel.SLOPE_HEADING:
+        run = _refine_slope_heading(source, run, config, progress)
+    return run
+
+
+def _refine_slope_heading(source: CaptureSource, run: ThetaRun, config: VilmaConfig,
+                          progress: StageProgress | None) -> ThetaRun:
+    """``refine.model = "slope-heading"``: pitch, roll, heading, drift and elevation solved jointly
+    with theta (:mod:`vilma_opt.slope`), from one more pass over the beams."""
+    from .slope import refine_slope_heading
+
+    if config.input.rolling_direction is RollingDirection.BACKWARD:
+        raise ConfigError("refine.model = 'slope-heading' supports forward rolling only "
+                          "(input.rolling_direction = 'forward')")
+    t0 = time.perf_counter()
+    slope = refine_slope_heading(
+        source, run, config.device, config.slope, refine_config=config.refine,
+        progress=(lambda done, total: progress("slope", done, total)) if progress else None,
+    )
+    return replace(run, slope=slope, seconds={**run.seconds, "slope": time.perf_counter() - t0})
 
 
 def _reversed(theta: ThetaSeries) -> ThetaSeries:
@@ -190,10 +218,11 @@ class RefineRun:
     filtered: FilteredCloud | None
     seconds: dict[str, float] = field(default_factory=dict)
     start_upright: bool = True  # theta(0) = 0 was held (the paper's assumption, checked)
+    slope: Any = None  # refine.model = "slope-heading": the vilma_opt.slope result
 
     @property
     def theta(self) -> ThetaSeries:
-        return self.refined.theta
+        return self.slope.theta if self.slope is not None else self.refined.theta
 
 
 def run_refine(
@@ -215,14 +244,19 @@ def run_refine(
         return (lambda done, total: progress(name, done, total)) if progress else None
 
     t0 = time.perf_counter()
-    cloud = reconstruct(
-        usable_beams(capture, config.device),
-        run.theta,
-        config.device,
-        ReconstructMode.PER_POINT,
-        chunk_profiles=CHUNK_PROFILES,
-        progress=stage("reconstruct"),
-    )
+    if run.slope is not None:
+        from .slope import reconstruct as reconstruct_slope
+
+        cloud = reconstruct_slope(usable_beams(capture, config.device), run.slope, chunk_profiles=CHUNK_PROFILES)
+    else:
+        cloud = reconstruct(
+            usable_beams(capture, config.device),
+            run.theta,
+            config.device,
+            ReconstructMode.PER_POINT,
+            chunk_profiles=CHUNK_PROFILES,
+            progress=stage("reconstruct"),
+        )
     seconds["reconstruct"] = time.perf_counter() - t0
     filtered = None
     if config.filter.enabled:
@@ -230,7 +264,7 @@ def run_refine(
         filtered = filter_cloud(cloud, run.theta, config.filter, progress=stage("filter"))
         cloud = filtered.cloud
         seconds["filter"] = time.perf_counter() - t0
-    return RefineRun(capture, run.estimate, run.refined, cloud, filtered, seconds, run.start_upright)
+    return RefineRun(capture, run.estimate, run.refined, cloud, filtered, seconds, run.start_upright, run.slope)
 
 
 _UPRIGHT_START_RAD = 0.15  # a detected start this close to the zenith-up pose is taken as theta(0) = 0
@@ -286,8 +320,10 @@ def stream_cloud(
     mode: ReconstructMode = ReconstructMode.PER_POINT,
     chunk_profiles: int | None = None,
     progress: Callable[[float, float], None] | None = None,
+    slope_model: Any = None,
 ) -> dict[str, Any]:
-    """Reconstruct (Eq. 8 in ``mode``), filter and write the cloud chunk by chunk.
+    """Reconstruct (Eq. 8 in ``mode``, or per point under ``slope_model``, a
+    :class:`vilma_opt.slope.SlopeHeadingResult`), filter and write the cloud chunk by chunk.
 
     The sin(theta) score carries from chunk to chunk (:class:`~vilma_opt.filtering.SinThetaStream`);
     the statistical outlier filter needs every point's neighbours, so the survivors of step one
@@ -304,7 +340,12 @@ def stream_cloud(
     counts = {"reconstructed": 0, "after_sin_filter": 0}
     kept = 0
     for a, chunk in iter_chunks(source, chunk_profiles or CHUNK_PROFILES, device=config.device):
-        cloud = reconstruct_chunk(chunk, theta, config.device, mode, first_profile=a)
+        if slope_model is None:
+            cloud = reconstruct_chunk(chunk, theta, config.device, mode, first_profile=a)
+        else:
+            from .slope import reconstruct_slope_heading
+
+            cloud = reconstruct_slope_heading(chunk, slope_model, first_profile=a)
         counts["reconstructed"] += len(cloud)
         if sin is not None:
             cloud = cloud.select(sin.keep(cloud))
@@ -430,7 +471,13 @@ def refine_to_folder(
     t0 = time.perf_counter()
     write_theta(stage.path("theta.csv"), run.theta)
     write_theta(stage.path("theta_paper.csv"), run.estimate.theta)
-    write_trajectory(stage.path("trajectory.tum"), trajectory_from_theta(run.theta, config.device))
+    if run.slope is not None:
+        from .slope import trajectory_slope_heading, write_states_csv
+
+        write_trajectory(stage.path("trajectory.tum"), trajectory_slope_heading(run.slope))
+        write_states_csv(stage.path("slope_states.csv"), run.slope)
+    else:
+        write_trajectory(stage.path("trajectory.tum"), trajectory_from_theta(run.theta, config.device))
     sigma = run.theta.sigma_rad
     if sigma is not None:
         np.savetxt(stage.path("theta_sigma.csv"), np.column_stack([run.theta.t_s, sigma]),
@@ -439,7 +486,7 @@ def refine_to_folder(
     try:
         cloud = stream_cloud(
             source, run.theta, config, writers, work_dir=work,
-            progress=(lambda d, t: progress("cloud", d, t)) if progress else None,
+            progress=(lambda d, t: progress("cloud", d, t)) if progress else None, slope_model=run.slope,
         )
     except BaseException:
         for w in writers:
@@ -447,6 +494,8 @@ def refine_to_folder(
         raise
     seconds["cloud"] = time.perf_counter() - t0
     report = _report(run, config, cloud, seconds)
+    if run.slope is not None:
+        report["slope_heading"] = run.slope.report()
     stage.path("report.json").write_text(json.dumps(report, indent=2, default=_json_default) + "\n")
     stage.path("config.toml").write_text(config_to_toml(config))
     shutil.rmtree(work, ignore_errors=True)

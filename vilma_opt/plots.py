@@ -266,3 +266,53 @@ def plot_refine(path: Path, theta, paper_theta, report: dict) -> Path:
     ax2.grid(alpha=0.3, which="both")
     fig.tight_layout()
     return _save(fig, path)
+
+
+def plot_slope_heading(path: Path, result) -> Path:
+    """The slope-heading model's slow states along the distance rolled (pitch, roll, heading,
+    lateral drift, elevation) with their two-sigma bands, and what each observation source
+    contributed (how much each state's sigma grows without it). ``result``: a
+    :class:`vilma_opt.slope.SlopeHeadingResult`."""
+    plt = _plt()
+    fig, axes = plt.subplots(3, 2, figsize=(12, 8.5), sharex=False)
+    lo, hi = result.seen_range_m()
+    s = result.states.knots_m
+    inside = (s >= lo) & (s <= hi)
+    panels = (("pitch", 1e3, "pitch (mrad)"), ("roll", 1e3, "roll (mrad)"), ("heading", 1e3, "heading (mrad)"),
+              ("lateral", 1e2, "lateral drift (cm)"), ("elevation", 1e2, "elevation (cm)"))
+    for ax, (name, scale, label) in zip(axes.flat, panels):
+        v = scale * result.state(name)[inside]
+        sig = scale * result.state_sigma(name)[inside]
+        ax.fill_between(s[inside], v - 2 * sig, v + 2 * sig, color="C0", alpha=0.2, lw=0, label="2 sigma")
+        ax.plot(s[inside], v, color="C0", lw=1.0, label=name)
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3)
+    axes[2, 0].set_xlabel("distance rolled s (m)")
+    axes[1, 1].set_xlabel("distance rolled s (m)")
+    axes[0, 0].legend(fontsize=8, loc="best")
+    ax = axes[2, 1]
+    contrib = result.contributions
+    names = ("pitch", "roll", "heading", "lateral", "elevation")
+    if contrib:
+        sources = list(contrib)
+        width = 0.8 / max(len(sources), 1)
+        for i, src in enumerate(sources):
+            vals = [min(float(contrib[src].get(n, np.nan)), 1e3) for n in names]
+            ax.bar(np.arange(len(names)) + (i - (len(sources) - 1) / 2) * width, vals, width, label=src)
+        ax.axhline(1.0, color="0.3", lw=0.8)
+        ax.set_yscale("log")
+        from matplotlib.ticker import ScalarFormatter
+
+        ax.yaxis.set_major_formatter(ScalarFormatter())
+        ax.yaxis.set_minor_formatter(ScalarFormatter())
+        ax.set_xticks(np.arange(len(names)), names)
+        ax.set_ylabel("sigma growth without the source")
+        ax.legend(fontsize=8, loc="upper left", ncol=2)
+        ax.grid(alpha=0.3, axis="y", which="both")
+    else:
+        ax.set_axis_off()
+    levels = ", ".join(f"{h:.2f} m" for h in result.levels_m) or "none"
+    fig.suptitle(f"slope-heading model: {hi - lo:.1f} m rolled, {result.status} after {result.iterations} "
+                 f"iterations; horizontal levels {levels}", fontsize=10)
+    fig.tight_layout()
+    return _save(fig, path)

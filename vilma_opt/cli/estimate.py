@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 from enum import Enum
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Optional
 
 import typer
 
@@ -124,6 +124,14 @@ def reconstruct_command(
             "--filter/--no-filter", help="Apply the Sec. 3.3 filters (default: filter.enabled)."
         ),
     ] = None,
+    states: Annotated[
+        Optional[Path],
+        typer.Option(
+            "--states",
+            help="slope_states.csv of refine --model slope-heading: place the points with its pitch, "
+            "roll, heading, drift and elevation (per point; --theta must be the same run's theta.csv).",
+        ),
+    ] = None,
     config: ConfigOpt = None,
     set_: SetOpt = None,
     verbose: VerboseOpt = False,
@@ -131,10 +139,11 @@ def reconstruct_command(
     """Turn a capture and its theta into a 3D cloud with the paper's Eq. 8 and filters (Sec. 3.3).
 
     Writes cloud.<format> for every output.cloud_formats, trajectory.tum (the sensor poses at
-    theta's instants), reconstruct.json and config.toml.
+    theta's instants), reconstruct.json and config.toml. With --states the slope-heading model
+    places the points (and the poses) instead of Eq. 8.
     """
     from ..config import ReconstructMode
-    from ..errors import InputFileError
+    from ..errors import ConfigError, InputFileError
     from ..io import read_theta, write_trajectory
     from ..io.atomic import StagedOutputDir, atomic_path
     from ..pipeline import open_cloud_writers, scratch_dir, stream_cloud
@@ -163,6 +172,15 @@ def reconstruct_command(
             f"theta covers {series.t_s[0]:.3f} .. {series.t_s[-1]:.3f} s but the capture runs "
             f"{t0:.3f} .. {t1:.3f} s: not the theta of this capture",
         )
+    slope_model = None
+    if states is not None:
+        from ..slope import read_states_csv
+
+        if mode is not None and mode.value != ReconstructMode.PER_POINT.value:
+            raise ConfigError("--states places every point at its own time: use --mode per-point (or leave it out)")
+        slope_model = read_states_csv(states, series, cfg.device)
+        cfg = cfg.model_copy(update={"reconstruct": cfg.reconstruct.model_copy(
+            update={"mode": ReconstructMode.PER_POINT})})
     names = [f"cloud.{fmt.value}" for fmt in cfg.output.cloud_formats]
     with StagedOutputDir(out) as stage:
         writers = open_cloud_writers(stage, series, cfg)
@@ -170,15 +188,18 @@ def reconstruct_command(
             with timer("reconstruct"), progress("reconstructing") as update:
                 counts = stream_cloud(
                     src, series, cfg, writers, work_dir=scratch_dir(stage), mode=cfg.reconstruct.mode,
-                    chunk_profiles=cfg.reconstruct.chunk_profiles, progress=update,
+                    chunk_profiles=cfg.reconstruct.chunk_profiles, progress=update, slope_model=slope_model,
                 )
         except BaseException:
             for w in writers:
                 w.abort()
             raise
         n_all, kept = counts["reconstructed"], counts["points"] or 0
-        rows = [("points", f"{n_all:,}"), ("mode", cfg.reconstruct.mode.value)]
-        report: dict = {"capture": str(capture), "theta": str(theta), "points": n_all}
+        rows = [("points", f"{n_all:,}"), ("mode", cfg.reconstruct.mode.value
+                                            + (", slope-heading states" if slope_model is not None else ""))]
+        report: dict = {"capture": str(capture), "theta": str(theta), "points": n_all,
+                        "model": "slope-heading" if slope_model is not None else "theta",
+                        **({"states": str(states)} if states is not None else {})}
         if cfg.filter.enabled:
             sin_kept = counts["after_sin_filter"]
             report |= {
@@ -192,7 +213,10 @@ def reconstruct_command(
                 ("kept by both filters", f"{kept:,} ({100 * kept / max(n_all, 1):.1f} %)"),
             ]
         report["seconds"] = timer.seconds
-        write_trajectory(stage.path("trajectory.tum"), trajectory_from_theta(series, cfg.device))
+        if slope_model is not None:
+            write_trajectory(stage.path("trajectory.tum"), slope_model.trajectory())
+        else:
+            write_trajectory(stage.path("trajectory.tum"), trajectory_from_theta(series, cfg.device))
         write_resolved_config(stage.path("config.toml"), cfg)
         with atomic_path(stage.path("reconstruct.json")) as tmp:
             tmp.write_text(json.dumps(report, indent=2), encoding="utf-8")

@@ -26,6 +26,14 @@ def refine_command(
     initial: Annotated[
         Optional[Path], typer.Option("--initial", help="Start from this theta CSV instead of the paper's estimate.")
     ] = None,
+    model: Annotated[
+        Optional[str],
+        typer.Option(
+            "--model",
+            help="theta (the paper's flat floor, straight line) or slope-heading (theta plus the floor's "
+            "pitch and roll, heading, drift and elevation; the [slope] section). Default: refine.model.",
+        ),
+    ] = None,
     config: ConfigOpt = None,
     set_: SetOpt = None,
     verbose: VerboseOpt = False,
@@ -35,17 +43,22 @@ def refine_command(
     Writes theta.csv (t,theta per profile), theta_paper.csv (the paper's estimate),
     theta_sigma.csv, trajectory.tum, cloud.laz/.ply (per output.cloud_formats), report.json,
     refine.png (speed and theta sigma along the capture, weak stretches shaded) and config.toml
-    into OUT; nothing is published unless every stage succeeds.
+    into OUT; nothing is published unless every stage succeeds. With --model slope-heading also
+    slope_states.csv (pitch, roll, heading, lateral, elevation along the distance rolled, with
+    their sigmas) and slope.png (the states with two-sigma bands, what each source contributed),
+    and trajectory.tum holds the full 6-DoF poses.
     """
     from ..io import read_theta
     from ..pipeline import refine_file
 
-    cfg = resolve_config(config, set_)
+    cfg = resolve_config(config, [*(set_ or []), *([f"refine.model={model!r}"] if model else [])])
     start = read_theta(initial) if initial else None
     def plots(stage, run, report) -> None:
-        from ..plots import plot_refine
+        from ..plots import plot_refine, plot_slope_heading
 
         plot_refine(stage.path("refine.png"), run.theta, run.estimate.theta, report)
+        if run.slope is not None:
+            plot_slope_heading(stage.path("slope.png"), run.slope)
 
     with progress("refine") as update:
         report = refine_file(
@@ -64,7 +77,36 @@ def refine_command(
             ("down-weighted observations", f"{ref['downweighted_observations']:,}"),
             ("theta sigma (median / p95)", f"{1e3 * sigma['median']:.2f} / {1e3 * sigma['p95']:.2f} mrad"),
             ("paper estimate: patched", f"{est['patched_profiles']:,} profiles"),
+            *_slope_rows(report.get("slope_heading")),
             ("cloud points", f"{report['cloud']['points']:,}"),
             ("time", ", ".join(f"{k} {v:.2f} s" for k, v in report["seconds"].items())),
         ],
     )
+
+
+def _slope_rows(sh: dict | None) -> list[tuple[str, str]]:
+    """Summary lines of the slope-heading model (``--model slope-heading``)."""
+    if not sh:
+        return []
+    st = sh["states"]
+
+    def rng(name: str, scale: float, unit: str) -> str:
+        v = st[name]
+        return (f"{scale * v['min']:.1f} .. {scale * v['max']:.1f} {unit} "
+                f"(sigma {scale * v['sigma_median']:.2f})")
+
+    return [
+        ("slope-heading", f"{sh['status']}, {sh['iterations']} iterations, levels "
+                          + ", ".join(f"{h:.3f} m" for h in sh["ceiling_levels_m"])),
+        ("pitch / roll", f"{rng('pitch', 1e3, 'mrad')} / {rng('roll', 1e3, 'mrad')}"),
+        ("heading / lateral", f"{rng('heading', 1e3, 'mrad')} / {rng('lateral', 1e2, 'cm')}"),
+        ("elevation", rng("elevation", 1e2, "cm")),
+        *[(f"without {src}", _growth(v)) for src, v in sh.get("contributions_sigma_growth_without_source", {}).items()],
+    ]
+
+
+def _growth(factors: dict) -> str:
+    """'heading x4.7, lateral x2.3': the states whose sigma grows most without a source."""
+    named = [(k, v) for k, v in factors.items() if k != "theta"]
+    top = sorted(named, key=lambda kv: -kv[1] if kv[1] == kv[1] else 0.0)[:2]
+    return "sigma " + ", ".join(f"{k} x{v:.1f}" if v < 1e3 else f"{k} unobserved" for k, v in top)

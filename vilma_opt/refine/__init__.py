@@ -20,7 +20,6 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-from scipy.linalg import solveh_banded
 
 from ..config import DataLoss, DeviceConfig, JerkLoss, RefineConfig, RefineSolver
 from ..errors import InputFileError
@@ -34,7 +33,7 @@ from .observe import (
     floor_candidates,
     observe_all,
 )
-from .problem import Loss, Problem, banded_to_sparse, irls_weight
+from .problem import Loss, Problem, banded_inverse_diagonal, irls_weight
 from .solvers import Solution, SolverOptions, solve_gauss_newton, solve_reference
 
 ProgressFn = Callable[[float, float], None]
@@ -359,23 +358,7 @@ def _uncertainty(problem: Problem, theta: np.ndarray, *, block: int = 256, margi
     bands[3] += 1e-12 * max(float(bands[3].mean()), 1e-12)
     dof = max(r.size + e.size - problem.n, 1)
     chi2 = float(np.sum(wd * r * r) + np.sum(wj * e * e)) / dof
-    n = problem.n
-    diag = np.empty(n)
-    for start in range(0, n, block):
-        stop = min(n, start + block)
-        lo, hi = max(0, start - margin), min(n, stop + margin)
-        sub = bands[:, lo:hi].copy()
-        for k in range(1, 4):
-            sub[3 - k, :k] = 0.0  # entries that would reach outside the block
-        cols = np.arange(start - lo, stop - lo)
-        rhs = np.zeros((hi - lo, cols.size))
-        rhs[cols, np.arange(cols.size)] = 1.0
-        try:
-            inv_cols = solveh_banded(sub, rhs, check_finite=False)
-        except np.linalg.LinAlgError:
-            dense = banded_to_sparse(bands[:, lo:hi]).toarray()
-            inv_cols = np.linalg.lstsq(dense, rhs, rcond=None)[0]
-        diag[start:stop] = inv_cols[cols, np.arange(cols.size)]
+    diag = banded_inverse_diagonal(bands, block=block, margin=margin)
     return np.sqrt(np.maximum(diag, 0.0) * max(chi2, 1.0)), wd
 
 

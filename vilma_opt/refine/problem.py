@@ -222,5 +222,33 @@ def banded_to_sparse(bands: np.ndarray) -> sp.csc_matrix:
     return (upper + sp.triu(upper, 1).T).tocsc()
 
 
+def banded_inverse_diagonal(bands: np.ndarray, *, block: int = 256, margin: int = 128) -> np.ndarray:
+    """The diagonal of H^-1 for a banded positive-definite H (upper bands, ``solveh_banded``
+    layout, 3 super-diagonals). The inverse of a banded matrix decays away from its diagonal,
+    so blocks with margins give its diagonal to high accuracy at O(n) cost; a block that is not
+    positive definite falls back to a least-squares solve."""
+    from scipy.linalg import solveh_banded
+
+    u = bands.shape[0] - 1
+    n = bands.shape[1]
+    diag = np.empty(n)
+    for start in range(0, n, block):
+        stop = min(n, start + block)
+        lo, hi = max(0, start - margin), min(n, stop + margin)
+        sub = bands[:, lo:hi].copy()
+        for k in range(1, u + 1):
+            sub[u - k, :k] = 0.0  # entries that would reach outside the block
+        cols = np.arange(start - lo, stop - lo)
+        rhs = np.zeros((hi - lo, cols.size))
+        rhs[cols, np.arange(cols.size)] = 1.0
+        try:
+            inv_cols = solveh_banded(sub, rhs, check_finite=False)
+        except np.linalg.LinAlgError:
+            dense = banded_to_sparse(bands[:, lo:hi]).toarray()
+            inv_cols = np.linalg.lstsq(dense, rhs, rcond=None)[0]
+        diag[start:stop] = inv_cols[cols, np.arange(cols.size)]
+    return diag
+
+
 def first_difference_matrix(n: int) -> sp.csr_matrix:
     return sp.diags([-np.ones(n - 1), np.ones(n - 1)], [0, 1], shape=(n - 1, n), format="csr")

@@ -34,6 +34,26 @@ from .problem import (
 )
 
 
+def backtrack(evaluate, x: np.ndarray, step: np.ndarray, cost: float, slope: float, *,
+              monotone: int | None = None, halvings: int = 30):
+    """Armijo backtracking along ``step`` from ``x`` (objective ``cost``, directional derivative
+    ``slope``): halve the step until F(x + a step) <= F(x) + 1e-4 a min(slope, 0). With
+    ``monotone`` the first ``monotone`` entries (theta) are made non-decreasing in every trial.
+    ``evaluate(trial)`` returns F or a tuple whose first item is F; returns (trial, what
+    ``evaluate`` returned, accepted)."""
+    alpha = 1.0
+    for _ in range(halvings):
+        trial = x + alpha * step
+        if monotone is not None:
+            trial[:monotone] = np.maximum.accumulate(trial[:monotone])
+        value = evaluate(trial)
+        f = value[0] if isinstance(value, tuple) else value
+        if f <= cost + 1e-4 * alpha * min(slope, 0.0):
+            return trial, value, True
+        alpha *= 0.5
+    return trial, value, False
+
+
 @dataclass(frozen=True)
 class SolverOptions:
     max_iterations: int = 50
@@ -182,17 +202,10 @@ def solve_gauss_newton(problem: Problem, theta0: np.ndarray, options: SolverOpti
             if float(np.min(D1 @ (theta + step))) < -1e-6:
                 status = "failed"
                 break
-        slope = float(g @ step)
-        alpha, accepted = 1.0, False
-        for _ in range(30):
-            trial = theta + alpha * step
-            if not problem.allow_backwards:
-                trial = np.maximum.accumulate(trial)
-            t_cost, t_d, t_j = _total(problem, trial, W, D3)
-            if t_cost <= cost + 1e-4 * alpha * min(slope, 0.0):
-                accepted = True
-                break
-            alpha *= 0.5
+        trial, (t_cost, t_d, t_j), accepted = backtrack(
+            lambda x: _total(problem, x, W, D3), theta, step, cost, float(g @ step),
+            monotone=None if problem.allow_backwards else theta.size,
+        )
         if not accepted:
             if newton:
                 newton = False  # retry this iteration with the majoriser
