@@ -181,7 +181,8 @@ def refine_all(cases: list[Case], captures: list[str], folder: str, client, *, l
             continue
         report = json.loads((Path(job.out_dir) / "report.json").read_text())
         seconds = report["seconds"].get("scan", 0.0) + report["seconds"]["refine"] + report["seconds"].get("slope", 0.0)
-        results[i][label] = (str(Path(job.out_dir) / "theta.csv"), seconds, report["refine"]["status"])
+        status = report.get("slope_heading", report["refine"])["status"]  # the slope model's own, if run
+        results[i][label] = (str(Path(job.out_dir) / "theta.csv"), seconds, status)
     return results
 
 

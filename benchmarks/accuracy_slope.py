@@ -10,7 +10,8 @@ slope-heading model on top of it (``refine.model = "slope-heading"``); both clou
 Measured, in the columns of ``accuracy.md`` (theta error against the floor-relative truth,
 along-track error, drift per 10 m, cloud to truth, pillar distances against the truth cloud,
 seconds of the refine stage), plus the issue's targets through the compare machinery
-(:func:`vilma_opt.compare.compare_clouds` against the TLS reference, M3C2 off):
+(:func:`vilma_opt.compare.compare_clouds` against the TLS reference, M3C2 off, fine registration
+from the simulator's T_tls_world as with ``vilma-opt compare --initial-transform``):
 
 * **tilt**: RMS difference of the cloud's pillar-face tilts to the reference's (deg; target 0.1);
 * **dz**: range of the elevation error dz(y) along the path (cm; target 1), the drift slices
@@ -179,7 +180,12 @@ class _Scorer:
         from vilma_opt.model import Cloud
 
         pick = np.random.default_rng(self.case.seed + 1).choice(len(xyz), min(COMPARE_POINTS, len(xyz)), replace=False)
-        c = compare_clouds(Cloud.from_points(xyz[np.sort(pick)]), self.sim.tls_reference, CompareConfig(m3c2=False))
+        # Fine registration starts from the simulator's known T_tls_world (as compare's
+        # --initial-transform): the car park's pillar grid repeats every 7.81 m, and FPFH + RANSAC
+        # coarse alignment can lock onto a bay or two off (or the 180 deg turn), which would
+        # measure the aligner, not the cloud.
+        c = compare_clouds(Cloud.from_points(xyz[np.sort(pick)]), self.sim.tls_reference, CompareConfig(m3c2=False),
+                           initial_transform=self.sim.T_tls_world)
         out.update(_target_metrics(c, self.sim.distance_rolled_m))
         return out
 

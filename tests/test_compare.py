@@ -244,3 +244,20 @@ def test_compare_config_rejects_bad_values(override, phrase):
 
 def test_open3d_only_by_default():
     assert CompareConfig().backend.value == "open3d" and not math.isnan(CompareConfig().coarse_voxel_m)
+
+
+def test_coarse_alignment_is_not_fooled_by_a_repeating_pillar_grid():
+    """A real case (tests/data/carpark_repeating_grid.npz: a slope-heading cloud of the simulated
+    car park and its 8-station TLS survey, voxelised to 0.15 m, in cm): FPFH + RANSAC alone held
+    only aliases of the 7.81 m pillar grid and aligned the cloud two bays (15.6 m) off. The
+    exhaustive yaw search by occupancy correlation finds the true pose; ICP then settles it."""
+    from pathlib import Path
+
+    data = np.load(Path(__file__).parent / "data" / "carpark_repeating_grid.npz")
+    cloud, reference = data["cloud_cm"] / 100.0, data["reference_cm"] / 100.0
+    truth = data["T_reference_cloud"]
+    reg = register(cloud, reference, CompareConfig())
+    dt, dr = rigid_difference(reg.coarse.T_reference_cloud, truth, cloud.mean(axis=0))
+    assert dt < 0.5 and dr < 1.0
+    dt, dr = rigid_difference(reg.T_reference_cloud, truth, cloud.mean(axis=0))
+    assert dt < 0.03 and dr < 0.05

@@ -3,7 +3,10 @@
 Two steps. **Coarse** (no hint needed): Open3D's FPFH features (Rusu et al. 2009) of the walls,
 pillars and other upright surfaces of voxelised copies, matched mutually, and a RANSAC over those
 matches for a rotation about z and a translation (both clouds roughly upright, as our world frame
-and a levelled TLS survey are); or a user's initial transform; or the identity.
+and a levelled TLS survey are), beside an exhaustive yaw search by 2-D occupancy correlation of
+the same upright points (a repeating pillar grid can leave RANSAC with aliases only); the
+hypothesis that brings most of the cloud onto the reference wins. Or a user's initial
+transform; or the identity.
 **Fine**, with two interchangeable backends:
 
 * ``open3d``: point-to-plane ICP (Chen and Medioni 1992) at several voxel scales, coarse to fine,
@@ -296,19 +299,85 @@ def _upright_ransac(src, tgt, f_src, f_tgt, inlier_m: float, config: CompareConf
         d, _ = tree.query(apply_transform(_yaw_transform(*params), probe), distance_upper_bound=inlier_m, workers=-1)
         return float(np.isfinite(d).mean())
 
-    T = _yaw_transform(*max((c[1] for c in candidates[:64]), key=overlap))
-    # Two matched voxels fix a hypothesis only to a voxel or so: a few 4-DOF point-to-point ICP
-    # steps on the upright points (2-D Procrustes for yaw and x, y; the mean for z) settle it.
-    for gate in (2 * inlier_m, inlier_m, inlier_m, 0.5 * inlier_m, 0.5 * inlier_m):
-        moved = apply_transform(T, probe)
-        d, k = tree.query(moved, distance_upper_bound=gate, workers=-1)
-        ok = np.isfinite(d)
-        if ok.sum() < 3:
-            break
-        T = _fit_yaw(moved[ok], tgt[k[ok]]) @ T
+    def settle(T: np.ndarray) -> np.ndarray:
+        # Two matched voxels fix a hypothesis only to a voxel or so: a few 4-DOF point-to-point
+        # ICP steps on the upright points (2-D Procrustes for yaw and x, y; the mean for z).
+        for gate in (2 * inlier_m, inlier_m, inlier_m, 0.5 * inlier_m, 0.5 * inlier_m):
+            moved = apply_transform(T, probe)
+            d, k = tree.query(moved, distance_upper_bound=gate, workers=-1)
+            ok = np.isfinite(d)
+            if ok.sum() < 3:
+                break
+            T = _fit_yaw(moved[ok], tgt[k[ok]]) @ T
+        return T
+
+    def overlap_T(T: np.ndarray) -> float:
+        d, _ = tree.query(apply_transform(T, probe), distance_upper_bound=inlier_m, workers=-1)
+        return float(np.isfinite(d).mean())
+
+    # A grid of pillars repeats: FPFH matches between the cloud's pillar k and the reference's
+    # pillar k + 2 are as good as the true ones, and RANSAC can then hold only aliases (a bay or
+    # two off, or the 180 deg turn). An exhaustive search over yaw (2-D occupancy correlation of
+    # the upright points, every translation at once by FFT) proposes hypotheses of its own; the
+    # one that brings most of the cloud onto the reference, after settling, wins.
+    proposals = [_yaw_transform(*max((c[1] for c in candidates[:64]), key=overlap))]
+    # height: from the RANSAC hypothesis (aliases share it: floor and ceiling are where they are)
+    proposals += _correlation_hypotheses(src, tgt, inlier_m, tz=float(proposals[0][2, 3]))
+    settled = [settle(T) for T in proposals]
+    T = max(settled, key=overlap_T)
     d, _ = tree.query(apply_transform(T, probe), distance_upper_bound=inlier_m, workers=-1)
     ok = np.isfinite(d)
     return T, float(ok.mean()), float(np.sqrt(np.mean(d[ok] ** 2))) if ok.any() else math.nan
+
+
+def _correlation_hypotheses(src: np.ndarray, tgt: np.ndarray, inlier_m: float, *, tz: float,
+                            yaw_step_deg: float = 1.0, keep: int = 6) -> list[np.ndarray]:
+    """Upright hypotheses (yaw, x, y; z = ``tz``) from an exhaustive yaw search: for every yaw
+    the source's upright points, as a 2-D occupancy grid, are cross-correlated with the
+    target's (FFT: every translation at once), and the best translations over all yaws are kept,
+    one per distinct pose. Cells of ``inlier_m``."""
+    cell = max(inlier_m, 0.05)
+    if len(src) < 10 or len(tgt) < 10:
+        return []
+    lo = tgt[:, :2].min(axis=0)
+    t_ij = np.floor((tgt[:, :2] - lo) / cell).astype(np.int64)
+    c_src = src[:, :2].mean(axis=0)
+    radius = float(np.max(np.linalg.norm(src[:, :2] - c_src, axis=1)))
+    pad = int(np.ceil(radius / cell)) + 2
+    shape = t_ij.max(axis=0) + 1 + 2 * pad
+    H, W = int(2 ** np.ceil(np.log2(shape[0]))), int(2 ** np.ceil(np.log2(shape[1])))
+    if H * W > 2**24:  # a reference over ~1 km at 0.45 m cells: leave it to RANSAC
+        return []
+    grid_t = np.zeros((H, W))
+    np.add.at(grid_t, (t_ij[:, 0] + pad, t_ij[:, 1] + pad), 1.0)
+    grid_t = np.minimum(grid_t, 1.0)
+    f_t = np.fft.rfft2(grid_t)
+    found: list[tuple[float, float, float, float]] = []  # (score, yaw, tx, ty)
+    rel = src[:, :2] - c_src
+    for yaw in np.radians(np.arange(0.0, 360.0, yaw_step_deg)):
+        c, s = math.cos(yaw), math.sin(yaw)
+        rot = np.column_stack([c * rel[:, 0] - s * rel[:, 1], s * rel[:, 0] + c * rel[:, 1]])
+        ij = np.floor(rot / cell).astype(np.int64) % [H, W]  # the centroid at cell (0, 0)
+        grid_s = np.zeros((H, W))
+        grid_s[ij[:, 0], ij[:, 1]] = 1.0
+        corr = np.fft.irfft2(f_t * np.conj(np.fft.rfft2(grid_s)), s=(H, W))
+        for flat in np.argpartition(corr.ravel(), -3)[-3:]:
+            i, j = divmod(int(flat), W)
+            # the source centroid lands at cell (i, j) of the padded target grid
+            cx, cy = lo[0] + (i - pad + 0.5) * cell, lo[1] + (j - pad + 0.5) * cell
+            tx, ty = cx - (c * c_src[0] - s * c_src[1]), cy - (s * c_src[0] + c * c_src[1])
+            found.append((float(corr.ravel()[flat]), yaw, tx, ty))
+    found.sort(key=lambda f: -f[0])
+    out: list[np.ndarray] = []
+    for _, yaw, tx, ty in found:
+        if len(out) >= keep:
+            break
+        T = _yaw_transform(yaw, tx, ty, tz)
+        if any(rigid_difference(T, U, np.r_[c_src, 0.0])[0] < 2 * cell
+               and rigid_difference(T, U, np.r_[c_src, 0.0])[1] < 3 * yaw_step_deg for U in out):
+            continue
+        out.append(T)
+    return out
 
 
 def _yaw_transform(yaw: float, tx: float, ty: float, tz: float) -> np.ndarray:
