@@ -546,3 +546,32 @@ def test_streamed_slope_heading_equals_the_in_memory_pipeline(tmp_path, monkeypa
     order_m = np.lexsort((ref.cloud.beam_index, ref.cloud.profile_index))
     assert len(streamed) == len(ref.cloud) == report["cloud"]["points"]
     np.testing.assert_allclose(streamed.points_xyz[order_s], ref.cloud.points_xyz[order_m], atol=1e-6)
+
+
+def test_demo_points_to_the_slope_heading_model(tmp_path):
+    """``vilma-opt demo`` (the README's first command, here short) publishes its capture and
+    refine, and the command it prints for the slope-heading model runs on that capture and beats
+    the 1-DoF refine on the sloped car park."""
+    import shlex
+
+    from typer.testing import CliRunner
+
+    from vilma_opt.cli.main import app
+    from vilma_opt.io import read_theta
+
+    out = tmp_path / "demo"
+    result = CliRunner().invoke(app, ["demo", "--out", str(out), "--duration", "8", "--beams", "267"],
+                                env={"COLUMNS": "400"})  # one line per table row
+    assert result.exit_code == 0, result.output
+    line = next(ln for ln in result.output.splitlines() if "beyond the paper" in ln)
+    command = shlex.split(line[line.index("vilma-opt refine"):].strip(" │|"))
+    again = CliRunner().invoke(app, command[1:])
+    assert again.exit_code == 0, again.output
+    truth = read_theta(out / "truth_theta_floor.csv")
+
+    def rms(path):
+        theta = read_theta(path)
+        return float(np.sqrt(np.mean((theta.theta_rad - truth.interpolate(theta.t_s)) ** 2)))
+
+    assert (out / "slope" / "slope_states.csv").exists()
+    assert rms(out / "slope" / "theta.csv") < 0.5 * rms(out / "refine" / "theta.csv")

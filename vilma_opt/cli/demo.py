@@ -61,5 +61,8 @@ def demo_command(
             ("solver", f"{report['solver']}: {report['status']} ({run.refined.seconds['solve']:.2f} s)"),
             ("cloud", f"{written['cloud']['points']:,} points in {out / 'refine'}"),
             ("next", f"vilma-opt info {out / 'refine' / 'cloud.laz'}"),
+            *([("beyond the paper", f"vilma-opt refine {out / 'capture.npz'} --out {out / 'slope'} --model "
+                                    f"slope-heading --set device.beams_per_profile={beams}")]
+              if run.slope is None else []),
         ],
     )
