@@ -56,6 +56,9 @@ def sensor_to_world(
     return out
 
 
+PlaceFn = Callable[[np.ndarray, np.ndarray, np.ndarray, np.ndarray], np.ndarray]
+
+
 def reconstruct(
     capture: Capture,
     theta: ThetaSeries,
@@ -70,15 +73,7 @@ def reconstruct(
     The cloud carries each point's own time, intensity, profile index (row of the capture) and
     beam index (column). Profiles are processed in chunks so memory stays bounded.
     """
-    mode = ReconstructMode(mode)
-    zenith_t = capture.zenith_t_s()
-    parts: list[Cloud] = []
-    for a in range(0, capture.n_profiles, chunk_profiles):
-        b = min(a + chunk_profiles, capture.n_profiles)
-        parts.append(_chunk(capture, theta, device, mode, zenith_t, a, b))
-        if progress:
-            progress(b, capture.n_profiles)
-    return Cloud.concatenate(parts)
+    return place_beams(capture, _eq8(capture, theta, device, mode), chunk_profiles=chunk_profiles, progress=progress)
 
 
 def reconstruct_chunk(
@@ -91,37 +86,50 @@ def reconstruct_chunk(
 ) -> Cloud:
     """:func:`reconstruct` of one chunk of a longer capture whose first profile has index
     ``first_profile`` in the whole (the cloud's profile indices are the whole capture's)."""
-    mode = ReconstructMode(mode)
-    return _chunk(chunk, theta, device, mode, chunk.zenith_t_s(), 0, chunk.n_profiles, first_profile)
+    return place_beams(chunk, _eq8(chunk, theta, device, mode), first_profile=first_profile)
 
 
-def _chunk(
+def place_beams(
     capture: Capture,
-    theta: ThetaSeries,
-    device: DeviceConfig,
-    mode: ReconstructMode,
-    zenith_t: np.ndarray,
-    a: int,
-    b: int,
-    index_offset: int = 0,
+    place: PlaceFn,
+    *,
+    first_profile: int = 0,
+    chunk_profiles: int | None = None,
+    progress: ProgressFn | None = None,
 ) -> Cloud:
-    valid = capture.valid[a:b]
-    rows, cols = np.nonzero(valid)
-    r = capture.range_m[a:b][valid]
-    angle = capture.angle_rad[a:b][valid]
-    t = capture.profile_t_s[a:b][rows] + capture.point_dt_s[a:b][valid].astype(np.float64)
-    if mode is ReconstructMode.PER_POINT:
-        th = theta.interpolate(t)
-    else:
-        th = theta.interpolate(zenith_t[a:b])[rows]
-    points = sensor_to_world(r * np.sin(angle), r * np.cos(angle), th, device)
-    return Cloud(
-        points_xyz=points,
-        t_s=t,
-        intensity=capture.intensity[a:b][valid],
-        profile_index=rows.astype(np.int64) + a + index_offset,
-        beam_index=cols.astype(np.int32),
-    )
+    """Every valid beam of ``capture`` as a cloud, its world points from
+    ``place(x_m, z_m, t_s, rows)``: sensor-frame X and Z, each beam's own time and its row in
+    ``capture``. The one loop behind Eq. 8 (:func:`reconstruct`, :func:`reconstruct_chunk`) and
+    the slope-heading model (:func:`vilma_opt.slope.reconstruct_slope_heading`); ``capture``
+    may be a chunk of a longer capture whose first profile has index ``first_profile``."""
+    n = capture.n_profiles
+    step = chunk_profiles or max(n, 1)
+    parts: list[Cloud] = []
+    for a in range(0, n, step) if chunk_profiles else [0]:  # one chunk: its cloud, even empty
+        b = min(a + step, n)
+        valid = capture.valid[a:b]
+        rows, cols = np.nonzero(valid)
+        r = capture.range_m[a:b][valid]
+        angle = capture.angle_rad[a:b][valid]
+        t = capture.profile_t_s[a:b][rows] + capture.point_dt_s[a:b][valid].astype(np.float64)
+        parts.append(Cloud(
+            points_xyz=place(r * np.sin(angle), r * np.cos(angle), t, rows + a),
+            t_s=t,
+            intensity=capture.intensity[a:b][valid],
+            profile_index=rows.astype(np.int64) + a + first_profile,
+            beam_index=cols.astype(np.int32),
+        ))
+        if progress:
+            progress(b, n)
+    return parts[0] if len(parts) == 1 else Cloud.concatenate(parts)
+
+
+def _eq8(capture: Capture, theta: ThetaSeries, device: DeviceConfig, mode: ReconstructMode) -> PlaceFn:
+    """Eq. 8 with theta per point (at each beam's time) or per profile (at its zenith beam)."""
+    if ReconstructMode(mode) is ReconstructMode.PER_POINT:
+        return lambda x, z, t, rows: sensor_to_world(x, z, theta.interpolate(t), device)
+    zenith_theta = theta.interpolate(capture.zenith_t_s())
+    return lambda x, z, t, rows: sensor_to_world(x, z, zenith_theta[rows], device)
 
 
 def trajectory_from_theta(theta: ThetaSeries, device: DeviceConfig) -> Trajectory:

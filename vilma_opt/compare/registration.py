@@ -373,8 +373,8 @@ def _correlation_hypotheses(src: np.ndarray, tgt: np.ndarray, inlier_m: float, *
         if len(out) >= keep:
             break
         T = _yaw_transform(yaw, tx, ty, tz)
-        if any(rigid_difference(T, U, np.r_[c_src, 0.0])[0] < 2 * cell
-               and rigid_difference(T, U, np.r_[c_src, 0.0])[1] < 3 * yaw_step_deg for U in out):
+        if any(dt < 2 * cell and dr < 3 * yaw_step_deg
+               for dt, dr in (rigid_difference(T, U, np.r_[c_src, 0.0]) for U in out)):
             continue
         out.append(T)
     return out

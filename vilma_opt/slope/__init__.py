@@ -46,6 +46,7 @@ import numpy as np
 from ..config import DeviceConfig, RefineConfig, SlopeConfig
 from ..errors import InputFileError
 from ..model import Capture, Cloud, ThetaSeries, Trajectory
+from ..reconstruct import place_beams
 from ..refine.problem import Loss
 from .associate import SweepGeometry, ceiling_levels, registration_pairs, vertical_pairs
 from .kinematics import (
@@ -219,25 +220,13 @@ def refine_slope_heading(
     once more, chunk by chunk, unless ``data`` (from :func:`collect`) is given.
     ``refine_config``: theta's priors (jerk, start anchor), as the 1-DoF refinement's.
     """
-    with _one_blas_thread():
+    from threadpoolctl import threadpool_limits
+
+    # BLAS on one thread: the solve's dense blocks are a few hundred wide, where threads only
+    # contend (20x slower on a loaded 2-core machine)
+    with threadpool_limits(limits=1, user_api="blas"):
         return _refine(capture_or_source, theta, device, config or SlopeConfig(), refine_config or RefineConfig(),
                        start_upright, data, progress)
-
-
-class _one_blas_thread:
-    """BLAS on one thread during the solve: its dense blocks are a few hundred wide, where
-    threads only contend (20x slower on a loaded 2-core machine)."""
-
-    def __enter__(self):
-        from threadpoolctl import threadpool_limits
-
-        self._ctx = threadpool_limits(limits=1, user_api="blas")
-        return self
-
-    def __exit__(self, *exc):
-        if self._ctx is not None:
-            self._ctx.unregister()
-        return False
 
 
 def _refine(capture_or_source, theta, device, config, refine_config, start_upright, data, progress):
@@ -525,26 +514,17 @@ def reconstruct_slope_heading(
     (each beam at its own time), as :func:`vilma_opt.reconstruct.reconstruct_chunk` for the
     1-DoF model: ``chunk`` may be one chunk of a longer capture whose first profile has index
     ``first_profile``. ``device`` is accepted for symmetry; the model carries R0 and R0 - R1."""
-    model = result.model if isinstance(result, SlopeHeadingResult) else result
-    valid = chunk.valid
-    rows, cols = np.nonzero(valid)
-    r = chunk.range_m[valid]
-    angle = chunk.angle_rad[valid]
-    t = chunk.profile_t_s[rows] + chunk.point_dt_s[valid].astype(np.float64)
-    points = model.points(r * np.sin(angle), r * np.cos(angle), t)
-    return Cloud(
-        points_xyz=points, t_s=t, intensity=chunk.intensity[valid],
-        profile_index=rows.astype(np.int64) + first_profile, beam_index=cols.astype(np.int32),
-    )
+    return place_beams(chunk, _placer(result), first_profile=first_profile)
 
 
 def reconstruct(capture: Capture, result: SlopeHeadingResult | SlopeHeadingModel, *, chunk_profiles: int = 2048) -> Cloud:
     """:func:`reconstruct_slope_heading` over a whole in-memory capture, chunk by chunk."""
-    parts = []
-    for a in range(0, capture.n_profiles, chunk_profiles):
-        b = min(a + chunk_profiles, capture.n_profiles)
-        parts.append(reconstruct_slope_heading(capture.select_profiles(slice(a, b)), result, first_profile=a))
-    return Cloud.concatenate(parts)
+    return place_beams(capture, _placer(result), chunk_profiles=chunk_profiles)
+
+
+def _placer(result: SlopeHeadingResult | SlopeHeadingModel):
+    model = result.model if isinstance(result, SlopeHeadingResult) else result
+    return lambda x, z, t, rows: model.points(x, z, t)
 
 
 def trajectory_slope_heading(result: SlopeHeadingResult | SlopeHeadingModel, t_s: np.ndarray | None = None) -> Trajectory:
