@@ -273,7 +273,18 @@ def test_floor_never_seen_is_an_input_error():
         estimate_theta(cap, DeviceConfig())
 
 
-def _simulated(scene: str, duration_s: float, beams: int, seed: int = 0):
+# The real scanner's imperfections off (vilma_opt.simulate.sensor): the paper's estimate on the
+# data it was designed for. The tests below with them on show what they do to it.
+CLEAN = (
+    "simulate.sensor.short_return_probability=0",
+    "simulate.sensor.long_return_probability=0",
+    "simulate.sensor.dropout_burst_probability=0",
+    "simulate.sensor.rim_return_probability=0",
+    "simulate.sensor.profile_time_jitter_s=0",
+)
+
+
+def _simulated(scene: str, duration_s: float, beams: int, seed: int = 0, *, clean: bool = True, sets=()):
     pytest.importorskip("vilma_opt.simulate")
     from vilma_opt.config import load_config
     from vilma_opt.simulate import simulate
@@ -285,6 +296,8 @@ def _simulated(scene: str, duration_s: float, beams: int, seed: int = 0):
             f"simulate.duration_s={duration_s}",
             f"simulate.seed={seed}",
             f"device.beams_per_profile={beams}",
+            *(CLEAN if clean else ()),
+            *sets,
         ],
     )
     return simulate(cfg.simulate, cfg.device), cfg.device
@@ -297,7 +310,8 @@ def _geometric_r2(device: DeviceConfig) -> DeviceConfig:
 
 
 def test_simulated_hallway_short():
-    """The simulator's hallway (2 mm noise, dropouts, mixed pixels), 5 s at 601 beams.
+    """The simulator's hallway (2 mm noise, dropouts, mixed pixels; no short or rim returns),
+    5 s at 601 beams.
 
     Measured: RMS 0.046 rad, p95 0.101, max 0.183 with R2 matched to the geometry (0.111, 0.27,
     0.28 with the paper's R2 = 0.42 m); asserted with about 40 % margin.
@@ -327,3 +341,48 @@ def test_simulated_scenes_baseline_error(scene, bounds_matched, bounds_paper):
         err = est.theta.theta_rad - sim.theta_floor_truth.interpolate(est.theta.t_s)
         rms, p95, worst = _stats(err)
         assert rms < bounds[0] and p95 < bounds[1] and worst < bounds[2], (scene, rms, p95, worst)
+
+
+def test_short_returns_break_the_channel_minima_and_percentiles_hold():
+    """0.2 % of returns short (30-100 % of their range, the independent simulator's rate;
+    nothing else added): the paper's minimum takes one for the floor whenever a channel holds
+    one, and its estimate fails for whole stretches (issue 14: 439 mrad RMS); the 5th percentile
+    of each channel (the default of channel_statistic = percentile) outvotes them and stays
+    within the clean run's bounds (0.065 rad RMS above). Measured, 8 s hallway at 1201 beams:
+    minimum 0.34 rad RMS, 5th percentile 0.055 rad (the 2nd percentile, the 2nd-smallest of the
+    up channel's 90 beams, still 0.175 rad; clean data: 0.039 and 0.055)."""
+    from vilma_opt.config import ChannelStatistic, EstimateConfig
+
+    sim, device = _simulated("hallway", 8.0, 1201, sets=("simulate.sensor.short_return_probability=0.002",))
+    device = _geometric_r2(device)
+    errors = {}
+    for stat in ChannelStatistic:
+        est = estimate_theta(sim.capture, device, EstimateConfig(channel_statistic=stat))
+        err = est.theta.theta_rad - sim.theta_floor_truth.interpolate(est.theta.t_s)
+        errors[stat] = _stats(err)[0]
+    assert errors[ChannelStatistic.MINIMUM] > 0.3, errors
+    assert errors[ChannelStatistic.PERCENTILE] < 0.065, errors
+
+
+def test_channel_percentile_is_an_order_statistic():
+    """d_m with channel_statistic = percentile is that percentile (lower) of the channel's valid
+    ranges; the minimum is the literal minimum; a channel without valid beams is inf."""
+    from vilma_opt.estimate import channel_distances
+
+    n, b = 4, 400
+    angles = np.linspace(-2.6, 2.6, b)
+    rng = np.random.default_rng(0)
+    r = rng.uniform(0.5, 3.0, (n, b))
+    valid = np.ones((n, b), bool)
+    valid[3] = False
+    cap = Capture(profile_t_s=np.arange(n) / 95.0, angle_rad=np.broadcast_to(angles, (n, b)), range_m=r,
+                  intensity=np.zeros((n, b), np.float32), valid=valid, point_dt_s=np.zeros((n, b), np.float32))
+    device = DeviceConfig()
+    up = np.abs(angles) <= np.radians(device.up_channel_width_deg) / 2
+    d_min, _ = channel_distances(cap, device)
+    d_pct, _ = channel_distances(cap, device, percentile=10.0)
+    for k in range(3):
+        vals = np.sort(r[k, up])
+        assert d_min[k] == vals[0]
+        assert d_pct[k] == vals[int(np.floor(0.10 * (vals.size - 1)))]
+    assert np.isinf(d_min[3]) and np.isinf(d_pct[3])

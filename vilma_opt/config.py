@@ -199,11 +199,26 @@ class InitialPhase(str, Enum):
     DETECT = "detect"  # from the first floor observations; the capture may start in any orientation
 
 
+class ChannelStatistic(str, Enum):
+    """What d_m of a channel is (the paper's Eq. 6 input)."""
+
+    MINIMUM = "minimum"  # the paper: the minimum range in the channel (one short return decides)
+    PERCENTILE = "percentile"  # robust variant: an order statistic (estimate.channel_percentile)
+
+
 class EstimateConfig(_Section):
     """The paper's intrinsic theta estimate (Sec. 3.2, Eq. 6-7) and its noise treatment.
 
     The channel widths and R1, R2 are properties of the device (``[device]``).
     """
+
+    channel_statistic: ChannelStatistic = Field(
+        ChannelStatistic.MINIMUM,
+        description="minimum (the paper, literally) or percentile (robust to sporadic short returns).",
+    )
+    channel_percentile: float = Field(
+        5.0, gt=0.0, lt=50.0, description="channel_statistic = percentile: which percentile of the channel's ranges."
+    )
 
     no_floor_distance_m: float = Field(
         1.0,
@@ -225,6 +240,43 @@ class EstimateConfig(_Section):
     )
     initial_phase: InitialPhase = Field(
         InitialPhase.ZERO, description="zero: the paper's theta(0) = 0; detect: from the data."
+    )
+
+
+class StartMethod(str, Enum):
+    """Where the refinement starts (``[start]``)."""
+
+    AUTO = "auto"  # every candidate scored against the floor lines; the best one
+    FLOOR_LINES = "floor-lines"  # the floor lines and the global branch resolution only
+    PAPER = "paper"  # the paper's estimate (faithful: channel minima), as before issue 14
+
+
+class StartConfig(_Section):
+    """The refinement's start, found with no guess of theta (``vilma_opt.start``): the floor as
+    a line of the scan plane per profile half, rests from repeating profiles, and the branch and
+    turn count resolved globally (dynamic programming over a monotone, smooth motion)."""
+
+    method: StartMethod = Field(
+        StartMethod.AUTO,
+        description="auto (floor lines and the paper's estimates, the best fit), floor-lines, or paper.",
+    )
+    floor_max_range_m: float = Field(5.0, gt=0.5, le=50.0, description="Floor lines: returns farther are not used.")
+    floor_lateral_m: float = Field(2.5, gt=0.2, le=50.0, description="Floor lines: |X| of the returns used.")
+    floor_window_m: float = Field(
+        0.03, gt=0.001, le=0.5, description="Floor lines: width of the |height| windows that vote for a line."
+    )
+    floor_flatness_m: float = Field(
+        0.003, gt=0.0, le=0.5, description="Floor lines: how far the floor under the wheel departs from the line."
+    )
+    branch_bins: int = Field(360, ge=90, le=4096, description="Global branch resolution: angle bins per turn.")
+    branch_step_profiles: int = Field(4, ge=1, le=100, description="Global branch resolution: profiles per step.")
+    max_speed_rad_s: float = Field(9.0, gt=0.5, le=100.0, description="Fastest turning the start considers.")
+    rests: bool = Field(True, description="Hold theta where consecutive profiles repeat (rests), in the start and refine.")
+    rest_sigma_rad: float = Field(
+        1e-4, gt=0.0, le=0.1, description="Refine: theta change between two profiles of a rest, one sigma."
+    )
+    recovery_passes: int = Field(
+        2, ge=0, le=10, description="Refine again from the start where the solution disagrees with the floor lines."
     )
 
 
@@ -357,6 +409,15 @@ class SimMotionConfig(_Section):
         0.1, description="Heading change per metre per radian of cross slope (turns downhill)."
     )
     slips: tuple[SlipEventConfig, ...] = Field((), description="Slip events; none by default.")
+    brake_times_s: tuple[float, ...] = Field(
+        (), description="Start of each brake (the wheel is stopped and held), seconds; none by default."
+    )
+    brake_durations_s: tuple[float, ...] = Field(
+        (1.0,), description="How long each brake acts (one value applies to all), seconds."
+    )
+    brake_force_N: float = Field(
+        400.0, description="Largest Coulomb force of a brake at the contact, newtons."
+    )
 
     @field_validator("wheel_mass_kg")
     @classmethod
@@ -421,6 +482,21 @@ class SimMotionConfig(_Section):
             raise ValueError("push impulses must lie in [0, 1000] N s")
         return self
 
+    @model_validator(mode="after")
+    def _brakes(self) -> SimMotionConfig:
+        times, durations = self.brake_times_s, self.brake_durations_s
+        if len(durations) not in (1, len(times)) and times:
+            raise ValueError(
+                f"brake_durations_s has {len(durations)} values for {len(times)} brakes; give one or one each"
+            )
+        if any(t < 0 for t in times) or any(b <= a for a, b in zip(times, times[1:])):
+            raise ValueError("brake_times_s must be >= 0 and increasing")
+        if not durations or any(not 0.0 < d <= 3600.0 for d in durations):
+            raise ValueError("brake durations must lie in (0, 3600] s")
+        if not 0.0 <= self.brake_force_N <= 100_000.0:
+            raise ValueError(f"brake_force_N {self.brake_force_N} must lie in [0, 100000] N")
+        return self
+
 
 class SimSensorConfig(_Section):
     """The simulated scanner's measurement errors (Faro Focus 3D class by default)."""
@@ -438,6 +514,36 @@ class SimSensorConfig(_Section):
     )
     edge_jump_m: float = Field(0.1, gt=0.0, description="Range step between neighbours that is an edge.")
     intensity_noise: float = Field(0.02, ge=0.0, le=1.0, description="Gaussian intensity noise (0..1 scale).")
+    short_return_probability: float = Field(
+        0.002, ge=0.0, le=0.2, description="Chance that a valid return comes back short (dust, mixed pixels)."
+    )
+    short_return_min_fraction: float = Field(
+        0.3, ge=0.0, lt=1.0, description="A short return lies at a uniform fraction in [this, 1) of its range."
+    )
+    long_return_probability: float = Field(
+        0.001, ge=0.0, le=0.2, description="Chance that a valid return comes back long (multipath)."
+    )
+    long_return_max_factor: float = Field(
+        3.0, gt=1.0, le=100.0, description="A long return is its range times a uniform factor in (1, this]."
+    )
+    dropout_burst_probability: float = Field(
+        0.02, ge=0.0, le=1.0, description="Chance per profile that a burst of lost returns starts in it."
+    )
+    dropout_burst_deg: float = Field(
+        5.0, gt=0.0, le=360.0, description="Mean angular length of a burst (exponentially distributed)."
+    )
+    rim_return_probability: float = Field(
+        0.05, ge=0.0, le=1.0, description="Chance that a beam next to the dead angle returns from the wheel's disc."
+    )
+    rim_band_deg: float = Field(
+        2.0, ge=0.0, le=180.0, description="Beams this close to either edge of the dead angle can see a disc."
+    )
+    rim_half_width_m: float = Field(
+        0.16, gt=0.0, le=5.0, description="Lateral distance of the discs from the scan plane's centre."
+    )
+    profile_time_jitter_s: float = Field(
+        2e-5, ge=0.0, le=1e-3, description="Gaussian error of each profile's real start against k / rate."
+    )
 
 
 class SimTlsConfig(_Section):
@@ -812,6 +918,7 @@ class VilmaConfig(_Section):
     output: OutputConfig = OutputConfig()
     simulate: SimulateConfig = SimulateConfig()
     estimate: EstimateConfig = EstimateConfig()
+    start: StartConfig = StartConfig()
     reconstruct: ReconstructConfig = ReconstructConfig()
     filter: FilterConfig = FilterConfig()
     refine: RefineConfig = RefineConfig()

@@ -5,7 +5,12 @@ and keeps its limits. Per profile:
 
 1. ``d_m`` per channel: the minimum valid range in the *up channel* (``|a| <= up_width/2``, about
    the zenith) and in the *down channel* (``|a| >= fov/2 - down_width``, the beams beside the dead
-   angle).
+   angle). That is the paper, literally, and the baseline; it takes a single sporadic short
+   return (dust, a mixed pixel, the rim: about 0.2 % of a real scanner's returns, so with 2000
+   beams half the profiles have one in a channel) for the floor. ``estimate.channel_statistic =
+   "percentile"`` takes an order statistic instead (``channel_percentile``, 5 % by default: at
+   1201 beams the 2nd percentile is still the up channel's 2nd-smallest range), the robust
+   variant; everything after step 1 is the same.
 2. Eq. 6, the tilt from the nearest vertical: ``arccos(R0 / d)`` with ``d = d_m + (R0 - R_i)``;
    ``R_i = R1`` for the up channel (zenith down, the scanner R0 - R1 from the axis on the line to
    the floor) and ``R_i = R2`` for the down channel (zenith up).
@@ -57,7 +62,7 @@ from typing import Any
 
 import numpy as np
 
-from .config import DeviceConfig, EstimateConfig, InitialPhase
+from .config import ChannelStatistic, DeviceConfig, EstimateConfig, InitialPhase
 from .errors import InputFileError
 from .model import Capture, ThetaSeries
 
@@ -130,9 +135,12 @@ class ThetaEstimate:
 
 
 def channel_distances(
-    capture: Capture, device: DeviceConfig, *, chunk_profiles: int = 4096
+    capture: Capture, device: DeviceConfig, *, chunk_profiles: int = 4096, percentile: float | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
-    """(P,) d_m of the up and the down channel: the minimum valid range there, inf if none."""
+    """(P,) d_m of the up and the down channel: the minimum valid range there (the paper), inf if
+    none; with ``percentile``, that percentile of the channel's valid ranges instead (the robust
+    variant, ``estimate.channel_statistic = "percentile"``: a single short return no longer
+    decides)."""
     up_half = math.radians(device.up_channel_width_deg) / 2
     down_from = math.radians(device.field_of_view_deg / 2 - device.down_channel_width_deg)
     d_up = np.empty(capture.n_profiles)
@@ -142,9 +150,27 @@ def channel_distances(
         angle = np.abs(capture.angle_rad[a:b])
         r = np.where(capture.valid[a:b], capture.range_m[a:b], np.inf)
         with np.errstate(invalid="ignore"):
-            d_up[a:b] = np.where(angle <= up_half, r, np.inf).min(axis=1)
-            d_down[a:b] = np.where(angle >= down_from, r, np.inf).min(axis=1)
+            channels = (angle <= up_half, angle >= down_from)
+        for out, inside in zip((d_up, d_down), channels):
+            out[a:b] = _channel_statistic(r, inside, percentile)
     return d_up, d_down
+
+
+def _channel_statistic(r: np.ndarray, inside: np.ndarray, percentile: float | None) -> np.ndarray:
+    """Per row, the minimum (or the ``percentile``, lower interpolation) of ``r`` where ``inside``."""
+    if percentile is None:
+        return np.where(inside, r, np.inf).min(axis=1)
+    cols = np.flatnonzero(inside.any(axis=0))
+    values = np.sort(np.where(inside[:, cols], r[:, cols], np.inf), axis=1)
+    n = np.isfinite(values).sum(axis=1)
+    k = np.floor(percentile / 100.0 * np.maximum(n - 1, 0)).astype(np.int64)
+    out = np.take_along_axis(values, k[:, None], axis=1)[:, 0] if cols.size else np.full(r.shape[0], np.inf)
+    return np.where(n > 0, out, np.inf)
+
+
+def channel_percentile(config: EstimateConfig) -> float | None:
+    """The percentile :func:`channel_distances` takes for ``config`` (None: the paper's minimum)."""
+    return config.channel_percentile if config.channel_statistic is ChannelStatistic.PERCENTILE else None
 
 
 def tilt_from_distance(d_m: np.ndarray, rolling_radius_m: float, r_i_m: float) -> np.ndarray:
@@ -174,7 +200,8 @@ def estimate_theta(
     from .source import usable_beams
 
     capture = usable_beams(capture, device)
-    d_up, d_down = channel_distances(capture, device)
+    config = config or EstimateConfig()
+    d_up, d_down = channel_distances(capture, device, percentile=channel_percentile(config))
     if progress:
         progress(1, 4)
     return estimate_from_channels(
@@ -195,13 +222,14 @@ def estimate_source(
     from .source import as_source, iter_chunks
 
     source = as_source(source)
+    config = config or EstimateConfig()
     n = source.n_profiles
     if n < 3:
         raise InputFileError(source.source, f"{n} profiles; theta needs at least 3")
     d_up, d_down, zenith = np.empty(n), np.empty(n), np.empty(n)
     for a, chunk in iter_chunks(source, chunk_profiles, device=device):
         b = a + chunk.n_profiles
-        d_up[a:b], d_down[a:b] = channel_distances(chunk, device)
+        d_up[a:b], d_down[a:b] = channel_distances(chunk, device, percentile=channel_percentile(config))
         zenith[a:b] = chunk.zenith_t_s()
         if progress:
             progress(b, n)

@@ -1,14 +1,17 @@
 """Whole-capture pipelines: the stages chained as the commands run them.
 
-The refine pipeline: the paper's estimate as the initial guess, the CasADi refinement,
-per-point reconstruction (Eq. 8 at every beam's own time) and the Sec. 3.3 filters. Library
-code: no printing; progress through a callback, timings in the result.
+The refine pipeline: a start found with no guess of theta (:mod:`vilma_opt.start`: floor lines,
+rests and the global branch resolution, with the paper's estimates as candidates), the CasADi
+refinement (restarted where it loses the floor lines), per-point reconstruction (Eq. 8 at every
+beam's own time) and the Sec. 3.3 filters. Library code: no printing; progress through a
+callback, timings in the result.
 
 Memory is bounded for any capture length: the beams are read in chunks of profiles
 (:mod:`vilma_opt.source`) in two passes only --
 
 1. :func:`scan_capture`: per-profile channel distances and zenith instants (the paper's
-   estimate) and the floor candidates (the refinement; spilled to disk for streamed captures);
+   estimate), floor lines and profile changes (the start) and the floor candidates (the
+   refinement; spilled to disk for streamed captures);
 2. :func:`stream_cloud`: reconstruction, filters and cloud writers, chunk by chunk;
 
 between them, everything is per profile (theta, floor observations, the windowed solver).
@@ -30,7 +33,9 @@ import numpy as np
 
 from . import __version__
 from .config import (
+    ChannelStatistic,
     InitialPhase,
+    StartMethod,
     ReconstructMode,
     RefineModel,
     RollingDirection,
@@ -45,9 +50,11 @@ from .io.atomic import StagedOutputDir
 from .io.cloud_stream import CloudStreamWriter
 from .model import Capture, Cloud, ThetaSeries
 from .reconstruct import reconstruct, trajectory_from_theta
-from .refine import RefineResult, observe_options, refine_from_candidates
-from .refine.observe import CandidateStore, beam_steps, floor_candidates
+from .refine import RefineResult, Rests, backwards_error, observe_options, refine_from_candidates
+from .refine.observe import CandidateStore, FloorObservations, beam_steps, floor_candidates
 from .source import CaptureSource, MemorySource, as_source, iter_chunks, open_source, usable_beams
+from .start import NoStart, Start, StartData, StartScanner, choose_start
+from .start.recover import blind_rest_ambiguities, refine_with_recovery
 
 StageProgress = Callable[[str, float, float], None]
 ExtraOutputs = Callable[[StagedOutputDir, "ThetaRun", dict], None]
@@ -66,13 +73,15 @@ class CaptureScan:
     source: str
     n_profiles: int
     n_beams: int
-    d_up_m: np.ndarray  # (P,) the paper's up-channel distance
+    d_up_m: np.ndarray  # (P,) the paper's up-channel distance (estimate.channel_statistic)
     d_down_m: np.ndarray  # (P,) and down-channel distance
     zenith_t_s: np.ndarray  # (P,) each profile's zenith instant
     valid_per_profile: np.ndarray  # (P,) int32 usable returns of each profile
     duration_s: float
     candidates: CandidateStore
     head: Capture  # the first profiles (the start checks)
+    start_data: StartData  # floor lines and profile changes (vilma_opt.start), no theta needed
+    d_robust_m: np.ndarray  # (P, 2) up and down channel at estimate.channel_percentile
 
     @property
     def n_valid(self) -> int:
@@ -88,7 +97,7 @@ def scan_capture(
     progress: Callable[[float, float], None] | None = None,
 ) -> CaptureScan:
     """One pass over the beams, chunk by chunk (see :class:`CaptureScan`)."""
-    from .estimate import channel_distances
+    from .estimate import channel_distances, channel_percentile
 
     n = source.n_profiles
     if n < 3:
@@ -97,12 +106,18 @@ def scan_capture(
     head = usable_beams(source.chunk(0, min(n, 64)), config.device)
     steps = beam_steps(head)
     store = CandidateStore(spill_dir)
+    start = StartScanner(source.n_beams, config.device, config.start)
     d_up, d_down, zenith = np.empty(n), np.empty(n), np.empty(n)
+    robust = np.empty((n, 2))
     valid = np.empty(n, np.int32)
     last_dt = 0.0
+    percentile = channel_percentile(config.estimate)
     for a, chunk in iter_chunks(source, chunk_profiles, device=config.device):
         b = a + chunk.n_profiles
-        d_up[a:b], d_down[a:b] = channel_distances(chunk, config.device)
+        d_up[a:b], d_down[a:b] = channel_distances(chunk, config.device, percentile=percentile)
+        robust[a:b] = np.column_stack(channel_distances(
+            chunk, config.device, percentile=config.estimate.channel_percentile))
+        start.add(chunk)
         zenith[a:b] = chunk.zenith_t_s()
         valid[a:b] = chunk.valid.sum(axis=1)
         store.add(floor_candidates(chunk, options, steps=steps, first_profile=a))
@@ -113,20 +128,24 @@ def scan_capture(
     return CaptureScan(
         source=source.source, n_profiles=n, n_beams=source.n_beams, d_up_m=d_up, d_down_m=d_down,
         zenith_t_s=zenith, valid_per_profile=valid, duration_s=float(t[-1] - t[0] + last_dt),
-        candidates=store, head=head,
+        candidates=store, head=head, start_data=start.finish(), d_robust_m=robust,
     )
 
 
 @dataclass(frozen=True, eq=False)
 class ThetaRun:
-    """theta of one capture: the paper's estimate and the refinement (no cloud yet)."""
+    """theta of one capture: the paper's estimate, the start and the refinement (no cloud yet)."""
 
     scan: CaptureScan
-    estimate: ThetaEstimate
+    estimate: ThetaEstimate | None  # the paper's (None: it failed on this capture; see estimate_error)
     refined: RefineResult
     start_upright: bool  # theta(0) = 0 was held (the paper's assumption, checked)
     seconds: dict[str, float]
     slope: Any = None  # refine.model = "slope-heading": the vilma_opt.slope result (theta and states)
+    start: Start | None = None
+    estimate_error: str | None = None
+    recovery: list[dict[str, Any]] = field(default_factory=list)
+    ambiguous: list = field(default_factory=list)  # vilma_opt.start.recover.Ambiguity
 
     @property
     def theta(self) -> ThetaSeries:
@@ -141,10 +160,13 @@ def refine_source(
     spill_dir: Path | None = None,
     progress: StageProgress | None = None,
 ) -> ThetaRun:
-    """The paper's estimate and the CasADi refinement of a capture read chunk by chunk.
+    """The paper's estimate, the start and the CasADi refinement of a capture read chunk by chunk.
 
-    Memory: per-profile arrays and the floor candidates (spilled to ``spill_dir`` when given),
-    never the whole beam grid.
+    The start (:mod:`vilma_opt.start`) needs no guess of theta: the floor lines, the rests and
+    the global branch resolution, with the paper's estimates as candidates; after the solve,
+    stretches where the solution no longer explains the floor lines are refined again from the
+    start (``start.recovery_passes``). Memory: per-profile arrays and the floor candidates
+    (spilled to ``spill_dir`` when given), never the whole beam grid.
     """
     source = as_source(source)
     seconds: dict[str, float] = {}
@@ -156,34 +178,91 @@ def refine_source(
     scan = scan_capture(source, config, spill_dir=spill_dir, progress=stage("scan"))
     seconds["scan"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    estimate = estimate_from_channels(
-        scan.d_up_m, scan.d_down_m, scan.zenith_t_s, config.device, config.estimate, source=scan.source
-    )
-    guess, upright = _initial_guess(scan, config, estimate)
+    estimate, estimate_error = None, None
+    try:
+        estimate = estimate_from_channels(
+            scan.d_up_m, scan.d_down_m, scan.zenith_t_s, config.device, config.estimate, source=scan.source
+        )
+    except InputFileError as exc:
+        if config.start.method is StartMethod.PAPER:
+            raise
+        estimate_error = exc.problem
     seconds["estimate"] = time.perf_counter() - t0
-    if initial is not None:
-        guess = ThetaSeries(t_s=estimate.theta.t_s, theta_rad=initial.interpolate(estimate.theta.t_s))
     t0 = time.perf_counter()
-    refined = refine_from_candidates(
-        scan.candidates,
-        guess,
-        config.device,
-        config.refine,
-        source=scan.source,
-        start_t_s=float(source.profile_t_s[0]),
-        start_upright=upright,
-        progress=stage("refine"),
-    )
+    try:
+        start = choose_start(
+            scan.start_data, scan.zenith_t_s, source.profile_t_s, config.device, config.start,
+            candidates=_paper_candidates(scan, config, estimate),
+            initial_zero=config.estimate.initial_phase is InitialPhase.ZERO,
+            given=None if initial is None else ThetaSeries(
+                t_s=scan.zenith_t_s, theta_rad=initial.interpolate(scan.zenith_t_s)),
+        )
+    except NoStart as exc:
+        raise InputFileError(scan.source, f"{exc} ({estimate_error})" if estimate_error else str(exc)) from None
+    seconds["start"] = time.perf_counter() - t0
+    rests = Rests(start.rest_pairs, config.start.rest_sigma_rad) if config.start.rests else None
+    t0 = time.perf_counter()
+    refined, recovery, ambiguous = _refine_with_recovery(scan, start, rests, config, source, stage("refine"))
     seconds["refine"] = time.perf_counter() - t0
     if config.input.rolling_direction is RollingDirection.BACKWARD:
         # The data of a backward roll equal a forward roll's through the mirror image of the
         # scene (theta -> -theta, y -> -y): solved as that, then turned back.
         refined = replace(refined, theta=_reversed(refined.theta))
-        estimate = replace(estimate, theta=_reversed(estimate.theta))
-    run = ThetaRun(scan, estimate, refined, upright, seconds)
+        if estimate is not None:
+            estimate = replace(estimate, theta=_reversed(estimate.theta))
+    run = ThetaRun(scan, estimate, refined, start.upright, seconds, start=start, estimate_error=estimate_error,
+                   recovery=recovery, ambiguous=ambiguous)
     if config.refine.model is RefineModel.SLOPE_HEADING:
         run = _refine_slope_heading(source, run, config, progress)
     return run
+
+
+def _paper_candidates(scan: CaptureScan, config: VilmaConfig, paper: ThetaEstimate | None) -> dict[str, ThetaSeries]:
+    """The paper's estimate and its robust variant (channel percentiles), each with the start
+    phase the paper assumes (theta(0) = 0) or detected from the data when that does not hold."""
+    out: dict[str, ThetaSeries] = {}
+    variants = [("paper", scan.d_up_m, scan.d_down_m, config.estimate)]
+    if config.estimate.channel_statistic is ChannelStatistic.MINIMUM:
+        robust_cfg = config.estimate.model_copy(update={"channel_statistic": ChannelStatistic.PERCENTILE})
+        variants.append(("paper, robust channels", scan.d_robust_m[:, 0], scan.d_robust_m[:, 1], robust_cfg))
+    for name, d_up, d_down, cfg in variants:
+        for phase in (InitialPhase.ZERO, InitialPhase.DETECT):
+            if name == "paper" and phase is cfg.initial_phase and paper is not None:
+                out[f"{name}, start {phase.value}"] = paper.theta
+                continue
+            try:
+                est = estimate_from_channels(
+                    d_up, d_down, scan.zenith_t_s, config.device, cfg.model_copy(update={"initial_phase": phase}),
+                    source=scan.source)
+            except InputFileError:
+                continue
+            out[f"{name}, start {phase.value}"] = est.theta
+    return out
+
+
+def _refine_with_recovery(scan: CaptureScan, start: Start, rests, config: VilmaConfig, source: CaptureSource,
+                          progress) -> tuple[RefineResult, list[dict[str, Any]], list]:
+    """Refine from the start, checked against it and restarted where it lost its way
+    (:mod:`vilma_opt.start.recover`); a wheel rolling backwards is an error only where the
+    start's monotone motion cannot explain the floor lines either."""
+    blind_rests = start.blind_rests(config.device)
+
+    def solve(guess: ThetaSeries) -> RefineResult:
+        return refine_from_candidates(
+            scan.candidates, guess, config.device, config.refine, source=scan.source,
+            start_t_s=float(source.profile_t_s[0]), start_upright=start.upright, progress=progress, rests=rests,
+            check_backwards=False, blind=start.blind(),
+            supplement=lambda guess, have: FloorObservations.concatenate(
+                [start.floor_observations(guess, have, config.device), blind_rests]),
+        )
+
+    refined, history, ambiguous = refine_with_recovery(
+        solve, start, passes=config.start.recovery_passes, jerk_scale=config.refine.jerk_scale_rad_s3,
+        jerk_delta=config.refine.jerk_huber_delta)
+    for interval in refined.backwards_s:
+        if start.branch is None or start.explains(*interval) is False:
+            raise backwards_error(scan.source, interval)
+    return refined, history, ambiguous + blind_rest_ambiguities(refined.theta, start)
 
 
 def _refine_slope_heading(source: CaptureSource, run: ThetaRun, config: VilmaConfig,
@@ -212,7 +291,7 @@ class RefineRun:
     """:func:`run_refine`'s result: theta and the cloud, in memory."""
 
     capture: Capture
-    estimate: ThetaEstimate
+    estimate: ThetaEstimate | None
     refined: RefineResult
     cloud: Cloud  # after filtering (all points when filtering is off)
     filtered: FilteredCloud | None
@@ -265,46 +344,6 @@ def run_refine(
         cloud = filtered.cloud
         seconds["filter"] = time.perf_counter() - t0
     return RefineRun(capture, run.estimate, run.refined, cloud, filtered, seconds, run.start_upright, run.slope)
-
-
-_UPRIGHT_START_RAD = 0.15  # a detected start this close to the zenith-up pose is taken as theta(0) = 0
-
-
-def _initial_guess(scan: CaptureScan, config: VilmaConfig, paper: ThetaEstimate) -> tuple[ThetaSeries, bool]:
-    """The refinement's start and whether to hold theta(0) = 0.
-
-    The paper assumes the capture starts zenith up (``estimate.initial_phase = zero``). The
-    refinement checks that assumption: it also detects the initial phase from the first
-    profiles, keeps the paper's start (and anchors theta(0) = 0) only if the detected start is
-    within 0.15 rad of upright, and otherwise starts from the detected phase, so a capture that
-    starts in any orientation still works.
-    """
-    if config.estimate.initial_phase is InitialPhase.DETECT:
-        return paper.theta, False
-    if _start_tilt_rad(scan.head, config, paper.theta) <= _UPRIGHT_START_RAD:
-        return paper.theta, True
-    detect_cfg = config.estimate.model_copy(update={"initial_phase": InitialPhase.DETECT})
-    detected = estimate_from_channels(
-        scan.d_up_m, scan.d_down_m, scan.zenith_t_s, config.device, detect_cfg, source=scan.source
-    )
-    return detected.theta, False
-
-
-def _start_tilt_rad(head: Capture, config: VilmaConfig, guess: ThetaSeries) -> float:
-    """|theta| at the start from the exact floor geometry (not Eq. 6, whose R2 is a rounded
-    constant): the median of the first three floor observations (a wheel already rolling turns
-    ~0.06 rad per profile, so only the earliest ones describe the start)."""
-    from .refine.observe import observe_floor
-
-    head = head.select_profiles(slice(0, min(head.n_profiles, 5)))
-    options = replace(observe_options(config.refine), gate_m=0.3)
-    obs = observe_floor(floor_candidates(head, options), guess, config.device, options)
-    if len(obs) == 0:
-        return float("inf")
-    rho = np.hypot(obs.a_m, obs.b_m)
-    upright = obs.a_m < 0  # the floor below an upright scanner: Z < -(R0 - R1)
-    tilt = np.arccos(np.clip(config.device.rolling_radius_m / np.maximum(rho, 1e-9), -1.0, 1.0))
-    return float(np.median(np.where(upright, tilt, np.pi - tilt)[:3]))
 
 
 # -- the cloud, streamed --------------------------------------------------------------------
@@ -470,7 +509,8 @@ def refine_to_folder(
     seconds = {"read": read_s, **run.seconds} if read_s else dict(run.seconds)
     t0 = time.perf_counter()
     write_theta(stage.path("theta.csv"), run.theta)
-    write_theta(stage.path("theta_paper.csv"), run.estimate.theta)
+    if run.estimate is not None:
+        write_theta(stage.path("theta_paper.csv"), run.estimate.theta)
     if run.slope is not None:
         from .slope import trajectory_slope_heading, write_states_csv
 
@@ -542,8 +582,13 @@ def _report(run: ThetaRun, config: VilmaConfig, cloud: dict[str, Any], seconds: 
             "valid_points": scan.n_valid,
             "profiles_without_returns": int(no_returns.sum()),
         },
-        "initial_estimate": run.estimate.diagnostics(),
-        "start": "upright: theta(0) = 0 held" if run.start_upright else "detected from the first profiles",
+        "initial_estimate": run.estimate.diagnostics() if run.estimate is not None else {"error": run.estimate_error},
+        "start": {
+            "phase": "upright: theta(0) = 0 held" if run.start_upright else "detected from the floor lines",
+            **(run.start.report() if run.start is not None else {}),
+            "recovery": run.recovery,
+            "ambiguous": [a.report() for a in run.ambiguous],
+        },
         "refine": run.refined.report(config.refine.weak_sigma_rad),
         "reconstruct": {"mode": ReconstructMode.PER_POINT.value},
         "cloud": {

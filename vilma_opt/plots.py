@@ -238,12 +238,16 @@ def plot_trajectories(path: Path, trajectories: dict, comparison: TrajectoryComp
 def plot_refine(path: Path, theta, paper_theta, report: dict) -> Path:
     """Where the refinement is strong or weak, along the capture: the angular speed (refined
     and the paper's estimate) and theta's standard deviation, with the stretches without floor
-    and the weak ones shaded and the pushes marked."""
+    and the weak ones shaded, the pushes marked, and the stretches the data do not decide
+    (report.json's start.ambiguous: a rest at a vertical with a mirror branch, a rest with no
+    floor in view) drawn as bars with the spread of theta they leave open."""
     plt = _plt()
     fig, (ax, ax2) = plt.subplots(2, 1, figsize=(11, 6.5), sharex=True, gridspec_kw={"height_ratios": [3, 2]})
     ref = report["refine"]
-    for name, s, style in (("paper's estimate", paper_theta, dict(color="0.6", lw=0.8)),
-                           ("refined", theta, dict(color="C0", lw=1.0))):
+    series = [("refined", theta, dict(color="C0", lw=1.0))]
+    if paper_theta is not None:  # the paper's estimate can fail where refine does not
+        series.insert(0, ("paper's estimate", paper_theta, dict(color="0.6", lw=0.8)))
+    for name, s, style in series:
         if s.t_s.size > 1:
             ax.plot(s.t_s, np.gradient(s.theta_rad, s.t_s), label=name, **style)
     for t in ref.get("jerk_event_times_s", []):
@@ -260,6 +264,13 @@ def plot_refine(path: Path, theta, paper_theta, report: dict) -> Path:
         ax2.axvspan(a, b, color="0.8", lw=0, label="no floor in view" if i == 0 else None)
     for i, (a, b) in enumerate(ref["weak_intervals_s"]):
         ax2.axvspan(a, b, color="C3", alpha=0.15, lw=0, label="weak" if i == 0 else None)
+    ambiguous = report.get("start", {}).get("ambiguous", []) if isinstance(report.get("start"), dict) else []
+    for i, amb in enumerate(ambiguous):
+        (a, b), spread = amb["t_s"], max(amb["spread_mrad"], 1e-3)
+        ax2.plot([a, b], [spread, spread], color="C1", lw=3, solid_capstyle="butt",
+                 label="ambiguous: theta open by (mrad)" if i == 0 else None)
+        ax2.annotate("mirror" if amb["kind"].startswith("mirror") else "no floor", (0.5 * (a + b), spread),
+                     textcoords="offset points", xytext=(0, 4), ha="center", fontsize=7, color="C1")
     ax2.set_ylabel("sigma (mrad)")
     ax2.set_xlabel("t (s)")
     ax2.legend(fontsize=8, loc="upper right")

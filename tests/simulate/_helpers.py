@@ -11,6 +11,14 @@ from vilma_opt.simulate import Simulation, simulate
 from vilma_opt.simulate.motion import Motion, simulate_motion
 from vilma_opt.simulate.scene import AnalyticFloor, HeightField, Scene, load_scene
 
+# The real scanner's imperfections (sensor.py's docstring) off: the basic error model only.
+CLEAN = (
+    "simulate.sensor.short_return_probability=0",
+    "simulate.sensor.long_return_probability=0",
+    "simulate.sensor.dropout_burst_probability=0",
+    "simulate.sensor.rim_return_probability=0",
+    "simulate.sensor.profile_time_jitter_s=0",
+)
 # No measurement errors: geometry tests compare against exact values.
 QUIET = (
     "simulate.sensor.range_noise_m=0",
@@ -18,6 +26,7 @@ QUIET = (
     "simulate.sensor.dropout_probability=0",
     "simulate.sensor.mixed_pixel_probability=0",
     "simulate.sensor.intensity_noise=0",
+    *CLEAN,
 )
 # The wheel stands still at its start phase.
 STILL = ("simulate.motion.push_times_s=[]", "simulate.motion.imbalance_mass_kg=0")

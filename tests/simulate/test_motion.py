@@ -7,6 +7,7 @@ import math
 import numpy as np
 import pytest
 
+from vilma_opt.simulate.motion import brake_time_for_phase
 from vilma_opt.simulate.scene import AnalyticFloor, HeightField, load_scene
 
 from ._helpers import STRAIGHT, config, flat_floor, motion_on
@@ -223,3 +224,113 @@ def test_slip_events_break_the_no_slip_tie():
     spin_rad = b.theta_world_rad[0] - a.theta_world_rad[2]
     offset = c.centre_xyz[0, 1] - r0 * c.theta_world_rad[0]
     assert offset == pytest.approx(skid_m - r0 * spin_rad, abs=1e-9)
+
+
+def test_brake_stops_holds_and_the_next_push_restarts():
+    """A brake at 3 s stops the rolling wheel within 0.3 s and holds theta (1e-9 rad) until it
+    ends; the wheel then rests until the next push (6.5 s) and rolls on; before the brake the
+    motion is the unbraked one."""
+    common = (*STRAIGHT, "simulate.motion.imbalance_mass_kg=0")
+    free, _ = motion_on(flat_floor(), *common, duration_s=9.0)
+    m, _ = motion_on(
+        flat_floor(),
+        *common,
+        "simulate.motion.brake_times_s=[3.0]",
+        "simulate.motion.brake_durations_s=[2.0]",
+        duration_s=9.0,
+    )
+    t = np.linspace(0.0, 9.0, 9001)
+    s, f = m.state(t), free.state(t)
+    before = t < 3.0
+    np.testing.assert_allclose(s.theta_floor_rad[before], f.theta_floor_rad[before], atol=1e-9)
+    assert f.rate_rad_s[np.searchsorted(t, 3.0)] > 2.0  # it was rolling fast
+    t_stop = t[np.flatnonzero((t >= 3.0) & (s.rate_rad_s == 0.0))[0]]
+    assert t_stop < 3.3
+    held = (t >= t_stop) & (t < 6.5)
+    assert np.ptp(s.theta_floor_rad[held]) < 1e-9 and np.all(s.rate_rad_s[held] == 0.0)
+    assert np.all(s.rate_rad_s[(t > 6.7) & (t < 7.5)] > 0.3)  # the push at 6.5 s
+    assert s.theta_floor_rad[-1] > s.theta_floor_rad[held][0] + 1.0
+
+
+def test_gravity_restarts_the_wheel_when_the_brake_lets_go():
+    """Braked where the off-centre mass pulls forward harder than the rolling resistance holds,
+    the wheel rolls off as soon as the brake ends, without a push."""
+    over = (
+        *STRAIGHT,
+        "simulate.motion.imbalance_mass_kg=1.0",
+        "simulate.motion.imbalance_angle_deg=40",
+        "simulate.motion.push_times_s=[0.5, 9.0]",
+        "simulate.motion.push_impulses_N_s=[25]",
+    )
+    cfg = config(*over)
+    phase = math.pi / 2 - math.radians(40.0)  # the mass level with the axis, ahead of it
+    t_b = brake_time_for_phase(
+        flat_floor(), cfg.device, cfg.simulate.motion, phase_rad=phase, duration_s=9.0,
+        brake_duration_s=1.0, earliest_s=1.0,
+    )
+    assert t_b is not None
+    m, _ = motion_on(
+        flat_floor(), *over, f"simulate.motion.brake_times_s=[{t_b}]", duration_s=9.0
+    )
+    s = m.state(np.array([t_b + 0.5, t_b + 0.99, t_b + 1.3]))
+    assert s.rate_rad_s[0] == 0.0 and s.rate_rad_s[1] == 0.0
+    assert s.theta_floor_rad[2] > s.theta_floor_rad[1] + 0.01  # rolled off before the push
+    # Held by the brake's static limit: one rest over the window (no stop/start chatter).
+    held = [g for g in m.segments if g.t0_s < t_b + 0.99 and g.t1_s > t_b + 0.3]
+    assert len(held) == 1 and held[0].solution is None
+
+
+def test_brake_time_for_phase_rests_the_wheel_with_the_floor_out_of_view():
+    """Brake time from the unbraked run: the wheel rests with theta_floor within 0.1 rad of pi/2
+    (mod pi) on the sloped car park; while it rests neither of the paper's channels sees the
+    floor within no_floor_distance_m (the scan plane lies parallel to it)."""
+    from vilma_opt.simulate import simulate
+
+    from ._helpers import CLEAN, SMALL_TLS, carpark
+
+    cfg = config()
+    scene = carpark()
+    hold = 1.5
+    t_b = brake_time_for_phase(
+        scene.floor, cfg.device, cfg.simulate.motion, phase_rad=math.pi / 2, modulo_rad=math.pi,
+        duration_s=6.0, seed=0, brake_duration_s=hold, earliest_s=2.2,
+    )
+    assert t_b is not None and 2.2 <= t_b <= 6.0 - hold
+    sim_cfg = config(
+        *CLEAN, *SMALL_TLS, "simulate.duration_s=6.0", "device.beams_per_profile=400",
+        f"simulate.motion.brake_times_s=[{t_b}]", f"simulate.motion.brake_durations_s=[{hold}]",
+    )
+    sim = simulate(sim_cfg.simulate, sim_cfg.device, scene=scene)
+    zen = sim.theta_floor_truth.t_s
+    resting = (zen > t_b + 0.3) & (zen < t_b + hold)
+    theta = sim.theta_floor_truth.theta_rad[resting]
+    assert resting.sum() > 100 and np.ptp(theta) < 1e-9
+    off = (theta[0] - math.pi / 2 + math.pi / 2) % math.pi - math.pi / 2
+    assert abs(off) < 0.1
+    cap, dev = sim.capture, cfg.device
+    a = np.abs(cap.angle_rad[0])
+    up = a <= math.radians(dev.up_channel_width_deg / 2)
+    down = a >= math.radians(dev.field_of_view_deg / 2 - dev.down_channel_width_deg)
+    r = np.where(cap.valid, cap.range_m, np.inf)
+    limit = 1.0  # the paper's no-floor distance (estimate.no_floor_distance_m's default)
+    assert np.all(r[resting][:, up].min(axis=1) > limit)
+    assert np.all(r[resting][:, down].min(axis=1) > limit)
+    upright = zen < 0.5  # before the first push the wheel stands upright: the floor in view
+    assert np.all(r[upright][:, down].min(axis=1) < limit)
+
+
+def test_brake_settings_are_validated():
+    from vilma_opt.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="brake_times_s must be >= 0 and increasing"):
+        config("simulate.motion.brake_times_s=[5.0, 2.0]")
+    with pytest.raises(ConfigError, match="brake_durations_s has 2 values for 3 brakes"):
+        config(
+            "simulate.motion.brake_times_s=[1, 2, 3]", "simulate.motion.brake_durations_s=[1, 2]"
+        )
+    with pytest.raises(ConfigError, match="brake durations"):
+        config("simulate.motion.brake_times_s=[1]", "simulate.motion.brake_durations_s=[0]")
+    with pytest.raises(ConfigError, match="brake_force_N"):
+        config("simulate.motion.brake_force_N=-1")
+    ok = config("simulate.motion.brake_times_s=[1, 2]", "simulate.motion.brake_durations_s=[0.5]")
+    assert ok.simulate.motion.brake_times_s == (1.0, 2.0)

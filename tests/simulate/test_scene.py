@@ -8,6 +8,7 @@ import pytest
 from vilma_opt._deps import import_open3d
 from vilma_opt.errors import ConfigError, InputFileError
 from vilma_opt.simulate import builtin_scenes, load_scene
+from vilma_opt.simulate.scene import load_floor
 from vilma_opt.simulate.sensor import cast
 
 from ._helpers import QUIET, SMALL_TLS, carpark, config, hallway, run
@@ -148,3 +149,84 @@ def test_bad_scene_files_give_one_line_errors_naming_the_file(tmp_path):
         InputFileError, match=r"door\.toml: invalid scene: door at 1\.5 m does not fit"
     ):
         load_scene(bad_door)
+
+
+def test_builtin_scenes_include_the_empty_car_park_and_the_yard():
+    assert {"carpark", "carpark-empty", "hallway", "yard"} <= set(builtin_scenes())
+
+
+def test_empty_car_park_is_the_car_park_without_its_cars():
+    """carpark-empty extends carpark.toml and drops the cars: a ray across a bay that meets a
+    car in the car park meets the wall behind it instead; the pillars, the floor and everything
+    else are the same."""
+    full, empty = carpark(), load_scene("carpark-empty")
+    assert empty.name == "carpark-empty"
+    assert 0 < len(full.triangles) - len(empty.triangles) < 0.2 * len(full.triangles)
+    assert empty.floor_extent_xy == full.floor_extent_xy
+    x, y = np.linspace(-10, 10, 21), np.linspace(-5, 45, 21)
+    np.testing.assert_array_equal(empty.floor.height_m(x, y), full.floor.height_m(x, y))
+    across = ((0.0, 4.5, 0.8), (1.0, 0.0, 0.0))  # along x through the first car of a bay row
+    assert _first_hits(full, *across, n=1)[0] < 7.0
+    assert _first_hits(empty, *across, n=1)[0] > 14.0
+    pillars = _first_hits(empty, (3.55, -5.0, 1.0), (0.0, 1.0, 0.0))
+    np.testing.assert_allclose(np.diff(pillars[0::2][:5]), 7.81, atol=1e-4)
+
+
+def test_scene_extends_merges_tables_and_drops_objects(tmp_path):
+    (tmp_path / "base.toml").write_text(
+        'name = "base"\n[floor]\nx_m = [-3.0, 3.0]\ny_m = [-1.0, 10.0]\nreflectivity = 0.3\n'
+        "[ceiling]\nz_m = 2.5\n"
+        "[[box]]\nxy_m = [0.0, 5.0]\nsize_m = [0.5, 0.5, 1.0]\n"
+        "[[car]]\nxy_m = [2.0, 4.0]\n"
+    )
+    (tmp_path / "child.toml").write_text(
+        'extends = "base.toml"\ndrop = ["car", "ceiling"]\n'
+        "[floor]\nreflectivity = 0.8\n"
+        "[[box]]\nxy_m = [0.0, 8.0]\nsize_m = [0.5, 0.5, 1.0]\n"
+    )
+    child = load_scene(tmp_path / "child.toml")
+    assert child.name == "child"  # the name is not inherited
+    hits = _first_hits(child, (0.0, 0.0, 0.5), (0.0, 1.0, 0.0), n=4)
+    np.testing.assert_allclose(hits[[0, 2]], [4.75, 7.75], atol=1e-4)  # both boxes
+    assert np.isinf(cast(child, np.array([[0, 0, 1.0, 0, 0, 1]], np.float32))[0][0])  # no ceiling
+    assert np.isinf(cast(child, np.array([[0, 4, 0.5, 1, 0, 0]], np.float32))[0][0])  # no car
+    flat = np.abs(child.vertices_xyz[child.triangles][:, :, 2]).max(axis=1) < 1e-9
+    assert np.median(child.reflectivity[flat]) == pytest.approx(0.8, rel=0.1)  # [floor] merged
+    (tmp_path / "bad.toml").write_text('extends = "base.toml"\ndrop = ["cars"]\n')
+    with pytest.raises(InputFileError, match=r"bad\.toml: invalid scene: drop: cars"):
+        load_scene(tmp_path / "bad.toml")
+    (tmp_path / "loop.toml").write_text('extends = "loop.toml"\n')
+    with pytest.raises(InputFileError, match="extends this file again"):
+        load_scene(tmp_path / "loop.toml")
+    (tmp_path / "orphan.toml").write_text('extends = "nowhere.toml"\n')
+    with pytest.raises(InputFileError, match=r"orphan\.toml: invalid scene: extends: .*nowhere"):
+        load_scene(tmp_path / "orphan.toml")
+
+
+def test_yard_is_open_to_the_sky():
+    """The yard has no ceiling: beams up into the sky are lost, the floor and the facade return;
+    its floor is about 20 m x 60 m and gently sloped; a capture there works."""
+    yard = load_scene("yard")
+    (x0, x1), (y0, y1) = yard.floor_extent_xy
+    assert 18 < x1 - x0 < 26 and 55 < y1 - y0 < 70
+    z = yard.floor.height_m(np.array([-5.0, 5.0, 0.0]), np.array([10.0, 10.0, 40.0]))
+    assert 0.02 < np.ptp(z) < 0.5
+    up = np.array([[0.0, 5.0, 1.0, 0.0, 0.0, 1.0], [0.0, 5.0, 1.0, -1.0, 0.0, 0.0]], np.float32)
+    t_hit = cast(yard, up)[0]
+    assert np.isinf(t_hit[0]) and 7.5 < t_hit[1] < 8.5  # sky; the facade 8 m to the left
+    sim = run(*QUIET, "simulate.duration_s=2.0", "device.beams_per_profile=300", scene=yard)
+    cap = sim.capture
+    zenith = np.abs(cap.angle_rad[0]) < 0.3
+    assert not cap.valid[0, zenith].any()  # upright at the start: the up channel sees sky
+    assert 0.3 < cap.valid.mean() < 0.9
+    d = yard.distance_to_surface_m(sim.truth_cloud.points_xyz)
+    assert np.max(d) < 1e-4
+
+
+def test_load_floor_equals_the_scene_floor():
+    for name in ("carpark", "yard"):
+        scene = load_scene(name, relief_scale=0.7)
+        floor, extent = load_floor(name, relief_scale=0.7)
+        x, y = np.linspace(-4, 4, 9), np.linspace(0, 40, 9)
+        np.testing.assert_array_equal(floor.height_m(x, y), scene.floor.height_m(x, y))
+        assert extent == scene.floor_extent_xy

@@ -9,7 +9,7 @@ import pytest
 
 from vilma_opt.simulate import beam_layout
 
-from ._helpers import QUIET, STILL, STRAIGHT, carpark, config, run
+from ._helpers import CLEAN, QUIET, STILL, STRAIGHT, carpark, config, run
 
 
 def _channel_min(sim, half_width_deg: float, around_rad: float) -> float:
@@ -86,7 +86,7 @@ def test_truth_points_lie_on_scene_surfaces_within_the_noise():
     """Truth-cloud points (measured range, true per-beam pose) lie on the mesh within the range
     noise: under 6 sigma everywhere (sigma includes the oblique footprint's spread, which
     lies along the beam, so off the surface it is smaller), RMS under sigma; only the
-    flagged mixed pixels sit off the surfaces."""
+    flagged mixed pixels and spurious returns (short, long, rim) sit off the surfaces."""
     sim = run("simulate.duration_s=1.0", "device.beams_per_profile=600", scene=carpark())
     cfg = config().simulate.sensor
     cloud = sim.truth_cloud
@@ -96,10 +96,13 @@ def test_truth_points_lie_on_scene_surfaces_within_the_noise():
         cfg.range_noise_m, 0.5e-3 * cfg.beam_divergence_mrad * r * 30.0
     )  # tan(88 deg) < 30
     mixed = sim.mixed_pixel[cloud.profile_index, cloud.beam_index]
-    assert mixed.sum() > 0
-    assert np.all(d[~mixed] < 6 * sigma[~mixed])
-    assert np.sqrt(np.mean(d[~mixed] ** 2)) < cfg.range_noise_m
+    spurious = sim.spurious_return[cloud.profile_index, cloud.beam_index]
+    assert mixed.sum() > 0 and spurious.sum() > 0 and not np.any(mixed & spurious)
+    clean = ~mixed & ~spurious
+    assert np.all(d[clean] < 6 * sigma[clean])
+    assert np.sqrt(np.mean(d[clean] ** 2)) < cfg.range_noise_m
     assert np.median(d[mixed]) > 5 * cfg.range_noise_m
+    assert np.median(d[spurious]) > 5 * cfg.range_noise_m
 
 
 def test_oblique_returns_are_noisier_along_the_beam():
@@ -107,6 +110,7 @@ def test_oblique_returns_are_noisier_along_the_beam():
     (grazing) scatter more along the beam than those below the wheel."""
     quiet = run(*QUIET, "simulate.duration_s=1.0", "device.beams_per_profile=800", scene=carpark())
     noisy = run(
+        *CLEAN,
         "simulate.duration_s=1.0",
         "device.beams_per_profile=800",
         "simulate.sensor.mixed_pixel_probability=0",

@@ -163,6 +163,21 @@ def test_cli_simulate_writes_every_output_and_they_round_trip(tmp_path):
     assert set(report["timing_s"]) >= {"motion", "scan", "tls"}
 
 
+def test_cli_simulates_the_new_builtin_scenes(tmp_path):
+    """``vilma-opt simulate --scene yard`` (and carpark-empty) run; the report counts the
+    spurious returns beside the mixed pixels."""
+    for name in ("yard", "carpark-empty"):
+        out = tmp_path / name
+        result = runner.invoke(
+            app,
+            ["simulate", "--scene", name, *CLI_TINY, "--capture-format", "npz", "--out", str(out)],
+        )
+        assert result.exit_code == 0, result.output
+        report = json.loads((out / "simulation.json").read_text())
+        assert report["scene"] == name and report["spurious_returns"] >= 0
+        assert report["valid_beams"] > 0
+
+
 def test_cli_bad_scene_fails_in_one_line_and_publishes_nothing(tmp_path):
     bad = tmp_path / "bad.toml"
     bad.write_text("[floor]\nx_m = [-1.0, 1.0]\ny_m = [-1.0, 1.0]\ncolour = 3\n")

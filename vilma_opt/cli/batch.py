@@ -25,7 +25,7 @@ from .common import (
 EXIT_FAILED = 2
 
 
-@guarded
+@guarded(kernels=True)
 def batch_command(
     inputs: Annotated[
         list[str],

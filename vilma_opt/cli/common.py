@@ -119,14 +119,22 @@ def _signal_exit(signum: int) -> int:
     return 130 if signum == getattr(signal, "SIGINT", 2) else 128 + signum
 
 
-def guarded(fn: Callable[..., Any]) -> Callable[..., Any]:
+def guarded(fn: Callable[..., Any] | None = None, *, kernels: bool = False) -> Any:
     """Turn package errors into one line on stderr and a non-zero exit (traceback with -v).
 
-    Ctrl-C exits 130 and SIGTERM 143, after the staged outputs are removed.
+    Ctrl-C exits 130 and SIGTERM 143, after the staged outputs are removed. ``kernels``: the
+    command runs compiled kernels; they are loaded before the signal handlers are installed
+    (:func:`vilma_opt._kernels.warm_up`).
     """
+    if fn is None:
+        return lambda f: guarded(f, kernels=kernels)
 
     @functools.wraps(fn)
     def wrapper(*args: Any, **kwargs: Any) -> Any:
+        if kernels:
+            from .._kernels import warm_up
+
+            warm_up()
         from ..io.atomic import publish_count
 
         verbose = bool(kwargs.get("verbose", False))

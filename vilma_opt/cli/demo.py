@@ -15,7 +15,7 @@ import typer
 from .common import ConfigOpt, OutOpt, SetOpt, VerboseOpt, guarded, print_summary, progress, resolve_config
 
 
-@guarded
+@guarded(kernels=True)
 def demo_command(
     out: OutOpt = Path("demo"),
     duration: Annotated[float, typer.Option("--duration", help="Seconds to simulate.")] = 20.0,

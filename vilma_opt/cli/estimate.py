@@ -35,7 +35,7 @@ class ModeOpt(str, Enum):
     PER_POINT = "per-point"
 
 
-@guarded
+@guarded(kernels=True)
 def estimate_command(
     capture: CaptureArg,
     out: OutOpt,
@@ -105,7 +105,7 @@ def estimate_command(
     )
 
 
-@guarded
+@guarded(kernels=True)
 def reconstruct_command(
     capture: CaptureArg,
     theta: Annotated[

@@ -1,4 +1,4 @@
-"""``vilma-opt refine CAPTURE --out DIR``: the paper's estimate, refined by optimisation, to a cloud."""
+"""``vilma-opt refine CAPTURE --out DIR``: theta from the scan data, refined by optimisation, to a cloud."""
 
 from __future__ import annotations
 
@@ -19,12 +19,13 @@ from .common import (
 )
 
 
-@guarded
+@guarded(kernels=True)
 def refine_command(
     capture: Annotated[Path, typer.Argument(help="Capture: .e57, .npz, ROS1 .bag or a ROS2 bag.")],
     out: OutOpt = Path("refine-out"),
     initial: Annotated[
-        Optional[Path], typer.Option("--initial", help="Start from this theta CSV instead of the paper's estimate.")
+        Optional[Path], typer.Option("--initial", help="Start from this theta CSV (checked against the floor lines, and "
+                                     "restarted where it loses them) instead of the start found from the data.")
     ] = None,
     model: Annotated[
         Optional[str],
@@ -40,7 +41,9 @@ def refine_command(
 ) -> None:
     """Recover theta(t) by a robust, monotone CasADi optimisation and write the 3D cloud.
 
-    Writes theta.csv (t,theta per profile), theta_paper.csv (the paper's estimate),
+    The start needs no guess of theta (the floor as a line of the scan plane, rests from
+    repeating profiles, the branch and turn count resolved globally; the paper's estimates are
+    candidates). Writes theta.csv (t,theta per profile), theta_paper.csv (the paper's estimate),
     theta_sigma.csv, trajectory.tum, cloud.laz/.ply (per output.cloud_formats), report.json,
     refine.png (speed and theta sigma along the capture, weak stretches shaded) and config.toml
     into OUT; nothing is published unless every stage succeeds. With --model slope-heading also
@@ -56,7 +59,7 @@ def refine_command(
     def plots(stage, run, report) -> None:
         from ..plots import plot_refine, plot_slope_heading
 
-        plot_refine(stage.path("refine.png"), run.theta, run.estimate.theta, report)
+        plot_refine(stage.path("refine.png"), run.theta, run.estimate.theta if run.estimate else None, report)
         if run.slope is not None:
             plot_slope_heading(stage.path("slope.png"), run.slope)
 
@@ -64,8 +67,9 @@ def refine_command(
         report = refine_file(
             capture, out, cfg, initial=start, progress=lambda name, d, t: update(d, t), extra_outputs=plots
         )
-    cap, ref, est = report["capture"], report["refine"], report["initial_estimate"]
+    cap, ref, est, st = report["capture"], report["refine"], report["initial_estimate"], report["start"]
     sigma = ref["theta_sigma_rad"]
+    ambiguous = st.get("ambiguous", [])
     print_summary(
         f"refine {capture} -> {out}",
         [
@@ -76,7 +80,16 @@ def refine_command(
             ("profiles without floor", f"{ref['profiles_without_floor']:,}"),
             ("down-weighted observations", f"{ref['downweighted_observations']:,}"),
             ("theta sigma (median / p95)", f"{1e3 * sigma['median']:.2f} / {1e3 * sigma['p95']:.2f} mrad"),
-            ("paper estimate: patched", f"{est['patched_profiles']:,} profiles"),
+            ("start", f"{st.get('method', '?')} ({st['phase']})"
+                      + ("; recovered " + ", ".join(f"{r['lost_s']:.2f} s" for r in st.get("recovery", [])
+                                                      if r.get("kind") == "lost floor lines" and r.get("kept"))
+                         if any(r.get("kept") and r.get("kind") == "lost floor lines" for r in st.get("recovery", []))
+                         else "")),
+            ("ambiguous stretches", "none" if not ambiguous else "; ".join(
+                f"{a['t_s'][0]:.1f}-{a['t_s'][1]:.1f} s {a['kind']} (+-{a['spread_mrad']:.0f} mrad)" for a in ambiguous[:4])
+             + (f" and {len(ambiguous) - 4} more" if len(ambiguous) > 4 else "")),
+            ("paper estimate", f"patched {est['patched_profiles']:,} profiles" if "error" not in est
+             else f"failed: {est['error']}"),
             *_slope_rows(report.get("slope_heading")),
             ("cloud points", f"{report['cloud']['points']:,}"),
             ("time", ", ".join(f"{k} {v:.2f} s" for k, v in report["seconds"].items())),

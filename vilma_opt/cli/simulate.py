@@ -33,7 +33,8 @@ SceneOpt = Annotated[
     Optional[str],
     typer.Option(
         "--scene",
-        help="Built-in scene (carpark, hallway) or a scene .toml or mesh file (.ply .obj ...). "
+        help="Built-in scene (carpark, carpark-empty, hallway, yard) or a scene .toml or mesh "
+        "file (.ply .obj ...). "
         "Default: simulate.scene.",
     ),
 ]
@@ -183,6 +184,7 @@ def _report(sim: Any, cfg: Any, timer: StageTimer, files: list[str]) -> dict:
         "valid_beams": cap.n_valid,
         "invalid_fraction": round(cap.invalid_fraction, 6),
         "mixed_pixels": int(sim.mixed_pixel.sum()),
+        "spurious_returns": int(sim.spurious_return.sum()),
         "truth_cloud_points": len(sim.truth_cloud),
         "tls_points": len(sim.tls_reference),
         "tls_stations": len(sim.tls_stations_xyz),

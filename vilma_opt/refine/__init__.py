@@ -49,6 +49,7 @@ class RefineResult:
     seconds: dict[str, float]
     windows: int
     outer_history: list[dict[str, Any]] = field(default_factory=list)
+    backwards_s: list[tuple[float, float]] = field(default_factory=list)  # see backwards_intervals
 
     def report(self, weak_sigma_rad: float = 0.005) -> dict[str, Any]:
         """JSON-ready facts about the solve and where the result is weak (theta sigma above
@@ -113,18 +114,32 @@ def build_problem(
     config: RefineConfig,
     *,
     start_anchor: tuple[float, float, float] | None = None,
+    rests: Rests | None = None,
+    blind: Blind | None = None,
 ) -> Problem:
-    """The stated problem for one set of observations (scales fixed from the guess)."""
+    """The stated problem for one set of observations (scales fixed from the guess).
+
+    ``rests``: profile pairs held still (their mask covers ``tau_s``'s pairs); ``blind``:
+    instants with no floor in view (rows after the floor observations)."""
     # A half whose points scatter well beyond the range noise is not one flat floor line (a
     # car bonnet, a drain, a cable): its scatter then counts in full, not divided by sqrt(n).
     excess = np.maximum(obs.spread_m - 2.0 * config.range_noise_m, 0.0)
     scale = np.sqrt(obs.sigma_m**2 + config.floor_flatness_m**2 + excess**2)
+    t, a, b = obs.t_s, obs.a_m, obs.b_m
+    flag = None
+    if blind is not None and blind.t_s.size:
+        t = np.concatenate([t, blind.t_s])
+        a = np.concatenate([a, np.full(blind.t_s.size, blind.cos_max)])
+        b = np.concatenate([b, np.zeros(blind.t_s.size)])
+        scale = np.concatenate([scale, np.full(blind.t_s.size, blind.sigma)])
+        flag = np.r_[np.zeros(len(obs), bool), np.ones(blind.t_s.size, bool)]
     return Problem(
         tau_s=tau_s,
-        obs_t_s=obs.t_s,
-        obs_a_m=obs.a_m,
-        obs_b_m=obs.b_m,
+        obs_t_s=t,
+        obs_a_m=a,
+        obs_b_m=b,
         obs_scale_m=scale,
+        obs_blind=flag,
         r0_m=device.rolling_radius_m,
         sigma_jerk=config.jerk_scale_rad_s3,
         data_loss=Loss(config.data_loss.value),
@@ -133,7 +148,36 @@ def build_problem(
         jerk_delta=config.jerk_huber_delta,
         allow_backwards=config.allow_backwards,
         start_anchor=start_anchor,
+        rest_pairs=None if rests is None or not rests.pairs.any() else np.flatnonzero(rests.pairs),
+        rest_sigma=1.0 if rests is None else rests.sigma_rad,
     )
+
+
+@dataclass(frozen=True, eq=False)
+class Blind:
+    """Instants at which the scanner sees no floor line within range although the profile holds
+    returns (:mod:`vilma_opt.start`): the scan plane is then near parallel to the floor,
+    |cos theta| <= ``cos_max`` (within ``sigma``, a robust data term)."""
+
+    t_s: np.ndarray
+    cos_max: float
+    sigma: float = 0.01
+
+    def window(self, t_lo: float, t_hi: float) -> Blind:
+        keep = (self.t_s >= t_lo) & (self.t_s <= t_hi)
+        return Blind(self.t_s[keep], self.cos_max, self.sigma)
+
+
+@dataclass(frozen=True, eq=False)
+class Rests:
+    """Rests seen in the data (:mod:`vilma_opt.start.rest`): ``pairs[k]`` holds theta_k+1 =
+    theta_k within ``sigma_rad``."""
+
+    pairs: np.ndarray  # (P - 1,) bool
+    sigma_rad: float = 1e-4
+
+    def window(self, lo: int, hi: int) -> Rests:
+        return Rests(self.pairs[lo : max(lo, hi - 1)], self.sigma_rad)
 
 
 def refine_theta(
@@ -192,11 +236,22 @@ def refine_from_candidates(
     start_upright: bool = False,
     progress: ProgressFn | None = None,
     observe_s: float = 0.0,
+    rests: Rests | None = None,
+    blind: Blind | None = None,
+    check_backwards: bool = True,
+    supplement: Callable[[ThetaSeries, FloorObservations], FloorObservations] | None = None,
 ) -> RefineResult:
     """:func:`refine_theta` from a capture's floor candidates (see :class:`CandidateStore`):
     the beams are not needed again, so a capture of any length refines in bounded memory.
 
-    ``start_t_s``: the first profile's start (the instant the upright anchor holds).
+    ``start_t_s``: the first profile's start (the instant the upright anchor holds); ``rests``:
+    profile pairs held still and ``blind``: instants with no floor in view (both from the data,
+    :mod:`vilma_opt.start`). ``check_backwards``: a
+    wheel that rolls backwards (:func:`backwards_intervals`) is an error; False leaves the
+    intervals in the result for the caller to judge (the pipeline asks the start first).
+    ``supplement(guess, observations)``: more floor observations for each outer pass, where the
+    candidates gave none (the start's floor lines reach farther than ``max_floor_range_m``: the
+    scanner turning parallel to the floor, at rest there).
     """
     config = config or RefineConfig()
     tau = initial.t_s
@@ -225,6 +280,8 @@ def refine_from_candidates(
         )
         t0 = time.perf_counter()
         obs = observe_all(store, guess, device, observe_options(config, refined=outer >= 2))
+        if supplement is not None:
+            obs = _with(obs, supplement(guess, obs))
         seconds["observe"] += time.perf_counter() - t0
         if len(obs) < 4:
             raise InputFileError(
@@ -233,7 +290,7 @@ def refine_from_candidates(
                 "(check the device geometry, or refine.floor_gate_m / max_floor_range_m)",
             )
         t0 = time.perf_counter()
-        solution = _solve_windowed(tau, obs, guess, device, pass_config, anchor)
+        solution = _solve_windowed(tau, obs, guess, device, pass_config, anchor, rests, blind)
         seconds["solve"] += time.perf_counter() - t0
         history.append(
             {"observations": len(obs), "status": solution.status, "iterations": solution.iterations,
@@ -250,12 +307,15 @@ def refine_from_candidates(
             f"the wheel turns only {turns:.2f} times in this capture; refine needs at least "
             f"{config.min_turns:g} (refine.min_turns)",
         )
-    problem = build_problem(tau, obs, guess, device, config, start_anchor=anchor)
+    problem = build_problem(tau, obs, guess, device, config, start_anchor=anchor, rests=rests, blind=blind)
     t0 = time.perf_counter()
     sigma, weights = _uncertainty(problem, solution.theta_rad)
+    weights = weights[: len(obs)]
     pushes = _jerk_events(problem, solution.theta_rad)
     seconds["uncertainty"] = time.perf_counter() - t0
-    _check_not_backwards(source, problem, solution.theta_rad, config)
+    backwards = backwards_intervals(problem, solution.theta_rad, config)
+    if backwards and check_backwards:
+        raise backwards_error(source, backwards[0])
     return RefineResult(
         theta=ThetaSeries(t_s=tau, theta_rad=solution.theta_rad, sigma_rad=sigma),
         solution=solution,
@@ -265,7 +325,16 @@ def refine_from_candidates(
         seconds=seconds,
         windows=_window_count(tau.size, config),
         outer_history=history,
+        backwards_s=backwards,
     )
+
+
+def _with(obs: FloorObservations, extra: FloorObservations) -> FloorObservations:
+    """Both sets of observations, in time order."""
+    if len(extra) == 0:
+        return obs
+    both = FloorObservations.concatenate([obs, extra])
+    return both.select(np.argsort(both.t_s, kind="stable"))
 
 
 def _jerk_events(problem: Problem, theta: np.ndarray) -> np.ndarray:
@@ -295,6 +364,8 @@ def _solve_windowed(
     device: DeviceConfig,
     config: RefineConfig,
     anchor: tuple[float, float, float] | None,
+    rests: Rests | None = None,
+    blind: Blind | None = None,
 ) -> Solution:
     """Solve in windows of ``window_profiles`` with ``window_overlap_profiles`` on each side.
 
@@ -305,7 +376,7 @@ def _solve_windowed(
     n = tau.size
     size, over = config.window_profiles, config.window_overlap_profiles
     if n <= size + over:
-        problem = build_problem(tau, obs, guess, device, config, start_anchor=anchor)
+        problem = build_problem(tau, obs, guess, device, config, start_anchor=anchor, rests=rests, blind=blind)
         return _solve_one(problem, guess.theta_rad, config)
     theta = guess.theta_rad.copy()
     parts: list[Solution] = []
@@ -319,14 +390,17 @@ def _solve_windowed(
         sub_obs = obs.select(sel)
         sub_guess = ThetaSeries(t_s=tau[lo:hi], theta_rad=theta[lo:hi])
         sub = build_problem(
-            tau[lo:hi], sub_obs, sub_guess, device, config, start_anchor=anchor if lo == 0 else None
+            tau[lo:hi], sub_obs, sub_guess, device, config, start_anchor=anchor if lo == 0 else None,
+            rests=None if rests is None else rests.window(lo, hi),
+            blind=None if blind is None else blind.window(t_lo, t_hi),
         )
         sol = _solve_one(sub, theta[lo:hi], config)
         theta[start:stop] = sol.theta_rad[start - lo : stop - lo]
         parts.append(sol)
     if not config.allow_backwards:
         theta = np.maximum.accumulate(theta)  # joins are exact to rounding; keep them monotone
-    full = build_problem(tau, obs, ThetaSeries(t_s=tau, theta_rad=theta), device, config, start_anchor=anchor)
+    full = build_problem(tau, obs, ThetaSeries(t_s=tau, theta_rad=theta), device, config, start_anchor=anchor,
+                         rests=rests, blind=blind)
     W, D3 = full.interp_matrix(), full.jerk_matrix()
     d, j = full.cost_terms(theta, W, D3)
     worst = next((p.status for p in parts if p.status != "converged"), "converged")
@@ -354,7 +428,7 @@ def _uncertainty(problem: Problem, theta: np.ndarray, *, block: int = 256, margi
     r, e = problem.residuals(theta, W, D3)
     wd = irls_weight(problem.data_loss, r, problem.data_delta)
     wj = irls_weight(problem.jerk_loss, e, problem.jerk_delta)
-    bands = problem.normal_bands(theta, W, wd, wj) + problem.anchor_bands()
+    bands = problem.normal_bands(theta, W, wd, wj) + problem.prior_bands()
     bands[3] += 1e-12 * max(float(bands[3].mean()), 1e-12)
     dof = max(r.size + e.size - problem.n, 1)
     chi2 = float(np.sum(wd * r * r) + np.sum(wj * e * e)) / dof
@@ -362,22 +436,30 @@ def _uncertainty(problem: Problem, theta: np.ndarray, *, block: int = 256, margi
     return np.sqrt(np.maximum(diag, 0.0) * max(chi2, 1.0)), wd
 
 
-def _check_not_backwards(source: str, problem: Problem, theta: np.ndarray, config: RefineConfig) -> None:
-    """A wheel held still by the monotonic constraint while its floor data move says 'backwards'."""
+def backwards_intervals(problem: Problem, theta: np.ndarray, config: RefineConfig) -> list[tuple[float, float]]:
+    """[t0, t1] of the stretches where the monotonic constraint holds the wheel still while its
+    floor data disagree with a stopped wheel: what a wheel rolling backwards looks like (a real
+    stop fits the floor; rolling back under a flat theta does not). Empty with allow_backwards."""
     if config.allow_backwards:
-        return
+        return []
     tau = problem.tau_s
     stalled = np.r_[np.diff(theta) <= 1e-9, False]
     W = problem.interp_matrix()
     r, _ = problem.residuals(theta, W, problem.jerk_matrix())
+    out = []
+    floor = np.ones(problem.obs_t_s.size, bool) if problem.obs_blind is None else ~problem.obs_blind
     for a, b in _intervals(tau, stalled, min_len=10):
-        inside = (problem.obs_t_s >= a) & (problem.obs_t_s <= b)
-        if inside.sum() < 10:
-            continue
-        # A real stop fits the floor; rolling back under a flat theta does not.
-        if np.median(np.abs(r[inside])) > 3 * problem.data_delta:
-            raise InputFileError(
-                source,
-                f"the wheel rolls backwards between {a:.2f} s and {b:.2f} s (the floor data "
-                "disagree with a stopped wheel there); set refine.allow_backwards = true to solve it",
-            )
+        inside = (problem.obs_t_s >= a) & (problem.obs_t_s <= b) & floor
+        if inside.sum() >= 10 and np.median(np.abs(r[inside])) > 3 * problem.data_delta:
+            out.append((a, b))
+    return out
+
+
+def backwards_error(source: str, interval: tuple[float, float]) -> InputFileError:
+    a, b = interval
+    return InputFileError(
+        source,
+        f"the wheel rolls backwards between {a:.2f} s and {b:.2f} s (the floor data disagree with a "
+        "stopped wheel there, and no forward motion explains them); set refine.allow_backwards = true "
+        "to solve it",
+    )

@@ -6,7 +6,9 @@ Decision variables theta_k at the instants tau_k (one per profile). The objectiv
 
 * r_m = R0 + A_m cos(theta(t_m)) - B_m sin(theta(t_m)): the mean world height of the floor
   points of observation m (see :mod:`~vilma_opt.refine.observe`), theta(t_m) interpolated
-  linearly between the tau_k; zero on a flat floor (Eq. 8 with z = 0).
+  linearly between the tau_k; zero on a flat floor (Eq. 8 with z = 0). Rows flagged
+  ``obs_blind`` say the opposite: no floor in view at t_m, so |cos theta| is at most A_m (the
+  scanner near parallel to the floor); their residual is the hinge max(0, |cos| - A_m).
   s_m = sqrt(sigma_m^2 + sigma_floor^2) carries the observation's standard error and how flat
   the floor is.
 * e_k = the third divided difference of theta over tau_k..tau_{k+3} times 6, the angular jerk
@@ -90,6 +92,13 @@ class Problem:
     allow_backwards: bool
     # (t_s, theta, sigma): theta(t_s) held to theta within sigma, e.g. the paper's theta(0) = 0
     start_anchor: tuple[float, float, float] | None = None
+    # profiles k with theta_k+1 - theta_k held to 0 within rest_sigma (rests seen in the data,
+    # vilma_opt.start.rest): the wheel stands still there whether or not the floor is in view
+    rest_pairs: np.ndarray | None = None
+    rest_sigma: float = 1e-4
+    # (M,) True for "no floor in view" rows: the profile sees no floor line within range, so
+    # |cos theta| <= obs_a_m there; residual max(0, |cos theta| - a) / scale (a hinge)
+    obs_blind: np.ndarray | None = None
 
     @property
     def n(self) -> int:
@@ -105,16 +114,46 @@ class Problem:
         """Scaled data residuals r_m/s_m and scaled jerks e_k/sigma_jerk."""
         th_m = W @ theta
         r = (self.r0_m + self.obs_a_m * np.cos(th_m) - self.obs_b_m * np.sin(th_m)) / self.obs_scale_m
+        if self.obs_blind is not None:
+            b = self.obs_blind
+            r[b] = np.maximum(np.abs(np.cos(th_m[b])) - self.obs_a_m[b], 0.0) / self.obs_scale_m[b]
         e = (D3 @ theta) / self.sigma_jerk
         return r, e
 
     def cost_terms(self, theta: np.ndarray, W: sp.csr_matrix, D3: sp.csr_matrix) -> tuple[float, float]:
-        """(data, jerk) parts of F; the start anchor, when set, counts as data."""
+        """(data, jerk) parts of F; the start anchor and the rests, when set, count as data."""
         r, e = self.residuals(theta, W, D3)
         data = float(np.sum(rho(self.data_loss, r, self.data_delta)))
         if self.start_anchor is not None:
             data += 0.5 * float(self.anchor_residual(theta)) ** 2
+        if self.rest_pairs is not None and self.rest_pairs.size:
+            data += 0.5 * float(np.sum(self.rest_residuals(theta) ** 2))
         return data, float(np.sum(rho(self.jerk_loss, e, self.jerk_delta)))
+
+    def rest_residuals(self, theta: np.ndarray) -> np.ndarray:
+        k = self.rest_pairs
+        return (theta[k + 1] - theta[k]) / self.rest_sigma
+
+    def prior_bands(self) -> np.ndarray:
+        """(4, P) curvature of the start anchor and the rests (quadratic, so fixed), in the
+        normal matrix's band layout: the solver's steps and the uncertainty both add it."""
+        bands = self.anchor_bands()
+        if self.rest_pairs is not None and self.rest_pairs.size:
+            k, w = self.rest_pairs, 1.0 / self.rest_sigma**2
+            bands[3] += np.bincount(k, minlength=self.n) * w + np.bincount(k + 1, minlength=self.n) * w
+            bands[2, 1:] -= np.bincount(k + 1, minlength=self.n)[1:] * w
+        return bands
+
+    def prior_gradient(self, theta: np.ndarray) -> np.ndarray:
+        """(P,) gradient of the anchor and rest terms."""
+        g = np.zeros(self.n)
+        if self.start_anchor is not None:
+            g += self.anchor_row().T.toarray().ravel() * self.anchor_residual(theta)
+        if self.rest_pairs is not None and self.rest_pairs.size:
+            k, r = self.rest_pairs, self.rest_residuals(theta) / self.rest_sigma
+            g -= np.bincount(k, r, self.n)
+            g += np.bincount(k + 1, r, self.n)
+        return g
 
     def anchor_row(self) -> sp.csr_matrix:
         """(1, P) interpolation row of the anchor instant, scaled by 1/sigma."""
@@ -138,7 +177,13 @@ class Problem:
     def data_slope(self, theta: np.ndarray, W: sp.csr_matrix) -> np.ndarray:
         """d(r_m / s_m) / d theta(t_m) of each scaled data residual (the Jacobian is diag(.) W)."""
         th_m = W @ theta
-        return -(self.obs_a_m * np.sin(th_m) + self.obs_b_m * np.cos(th_m)) / self.obs_scale_m
+        out = -(self.obs_a_m * np.sin(th_m) + self.obs_b_m * np.cos(th_m)) / self.obs_scale_m
+        if self.obs_blind is not None:
+            b = self.obs_blind
+            c = np.cos(th_m[b])
+            active = np.abs(c) > self.obs_a_m[b]
+            out[b] = np.where(active, -np.sign(c) * np.sin(th_m[b]), 0.0) / self.obs_scale_m[b]
+        return out
 
     def normal_bands(self, theta: np.ndarray, W: sp.csr_matrix, data_weight: np.ndarray,
                      jerk_weight: np.ndarray) -> np.ndarray:

@@ -185,9 +185,9 @@ def solve_gauss_newton(problem: Problem, theta0: np.ndarray, options: SolverOpti
         hj = weight(problem.jerk_loss, e, problem.jerk_delta)
         bands = problem.normal_bands(theta, W, hd, hj)
         g = W.T @ (problem.data_slope(theta, W) * gd) + Dj.T @ gj
-        if problem.start_anchor is not None:
-            bands += problem.anchor_bands()
-            g = g + problem.anchor_row().T.toarray().ravel() * problem.anchor_residual(theta)
+        if problem.start_anchor is not None or problem.rest_pairs is not None:
+            bands += problem.prior_bands()
+            g = g + problem.prior_gradient(theta)
         mu = options.damping * max(float(bands[3].mean()), 1e-12)
         bands[3] += mu
         step, qp_ok = qp.solve(bands, g, theta, options.trust_radius_rad)
@@ -246,6 +246,9 @@ def solve_reference(problem: Problem, theta0: np.ndarray, *, tol: float = 1e-12,
 
     th_m = _ca_sparse(W) @ th
     u = (problem.r0_m + problem.obs_a_m * ca.cos(th_m) - problem.obs_b_m * ca.sin(th_m)) / problem.obs_scale_m
+    if problem.obs_blind is not None and problem.obs_blind.any():
+        hinge = ca.fmax(ca.fabs(ca.cos(th_m)) - problem.obs_a_m, 0) / problem.obs_scale_m
+        u = ca.if_else(ca.DM(problem.obs_blind.astype(float)), hinge, u)
     f_data = _ca_loss(problem.data_loss, u, problem.data_delta, m, x_parts, x0_parts, lbx, ubx, g_parts, lbg, ubg)
     e = (_ca_sparse(D3) @ th) / problem.sigma_jerk
     f_jerk = _ca_loss(problem.jerk_loss, e, problem.jerk_delta, k, x_parts, x0_parts, lbx, ubx, g_parts, lbg, ubg)
@@ -257,6 +260,9 @@ def solve_reference(problem: Problem, theta0: np.ndarray, *, tol: float = 1e-12,
     if problem.start_anchor is not None:
         _, value, sigma = problem.start_anchor
         f_anchor = 0.5 * (_ca_sparse(problem.anchor_row()) @ th - value / sigma) ** 2
+    if problem.rest_pairs is not None and problem.rest_pairs.size:
+        k = problem.rest_pairs
+        f_anchor = f_anchor + 0.5 * ca.sumsqr((th[(k + 1).tolist()] - th[k.tolist()]) / problem.rest_sigma)
     x = ca.vertcat(*x_parts)
     g = ca.vertcat(*g_parts) if g_parts else ca.MX(0, 1)
     nlp = {"x": x, "f": f_data + f_jerk + f_anchor, "g": g}

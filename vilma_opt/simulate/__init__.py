@@ -56,6 +56,7 @@ class Simulation:
     T_tls_world: np.ndarray  # (4, 4): p_tls = T_tls_world @ p_world
     tls_stations_xyz: np.ndarray  # (S, 3) world frame
     mixed_pixel: np.ndarray  # (P, B) bool, beams whose range is a mixed-pixel outlier
+    spurious_return: np.ndarray  # (P, B) bool, valid short, long and rim returns (sensor.py)
     motion: Motion
     scene: Scene
     seed: int
@@ -140,6 +141,7 @@ def simulate(
         T_tls_world=T,
         tls_stations_xyz=stations,
         mixed_pixel=scan.mixed_pixel,
+        spurious_return=scan.spurious_return,
         motion=motion,
         scene=scene,
         seed=config.seed,

@@ -39,6 +39,16 @@ constant; it never rolls backwards, as the paper's monotone theta assumes) until
 (push plus gravity) exceeds the static limit ``Crr N R0`` again. Slip events break the no-slip
 tie for an interval: a ``skid`` holds theta while the wheel moves on, a ``spin`` moves theta while
 the wheel stays.
+
+Brakes (``brake_times_s``, ``brake_durations_s``): the operator stops the wheel at whatever phase
+it has and holds it. While a brake acts, a Coulomb force of up to ``brake_force_N`` at the
+contact opposes the motion (generalised force ``F_brake R0``, added to the rolling resistance):
+it decelerates the wheel to rest within a fraction of a second (400 N: about 90 rad/s^2) and
+raises the static limit to ``(Crr N + F_brake) R0``, which holds it. After the window the wheel
+rests until gravity (the off-centre mass) or the next push starts it, as above.
+:func:`brake_time_for_phase` finds a brake time at which the wheel comes to rest at a chosen
+phase (e.g. ``theta_floor = pi/2``: both channels parallel to the floor, which is then out of
+the paper's view).
 """
 
 from __future__ import annotations
@@ -213,6 +223,32 @@ class _Dynamics:
         )
         self.push_t, self.push_j = times, impulses
         self.pushes = list(zip(times.tolist(), impulses.tolist()))
+        b_times = list(cfg.brake_times_s)
+        b_durations = (
+            list(cfg.brake_durations_s) * len(b_times)
+            if len(cfg.brake_durations_s) == 1
+            else list(cfg.brake_durations_s)
+        )
+        self.brakes = [(t0, t0 + d) for t0, d in zip(b_times, b_durations)]
+        self.brake_torque = cfg.brake_force_N * self.r0
+
+    def braking(self, t: float) -> bool:
+        return any(a <= t < b for a, b in self.brakes)
+
+    def brake_limit(self, t: np.ndarray) -> np.ndarray:
+        """The brakes' share of the static resistance limit at each instant (N m)."""
+        on = np.zeros(np.shape(t), bool)
+        for a, b in self.brakes:
+            on |= (t >= a) & (t < b)
+        return np.where(on, self.brake_torque, 0.0)
+
+    def breakpoints(self, *, pushes: bool) -> list[float]:
+        """Instants where the right-hand side jumps (brake edges), optionally the push edges."""
+        edges = {x for window in self.brakes for x in window}
+        if pushes:
+            T = self.cfg.push_duration_s
+            edges |= {x for t0 in self.push_t.tolist() for x in (t0, t0 + T)}
+        return sorted(edges)
 
     def push_force(self, t: np.ndarray | float) -> np.ndarray:
         """Raised-cosine force pulses (newtons), each integrating to its impulse."""
@@ -247,9 +283,13 @@ class _Dynamics:
         limit = self.cfg.rolling_resistance * self._lookup(self.n_force, q) * self.r0
         return dv, limit
 
-    def rhs(self, t: float, y: np.ndarray) -> list[float]:
+    def rhs(self, t: float, y: np.ndarray, braking: bool = False) -> list[float]:
+        """(q', w') while rolling; ``braking``: a brake acts (constant over an integration piece,
+        so that no step sees the force switch at its end)."""
         q, w = float(y[0]), float(y[1])
         dv, resist = self._terms(q)
+        if braking:
+            resist += self.brake_torque
         J = self.j0 + 2 * self.mr * self.r0 * math.cos(q + self.beta)
         dJ = -2 * self.mr * self.r0 * math.sin(q + self.beta)
         force = self._push_scalar(t) * self.r0
@@ -257,57 +297,92 @@ class _Dynamics:
         return [w, (force - resist - drag - dv - 0.5 * dJ * w * w) / J]
 
     def start_time(self, t_from: float, t_end: float, q: float) -> float | None:
-        """First instant >= t_from at which the drive overcomes the static resistance at q."""
+        """First instant >= t_from at which the drive overcomes the static resistance at q.
+
+        The drive is gravity plus the pushes; the limit is the rolling resistance plus any
+        brake acting then (so a brake's end can be the instant gravity starts the wheel).
+        """
         dv, limit = self._terms(q)
-        if -dv > limit:
-            return t_from
-        windows = [(t0, t0 + self.cfg.push_duration_s) for t0 in self.push_t]
-        for a, b in windows:
-            if b < t_from or a > t_end:
-                continue
-            t = np.arange(max(a, t_from), min(b, t_end), _REST_SEARCH_STEP_S)
-            go = self.push_force(t) * self.r0 - dv > limit
-            if go.any():
-                return float(t[int(np.argmax(go))])
-        return None
+        if not self.brakes:
+            if -dv > limit:
+                return t_from
+            windows = [(t0, t0 + self.cfg.push_duration_s) for t0 in self.push_t]
+            for a, b in windows:
+                if b < t_from or a > t_end:
+                    continue
+                t = np.arange(max(a, t_from), min(b, t_end), _REST_SEARCH_STEP_S)
+                go = self.push_force(t) * self.r0 - dv > limit
+                if go.any():
+                    return float(t[int(np.argmax(go))])
+            return None
+        T = self.cfg.push_duration_s
+        candidates = [np.array([t_from])]
+        candidates += [np.array([b]) for _, b in self.brakes if t_from < b < t_end]
+        for t0 in self.push_t.tolist():
+            if t0 + T >= t_from and t0 <= t_end:
+                grid = np.arange(max(t0, t_from), min(t0 + T, t_end), _REST_SEARCH_STEP_S)
+                candidates.append(grid)
+        t = np.concatenate(candidates)
+        go = self.push_force(t) * self.r0 - dv > limit + self.brake_limit(t)
+        return float(t[go].min()) if go.any() else None
 
 
-def _integrate(dyn: _Dynamics, q0: float, t_end: float) -> list[_Segment]:
+def _integrate(dyn: _Dynamics, q0: float, t_end: float, *, fast: bool = False) -> list[_Segment]:
+    """Rest and rolling segments over [0, t_end].
+
+    Rolling stretches are integrated piecewise between the right-hand side's jumps (brake
+    edges). ``fast`` trades accuracy for speed (tolerance 1e-7 instead of 1e-10, long steps,
+    also split at the push edges so that no step jumps over a push): for planning captures, where
+    theta to milliradians is plenty; the simulation itself always runs the exact path.
+    """
     from scipy.integrate import solve_ivp
 
-    def stopped(t: float, y: np.ndarray) -> float:
+    def stopped(t: float, y: np.ndarray, *args: object) -> float:
         return y[1]
 
     stopped.terminal = True  # type: ignore[attr-defined]
     stopped.direction = -1  # type: ignore[attr-defined]
-    max_step = min(0.05, dyn.cfg.push_duration_s / 10.0)
+    if fast:
+        options = {"max_step": 0.25, "rtol": 1e-7, "atol": 1e-9}
+    else:
+        max_step = min(0.05, dyn.cfg.push_duration_s / 10.0)
+        options = {"max_step": max_step, "rtol": 1e-10, "atol": 1e-12}
+    edges = [b for b in dyn.breakpoints(pushes=fast) if 0.0 < b < t_end]
     segments: list[_Segment] = []
-    t, q = 0.0, q0
+    t, q, w, t_go = 0.0, q0, 0.0, 0.0
     for _ in range(100_000):
-        t_go = dyn.start_time(t, t_end, q)
-        if t_go is None:
-            segments.append(_Segment(t, t_end, None, q))
-            return segments
-        if t_go > t:
-            segments.append(_Segment(t, t_go, None, q))
+        if w == 0.0:
+            start = dyn.start_time(t, t_end, q)
+            if start is None:
+                segments.append(_Segment(t, t_end, None, q))
+                return segments
+            if start > t:
+                segments.append(_Segment(t, start, None, q))
+            t = t_go = start
+        t_stop = next((b for b in edges if b > t), t_end)
         sol = solve_ivp(
             dyn.rhs,
-            (t_go, t_end),
-            [q, 0.0],
+            (t, t_stop),
+            [q, w],
             method="DOP853",
             events=stopped,
             dense_output=True,
-            max_step=max_step,
-            rtol=1e-10,
-            atol=1e-12,
+            args=(dyn.braking(0.5 * (t + t_stop)),),
+            **options,
         )
         t1 = float(sol.t[-1])
-        segments.append(_Segment(t_go, t1, sol.sol))
-        if sol.status != 1 or t1 >= t_end:
+        segments.append(_Segment(t, t1, sol.sol))
+        if sol.status == 1:
+            q, w = float(sol.y_events[0][0][0]), 0.0
+            # A stop exactly at a push's threshold could ping-pong: move on by the search step.
+            t = t1 if t1 - t_go > _REST_SEARCH_STEP_S else t1 + _REST_SEARCH_STEP_S
+            if t >= t_end:
+                segments.append(_Segment(t1, t_end, None, q))
+                return segments
+            continue
+        if sol.status != 0 or t1 >= t_end:
             return segments
-        q = float(sol.y_events[0][0][0])
-        # A stop exactly at a push's threshold could ping-pong: move on by the search step.
-        t = t1 if t1 - t_go > _REST_SEARCH_STEP_S else t1 + _REST_SEARCH_STEP_S
+        t, q, w = t1, float(sol.y[0, -1]), max(float(sol.y[1, -1]), 0.0)
     raise RuntimeError("wheel dynamics did not settle (more than 100000 stop/start cycles)")
 
 
@@ -428,8 +503,13 @@ def simulate_motion(
     *,
     duration_s: float,
     rng: np.random.Generator,
+    fast: bool = False,
 ) -> Motion:
-    """Integrate the wheel's motion over ``[0, duration_s]`` on ``floor`` (module docstring)."""
+    """Integrate the wheel's motion over ``[0, duration_s]`` on ``floor`` (module docstring).
+
+    ``fast`` integrates with a looser tolerance (see ``_integrate``): about ten times quicker,
+    theta within a few milliradians of the exact run; for planning (scenarios, brakes).
+    """
     q0 = math.radians(cfg.start_theta_deg)
     r0 = device.rolling_radius_m
     length = r0 * q0 + 10.0 + 2.0 * duration_s
@@ -437,7 +517,7 @@ def simulate_motion(
     for _ in range(8):
         rng.bit_generator.state = state  # the same drift whatever the table length
         path = build_path(floor, device, cfg, rng, length)
-        segments = _integrate(_Dynamics(path, device, cfg), q0, duration_s)
+        segments = _integrate(_Dynamics(path, device, cfg), q0, duration_s, fast=fast)
         motion = Motion(
             path=path,
             segments=tuple(segments),
@@ -451,3 +531,103 @@ def simulate_motion(
             return motion
         length *= 2.0
     raise RuntimeError(f"the wheel rolled beyond {length:.0f} m; check the push impulses")
+
+
+# ---------------------------------------------------------------------------------- brakes
+
+
+def add_brake(cfg: SimMotionConfig, start_s: float, duration_s: float) -> SimMotionConfig:
+    """``cfg`` with one more brake (kept in time order, durations one each)."""
+    times = list(cfg.brake_times_s)
+    durations = list(cfg.brake_durations_s)
+    if len(durations) == 1:
+        durations *= len(times)
+    pairs = sorted([*zip(times, durations), (float(start_s), float(duration_s))])
+    data = cfg.model_dump()
+    data["brake_times_s"] = [t for t, _ in pairs]
+    data["brake_durations_s"] = [d for _, d in pairs]
+    return SimMotionConfig.model_validate(data)  # validated: times increasing, durations > 0
+
+
+def _wrap(x: np.ndarray | float, modulo: float) -> np.ndarray | float:
+    """x into [-modulo/2, modulo/2)."""
+    return (x + modulo / 2) % modulo - modulo / 2
+
+
+def brake_time_for_phase(
+    floor: Floor,
+    device: DeviceConfig,
+    cfg: SimMotionConfig,
+    *,
+    phase_rad: float,
+    duration_s: float,
+    seed: int = 0,
+    brake_duration_s: float = 1.0,
+    earliest_s: float = 0.0,
+    latest_s: float | None = None,
+    modulo_rad: float = 2 * math.pi,
+    tolerance_rad: float = 0.02,
+    fast: bool = False,
+) -> float | None:
+    """A brake start in ``[earliest_s, latest_s]`` at which the wheel comes to rest near a phase.
+
+    Returns the earliest start time found at which a brake of ``brake_duration_s`` (added to
+    ``cfg``'s own brakes with :func:`add_brake`) stops the wheel and holds it with
+    ``theta_floor`` within ``tolerance_rad`` of ``phase_rad`` modulo ``modulo_rad`` (``pi/2``
+    modulo ``pi``: the scan plane parallel to the floor, the floor out of both channels' view),
+    or None. The motion is that of :func:`vilma_opt.simulate.simulate` with
+    ``simulate.seed = seed`` (the same path drift), so the result carries over to it.
+
+    Searched numerically: the candidates are where the run without this brake, plus the
+    predicted braking angle ``w^2 / (2 a)``, passes the phase; each is refined by secant steps
+    on re-runs of the ODE (two or three; ``fast`` runs the planning integration).
+    """
+    latest = duration_s - brake_duration_s if latest_s is None else min(latest_s, duration_s)
+
+    def run(c: SimMotionConfig) -> Motion:
+        rng = np.random.default_rng([seed, 0])
+        return simulate_motion(floor, device, c, duration_s=duration_s, rng=rng, fast=fast)
+
+    if latest <= earliest_s:
+        return None
+    base = run(cfg)
+    r0 = device.rolling_radius_m
+    mt = cfg.wheel_mass_kg + cfg.imbalance_mass_kg
+    j0 = (
+        mt * r0**2
+        + cfg.inertia_ratio * cfg.wheel_mass_kg * r0**2
+        + cfg.imbalance_mass_kg * cfg.imbalance_radius_m**2
+    )
+    decel = (cfg.brake_force_N + cfg.rolling_resistance * mt * GRAVITY_M_S2) * r0 / j0
+    t = np.arange(earliest_s, latest, 0.002)
+    st = base.state(t)
+    w = st.rate_rad_s
+    miss = _wrap(st.theta_floor_rad + w * w / (2 * max(decel, 1e-9)) - phase_rad, modulo_rad)
+    moving = w[:-1] > 0.02
+    cross = np.flatnonzero(
+        moving & (miss[:-1] <= 0) & (miss[1:] > 0) & (miss[1:] - miss[:-1] < modulo_rad / 4)
+    )
+    for i in cross[:4]:
+        f = miss[i] / (miss[i] - miss[i + 1])
+        t_b = float(t[i] + f * (t[i + 1] - t[i]))
+        tried: list[tuple[float, float]] = []
+        for _ in range(6):
+            if not earliest_s <= t_b <= latest:
+                break
+            m = run(add_brake(cfg, t_b, brake_duration_s))
+            hold = m.state(np.array([t_b + 0.999 * brake_duration_s]))
+            if hold.rate_rad_s[0] != 0.0:
+                break  # not at rest: a push overcame the brake
+            err = float(_wrap(hold.theta_floor_rad[0] - phase_rad, modulo_rad))
+            if abs(err) <= tolerance_rad:
+                return t_b
+            tried.append((t_b, err))
+            if len(tried) >= 2 and tried[-1][1] != tried[-2][1]:
+                (ta, ea), (tb, eb) = tried[-2:]
+                slope = (eb - ea) / (tb - ta)
+            else:
+                slope = float(base.state(np.array([t_b])).rate_rad_s[0])
+            if slope <= 1e-6:
+                break
+            t_b -= err / slope
+    return None

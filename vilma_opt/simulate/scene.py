@@ -1,8 +1,8 @@
 """Scenes for the simulator: triangle meshes with a reflectivity per triangle and a floor model.
 
-A scene is data. It is either a scene TOML file (the built-in ``hallway`` and ``carpark`` are
-``vilma_opt/scenes/*.toml``) or a bare mesh file (``.ply``, ``.obj``, ``.stl``, ``.off``,
-``.gltf``, ``.glb``).
+A scene is data. It is either a scene TOML file (the built-in ``hallway``, ``carpark``,
+``carpark-empty`` and ``yard`` are ``vilma_opt/scenes/*.toml``) or a bare mesh file (``.ply``,
+``.obj``, ``.stl``, ``.off``, ``.gltf``, ``.glb``).
 
 Scene TOML, all lengths in metres, angles in degrees, scene coordinates with z up::
 
@@ -33,7 +33,18 @@ Scene TOML, all lengths in metres, angles in degrees, scene coordinates with z u
     file = "extra.ply"
 
 Every object takes ``reflectivity`` (0..1, the intensity model's albedo). Unknown keys are
-errors, so a misspelled key never silently disappears.
+errors, so a misspelled key never silently disappears. Without ``[ceiling]`` the scene is
+open to the sky (beams that meet nothing are lost); walls then stand 3 m high unless they give
+``height_m``.
+
+A scene can build on another one::
+
+    extends = "carpark.toml"   # relative to this file: start from that scene's tables ...
+    drop = ["car"]             # ... without these (any of ceiling, box, car, marking, wall, mesh)
+
+then this file's tables merge into the base's key by key (``[floor]`` here replaces only the
+keys it gives), its arrays of tables (``[[box]]`` ...) are added to the base's, and ``name`` and
+``description`` are its own (the name defaults to the file's stem). Bases can extend in turn.
 
 The **world frame** of a simulation is the scene frame moved so that the path starts at the
 origin rolling towards +y with the floor at z = 0 there (see :mod:`vilma_opt.model`). The
@@ -220,20 +231,43 @@ def load_scene(name_or_path: str | Path, *, relief_scale: float = 1.0) -> Scene:
 
     ``relief_scale`` multiplies the analytic floor's grade and drains (0 gives a flat floor).
     """
+    path = _scene_path(name_or_path)
+    if path.suffix.lower() == ".toml":
+        return _scene_from_toml(path, relief_scale)
+    return _scene_from_mesh_file(path)
+
+
+def load_floor(
+    name_or_path: str | Path, *, relief_scale: float = 1.0
+) -> tuple[Floor, tuple[tuple[float, float], tuple[float, float]]]:
+    """A scene's :attr:`Scene.floor` and :attr:`Scene.floor_extent_xy` without its mesh.
+
+    What the wheel's motion needs, equal to ``load_scene``'s; cheap for scene files with a
+    ``[floor]`` table (a mesh scene's floor is sampled from its mesh, so that one is built).
+    """
+    path = _scene_path(name_or_path)
+    if path.suffix.lower() == ".toml":
+        spec = _validated(path, _scene_data(path))
+        if spec.floor is not None:
+            field = _height_field(spec.floor, relief_scale)
+            frame, floor = _analytic_floor(spec, field)
+            return floor, _world_extent(frame, spec.floor.x_m, spec.floor.y_m)
+    scene = load_scene(path, relief_scale=relief_scale)
+    return scene.floor, scene.floor_extent_xy
+
+
+def _scene_path(name_or_path: str | Path) -> Path:
+    """The file of a built-in scene name or a scene path (errors name what is wrong)."""
     text = str(name_or_path)
     path = Path(text)
     suffix = path.suffix.lower()
     if suffix == ".toml" or suffix in MESH_SUFFIXES:
         if not path.is_file():
             raise InputFileError(path, "scene file not found")
-        return (
-            _scene_from_toml(path, relief_scale)
-            if suffix == ".toml"
-            else _scene_from_mesh_file(path)
-        )
+        return path
     builtin = SCENES_DIR / f"{text}.toml"
     if builtin.is_file():
-        return _scene_from_toml(builtin, relief_scale)
+        return builtin
     if path.exists():
         kinds = ", ".join(sorted(MESH_SUFFIXES | {".toml"}))
         raise InputFileError(path, f"not a scene file ({suffix or 'no suffix'}); use {kinds}")
@@ -557,21 +591,89 @@ def _wall_pieces(spec: _WallSpec) -> list[tuple[float, float, float, float]]:
 # ------------------------------------------------------------------------------ assembling
 
 
-def _scene_from_toml(path: Path, relief_scale: float) -> Scene:
+_OBJECT_LISTS = ("box", "car", "marking", "wall", "mesh")
+_DROPPABLE = ("ceiling", *_OBJECT_LISTS)
+
+
+def _read_toml(path: Path) -> dict[str, Any]:
     try:
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
+        return tomllib.loads(path.read_text(encoding="utf-8"))
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
         raise InputFileError(path, f"not valid TOML ({' '.join(str(exc).split())})") from None
     except OSError as exc:
         raise InputFileError(path, f"cannot read the scene ({exc.strerror})") from None
+
+
+def _scene_data(path: Path, chain: tuple[Path, ...] = ()) -> dict[str, Any]:
+    """The scene file's tables with its ``extends`` base merged in (module docstring)."""
+    data = _read_toml(path)
+    base_name = data.pop("extends", None)
+    drop = data.pop("drop", [])
+    if not isinstance(drop, list) or not all(isinstance(d, str) for d in drop):
+        raise InputFileError(path, "invalid scene: drop: give a list of table names")
+    if base_name is None:
+        if drop:
+            raise InputFileError(path, "invalid scene: drop: only with extends")
+        return data
+    if not isinstance(base_name, str) or not base_name.strip():
+        raise InputFileError(path, "invalid scene: extends: give a scene .toml file")
+    unknown = sorted(set(drop) - set(_DROPPABLE))
+    if unknown:
+        raise InputFileError(
+            path, f"invalid scene: drop: {', '.join(unknown)} (use any of {', '.join(_DROPPABLE)})"
+        )
+    base_path = (path.parent / base_name).resolve()
+    here = path.resolve()
+    if base_path == here or base_path in chain:
+        raise InputFileError(path, f"invalid scene: extends {base_name} extends this file again")
+    if not base_path.is_file():
+        raise InputFileError(path, f"invalid scene: extends: {base_path} not found")
+    base = _scene_data(base_path, (*chain, here))
+    for mesh in base.get("mesh", []):  # the base's mesh files stay relative to the base
+        if isinstance(mesh, dict) and isinstance(mesh.get("file"), str):
+            mesh["file"] = str(base_path.parent / mesh["file"])
+    for key in (*drop, "name", "description"):
+        base.pop(key, None)
+    for key, value in data.items():
+        old = base.get(key)
+        if key in _OBJECT_LISTS and isinstance(old, list) and isinstance(value, list):
+            base[key] = old + value
+        elif isinstance(old, dict) and isinstance(value, dict):
+            base[key] = {**old, **value}
+        else:
+            base[key] = value
+    return base
+
+
+def _validated(path: Path, data: dict[str, Any]) -> _SceneFile:
     try:
-        spec = _SceneFile.model_validate(data)
+        return _SceneFile.model_validate(data)
     except ValidationError as exc:
         raise InputFileError(path, f"invalid scene: {_validation_message(exc)}") from None
+
+
+def _scene_from_toml(path: Path, relief_scale: float) -> Scene:
+    spec = _validated(path, _scene_data(path))
     try:
         return _build(spec, path, relief_scale)
     except ValueError as exc:
         raise InputFileError(path, f"invalid scene: {exc}") from None
+
+
+def _height_field(f: _FloorSpec, relief_scale: float) -> HeightField:
+    return HeightField(
+        grade=f.grade,
+        drains=tuple((d.xy_m[0], d.xy_m[1], d.depth_m, d.radius_m) for d in f.drains),
+        scale=relief_scale,
+    )
+
+
+def _analytic_floor(spec: _SceneFile, field: HeightField) -> tuple[_Frame2D, AnalyticFloor]:
+    """World from scene (the start at the origin, on the floor) and the floor seen from it."""
+    start = spec.start.xy_m
+    z0 = float(field.height(np.array(start[0]), np.array(start[1])))
+    frame = _Frame2D(start, math.radians(spec.start.heading_deg), z0)
+    return frame, AnalyticFloor(field, frame)
 
 
 def _build(spec: _SceneFile, path: Path, relief_scale: float) -> Scene:
@@ -580,11 +682,7 @@ def _build(spec: _SceneFile, path: Path, relief_scale: float) -> Scene:
     field = None
     if spec.floor is not None:
         f = spec.floor
-        field = HeightField(
-            grade=f.grade,
-            drains=tuple((d.xy_m[0], d.xy_m[1], d.depth_m, d.radius_m) for d in f.drains),
-            scale=relief_scale,
-        )
+        field = _height_field(f, relief_scale)
         x = np.linspace(*f.x_m, max(2, round((f.x_m[1] - f.x_m[0]) / f.cell_m) + 1))
         y = np.linspace(*f.y_m, max(2, round((f.y_m[1] - f.y_m[0]) / f.cell_m) + 1))
         xx, yy = np.meshgrid(x, y, indexing="ij")
@@ -607,10 +705,9 @@ def _build(spec: _SceneFile, path: Path, relief_scale: float) -> Scene:
     vertices, triangles, reflectivity = mb.arrays()
     start = spec.start.xy_m
     heading = math.radians(spec.start.heading_deg)
+    floor: Floor
     if field is not None:
-        z0 = float(field.height(np.array(start[0]), np.array(start[1])))
-        frame = _Frame2D(start, heading, z0)
-        floor: Floor = AnalyticFloor(field, frame)
+        frame, floor = _analytic_floor(spec, field)
         vertices = frame.points_to_world(vertices)
         extent = _world_extent(frame, spec.floor.x_m, spec.floor.y_m)  # type: ignore[union-attr]
     else:

@@ -25,6 +25,31 @@ Errors (Faro Focus 3D class by default, :class:`~vilma_opt.config.SimSensorConfi
 * intensity: ``reflectivity * sqrt(cos(incidence)) / (1 + range / 50 m)`` (rough surfaces seen
   in backscatter fall off slower than Lambert's law; the scanner's own range compensation leaves
   a weak fall-off) plus Gaussian noise, clipped to [0, 1].
+
+Imperfections of real scanners, on by default (an estimator tuned on clean data must meet them;
+each has its own random stream, so switching one off leaves the others and the noise above alone):
+
+* short returns (``short_return_probability``): a valid return comes back at a uniform fraction
+  in ``[short_return_min_fraction, 1)`` of its range: dust and insects in the beam, mixed pixels
+  away from depth edges; they sit at any depth, so no range gate removes them;
+* long returns (``long_return_probability``): a valid return comes back longer by a uniform
+  factor in ``(1, long_return_max_factor]``: multipath via a glossy surface (glass, wet floor,
+  car paint); beyond the device's ``max_range_m`` it is lost as usual;
+* dropout bursts (``dropout_burst_probability`` per profile): a run of consecutive beams returns
+  nothing, exponentially long with mean ``dropout_burst_deg``, starting at a uniform angle in
+  the field of view (truncated at its end): black or wet stretches, sunlight, the receiver
+  recovering from a bright return;
+* rim returns (``rim_return_probability``): a beam within ``rim_band_deg`` of either edge of
+  the dead angle clips the wheel's own disc ``rim_half_width_m`` to the side of the scan plane
+  and returns from it, at range ``rim_half_width_m / |sin(angle)|`` plus the range noise (lost
+  below ``min_range_m``); these points are fixed in the sensor frame and repeat in every
+  profile: they are the device, not the scene, and they fall into the down channels;
+* timing jitter (``profile_time_jitter_s``): profile ``k`` really starts at
+  ``k / rate + N(0, jitter)``; its beams are cast from the poses at the real instants while the
+  capture records the nominal ``k / rate`` (the truth cloud's times are the real ones).
+
+Short, long and rim returns are flagged in ``spurious_return``; a beam is flagged either there
+or in ``mixed_pixel``, never in both (a spurious return replaces whatever the beam saw).
 """
 
 from __future__ import annotations
@@ -44,20 +69,24 @@ from .scene import Scene
 _RAYS_PER_CHUNK = 600_000
 _FALLOFF_M = 50.0
 _EDGE_ISOLATION = 3.0
+_RIM_REFLECTIVITY = 0.3  # the wheel's disc (painted aluminium behind the padding)
+# Random streams per chunk: default_rng([seed, stream, chunk]); 1 is the noise of the basic model.
+_STREAM_SHORT, _STREAM_LONG, _STREAM_BURST, _STREAM_RIM, _STREAM_JITTER = 2, 3, 4, 5, 6
 
 
 @dataclass(frozen=True, eq=False)
 class ScanResult:
-    """The simulated capture, the truth cloud and which beams are mixed pixels.
+    """The simulated capture, the truth cloud and which beams are mixed pixels or spurious.
 
     ``truth_cloud`` holds every valid beam's *measured* range placed with the *true* per-beam
-    pose: the cloud a perfect theta estimate reconstructs (mixed pixels included; they are
-    flagged in ``mixed_pixel``).
+    pose: the cloud a perfect theta estimate reconstructs (mixed pixels and spurious returns
+    included; they are flagged in ``mixed_pixel`` and ``spurious_return``).
     """
 
     capture: Capture
     truth_cloud: Cloud
     mixed_pixel: np.ndarray  # (P, B) bool
+    spurious_return: np.ndarray  # (P, B) bool: valid short, long and rim returns
 
 
 def beam_layout(device: DeviceConfig, n_beams: int) -> tuple[np.ndarray, np.ndarray]:
@@ -196,6 +225,102 @@ def _mixed_pixels(r: np.ndarray, cfg: SimSensorConfig, rng: np.random.Generator)
     return _Mixed(rows, target, near, weight)
 
 
+def _short_returns(
+    r: np.ndarray,
+    ok: np.ndarray,
+    spurious: np.ndarray,
+    device: DeviceConfig,
+    cfg: SimSensorConfig,
+    rng: np.random.Generator,
+) -> None:
+    """Some valid returns come back at a fraction of their range, in place (module docstring)."""
+    if cfg.short_return_probability == 0.0:
+        return
+    rows, cols = np.nonzero(rng.random(r.shape) < cfg.short_return_probability)
+    fraction = rng.uniform(cfg.short_return_min_fraction, 1.0, rows.size)
+    keep = ok[rows, cols]
+    rows, cols = rows[keep], cols[keep]
+    r[rows, cols] *= fraction[keep]
+    ok[rows, cols] = r[rows, cols] >= device.min_range_m
+    spurious[rows, cols] = True
+
+
+def _long_returns(
+    r: np.ndarray,
+    ok: np.ndarray,
+    spurious: np.ndarray,
+    device: DeviceConfig,
+    cfg: SimSensorConfig,
+    rng: np.random.Generator,
+) -> None:
+    """Some valid returns come back longer (multipath), in place (module docstring)."""
+    if cfg.long_return_probability == 0.0:
+        return
+    rows, cols = np.nonzero(rng.random(r.shape) < cfg.long_return_probability)
+    factor = 1.0 + (cfg.long_return_max_factor - 1.0) * (1.0 - rng.random(rows.size))  # (1, F]
+    keep = ok[rows, cols] & ~spurious[rows, cols]
+    rows, cols = rows[keep], cols[keep]
+    r[rows, cols] *= factor[keep]
+    ok[rows, cols] = r[rows, cols] <= device.max_range_m
+    spurious[rows, cols] = True
+
+
+def _rim_returns(
+    r: np.ndarray,
+    ok: np.ndarray,
+    spurious: np.ndarray,
+    cos_inc: np.ndarray,
+    refl: np.ndarray,
+    angle: np.ndarray,
+    device: DeviceConfig,
+    cfg: SimSensorConfig,
+    rng: np.random.Generator,
+) -> None:
+    """Beams next to the dead angle that return from the wheel's disc, in place (docstring)."""
+    if cfg.rim_return_probability == 0.0:
+        return
+    edge = math.radians(device.field_of_view_deg) / 2 - math.radians(cfg.rim_band_deg)
+    band = np.flatnonzero(np.abs(angle) >= edge)
+    if band.size == 0:
+        return
+    hit = rng.random((r.shape[0], band.size)) < cfg.rim_return_probability
+    noise = rng.standard_normal((r.shape[0], band.size))
+    rows, k = np.nonzero(hit)
+    cols = band[k]
+    s = np.abs(np.sin(angle[cols]))
+    with np.errstate(divide="ignore"):
+        rim = cfg.rim_half_width_m / s
+    finite = np.where(np.isfinite(rim), rim, 0.0)
+    sigma = range_sigma(cfg.range_noise_m, cfg.beam_divergence_mrad, finite, s)
+    r[rows, cols] = rim + sigma * noise[rows, k]
+    ok[rows, cols] = (r[rows, cols] >= device.min_range_m) & (r[rows, cols] <= device.max_range_m)
+    cos_inc[rows, cols] = s
+    refl[rows, cols] = _RIM_REFLECTIVITY
+    spurious[rows, cols] = True
+
+
+def _dropout_bursts(
+    ok: np.ndarray,
+    angle: np.ndarray,
+    device: DeviceConfig,
+    cfg: SimSensorConfig,
+    rng: np.random.Generator,
+) -> None:
+    """Runs of consecutive beams that return nothing, in place (module docstring)."""
+    if cfg.dropout_burst_probability == 0.0:
+        return
+    n = ok.shape[0]
+    starts = rng.random(n) < cfg.dropout_burst_probability
+    length = rng.exponential(math.radians(cfg.dropout_burst_deg), n)
+    half = math.radians(device.field_of_view_deg) / 2
+    first = rng.uniform(-half, half, n)
+    rows = np.flatnonzero(starts)
+    if rows.size == 0:
+        return
+    a0, a1 = first[rows, None], (first + length)[rows, None]
+    ok[rows] &= ~((angle >= a0) & (angle < a1))
+
+
 @dataclass(frozen=True, eq=False)
 class _Returns:
     """What the scanner reports for one chunk of profiles (C, B)."""
@@ -204,17 +329,25 @@ class _Returns:
     valid: np.ndarray
     intensity: np.ndarray
     mixed: _Mixed
+    spurious: np.ndarray  # (C, B) bool, valid spurious returns only
 
 
 def _measure(
     t_hit: np.ndarray,
     cos_inc: np.ndarray,
     refl: np.ndarray,
+    angle: np.ndarray,
     device: DeviceConfig,
     cfg: SimSensorConfig,
     rng: np.random.Generator,
+    stream: Callable[[int], np.random.Generator],
 ) -> _Returns:
-    """True ranges to reported ones: mixed pixels, noise, dropouts, intensity (module docstring)."""
+    """True ranges to reported ones: mixed pixels, noise, dropouts, the imperfections (short,
+    long and rim returns, dropout bursts) and intensity (module docstring).
+
+    ``rng`` draws the basic model's randomness, ``stream(k)`` the generator of imperfection
+    ``k`` (``_STREAM_*``), so that switching one off leaves the others' draws alone.
+    """
     shape = t_hit.shape
     r = t_hit.astype(np.float64)
     mix = _mixed_pixels(r, cfg, rng)
@@ -227,12 +360,22 @@ def _measure(
     if cfg.dropout_probability > 0:
         ok &= rng.random(shape, dtype=np.float32) >= cfg.dropout_probability
     noise = cfg.intensity_noise * rng.standard_normal(shape, dtype=np.float32)
+    spurious = np.zeros(shape, bool)
+    _short_returns(r, ok, spurious, device, cfg, stream(_STREAM_SHORT))
+    _long_returns(r, ok, spurious, device, cfg, stream(_STREAM_LONG))
+    if cfg.rim_return_probability > 0:
+        cos_inc, refl = cos_inc.copy(), refl.copy()
+        _rim_returns(r, ok, spurious, cos_inc, refl, angle, device, cfg, stream(_STREAM_RIM))
+    _dropout_bursts(ok, angle, device, cfg, stream(_STREAM_BURST))
+    if spurious.any():  # a spurious return replaced the mixed one
+        keep = ~spurious[mix.rows, mix.beams]
+        mix = _Mixed(mix.rows[keep], mix.beams[keep], mix.near[keep], mix.weight[keep])
     inten = intensity_model(refl, cos_inc, np.where(ok, r, 0.0).astype(np.float32), noise)
     # A split footprint returns part of each surface's light.
     w = mix.weight.astype(np.float32)
     near, far = inten[mix.rows, mix.near], inten[mix.rows, mix.beams]
     inten[mix.rows, mix.beams] = 0.5 * ((1 - w) * near + w * far)
-    return _Returns(range_m=r, valid=ok, intensity=inten, mixed=mix)
+    return _Returns(range_m=r, valid=ok, intensity=inten, mixed=mix, spurious=spurious & ok)
 
 
 class _Sink:
@@ -245,21 +388,24 @@ class _Sink:
         self.intensity = np.empty(shape, np.float32)
         self.valid = np.empty(shape, bool)
         self.mixed = np.zeros(shape, bool)
+        self.spurious = np.zeros(shape, bool)
         self.parts: dict[str, list[np.ndarray]] = {k: [] for k in ("xyz", "t", "i", "p", "b")}
 
-    def put(self, p0: int, rays: np.ndarray, ret: _Returns) -> None:
+    def put(self, p0: int, rays: np.ndarray, ret: _Returns, t0_true: np.ndarray) -> None:
+        """Store a chunk; ``t0_true`` are its profiles' real start instants (with the jitter)."""
         rows = slice(p0, p0 + ret.range_m.shape[0])
         ok = ret.valid
         self.range_m[rows] = np.where(ok, ret.range_m, np.nan)
         self.intensity[rows] = np.where(ok, ret.intensity, np.float32(np.nan))
         self.valid[rows] = ok
         self.mixed[rows][ret.mixed.rows, ret.mixed.beams] = True
-        # Truth: the measured range along the true ray of each valid beam.
+        self.spurious[rows] = ret.spurious
+        # Truth: the measured range along the true ray of each valid beam, at its real instant.
         prof, beam = np.nonzero(ok)
         hit = rays[ok.ravel()]
         r = ret.range_m[ok]
         self.parts["xyz"].append(hit[:, :3] + r[:, None] * hit[:, 3:])
-        self.parts["t"].append(self.profile_t[p0 + prof] + self.dt[beam])
+        self.parts["t"].append(t0_true[prof] + self.dt[beam])
         self.parts["i"].append(ret.intensity[ok])
         self.parts["p"].append(p0 + prof)
         self.parts["b"].append(beam.astype(np.int32))
@@ -295,10 +441,19 @@ def scan_capture(
     for index, p0 in enumerate(range(0, n_profiles, chunk)):
         p1 = min(n_profiles, p0 + chunk)
         shape = (p1 - p0, n_beams)
-        rays = beam_rays(motion, profile_t[p0:p1], sink.dt, angle)
+        t0 = profile_t[p0:p1]
+        if cfg.profile_time_jitter_s > 0:  # the real start instants; the capture keeps k / rate
+            jitter = np.random.default_rng([seed, _STREAM_JITTER, index])
+            t0 = t0 + cfg.profile_time_jitter_s * jitter.standard_normal(t0.size)
+        rays = beam_rays(motion, t0, sink.dt, angle)
         t_hit, cos_inc, refl = (a.reshape(shape) for a in cast(scene, rays))
         rng = np.random.default_rng([seed, 1, index])  # per chunk: reproducible in any order
-        sink.put(p0, rays, _measure(t_hit, cos_inc, refl, device, cfg, rng))
+
+        def stream(k: int, index: int = index) -> np.random.Generator:
+            return np.random.default_rng([seed, k, index])
+
+        ret = _measure(t_hit, cos_inc, refl, angle, device, cfg, rng, stream)
+        sink.put(p0, rays, ret, t0)
         if progress is not None:
             progress(p1, n_profiles)
     capture = Capture(
@@ -319,7 +474,12 @@ def scan_capture(
             "field_of_view_deg": device.field_of_view_deg,
         },
     )
-    return ScanResult(capture=capture, truth_cloud=sink.truth_cloud(), mixed_pixel=sink.mixed)
+    return ScanResult(
+        capture=capture,
+        truth_cloud=sink.truth_cloud(),
+        mixed_pixel=sink.mixed,
+        spurious_return=sink.spurious,
+    )
 
 
 def _concat(parts: list[np.ndarray]) -> np.ndarray:
