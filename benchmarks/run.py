@@ -10,8 +10,11 @@ the package versions and the date. Everything is seeded (``--seed``): the same s
 same captures, the same synthetic problems and the same subsets. Not part of the test run.
 
 Suites: ``accuracy`` (``benchmarks/accuracy.py``: every theta method on the same simulated
-captures; the refine runs go through ``vilma_opt.batch`` on a local Dask cluster), ``stages`` and ``solver`` (``benchmarks/cost.py``: every pipeline stage at 30 s, 10 min
-and 1 h, and the refine solver alone against the peers from 10^3 to 3*10^5 profiles).
+captures; the refine runs go through ``vilma_opt.batch`` on a local Dask cluster), ``stress``
+(``benchmarks/stress.py``: 200 random captures with real-scanner noise, reported as
+distributions: median, p95, worst, share over 2 mrad; 40 with ``--quick``), ``stages`` and
+``solver`` (``benchmarks/cost.py``: every pipeline stage at 30 s, 10 min and 1 h, and the refine
+solver alone against the peers from 10^3 to 3*10^5 profiles).
 """
 
 from __future__ import annotations
@@ -29,8 +32,9 @@ sys.path.insert(0, str(HERE))
 import accuracy
 import cost
 import report
+import stress
 
-SUITES = ("accuracy", "stages", "solver")
+SUITES = ("accuracy", "stress", "stages", "solver")
 
 
 def log(message: str) -> None:
@@ -111,6 +115,10 @@ def main(argv: list[str] | None = None) -> int:
         report.plot_accuracy(rows, acc_summary, examples, args.out)
     elif (args.out / "accuracy.json").exists():
         acc_summary = report.accuracy_summary(json.loads((args.out / "accuracy.json").read_text())["rows"])
+    if "stress" in suites:
+        log(f"stress: {40 if args.quick else 200} random captures on {args.jobs} processes")
+        stress.main(["--captures", str(40 if args.quick else 200), "--seed", str(args.seed), "--jobs", str(args.jobs),
+                     "--slope", "--out", str(args.out / "stress")])
     if "stages" in suites or "solver" in suites:
         t0 = time.perf_counter()
         old = _previous_cost(args.out)

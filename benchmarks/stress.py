@@ -9,7 +9,7 @@ pushes, stops at any phase including with no floor in view, heading drift), simu
 and refined as ``vilma-opt refine`` does (:func:`vilma_opt.pipeline.refine_source`, the default
 config). Recorded per capture: theta error against the floor-relative truth (RMS, p95, max) of
 the refinement, of its start and of the paper's estimate (faithful, channel minima) and its
-robust variant (2nd percentile of the channels), whether refine refused the capture, and the
+robust variant (5th percentile of the channels), whether refine refused the capture, and the
 refine stage's time. With ``--slope``, sloped-floor captures also run ``--model slope-heading``.
 
 Writes ``benchmarks/results/stress.json`` (every row) and ``stress.md``: per method and floor,
@@ -78,6 +78,18 @@ def run_case(seed: int, *, slope: bool = False, floor: str = "any") -> dict:
             row["refine_s"] = time.perf_counter() - t0
             row["seconds"] = run.seconds
             row["refine"] = _errors(run.refined.theta.theta_rad, truth)
+            # the stretches the report flags as not decided by the data (report.json's
+            # start.ambiguous): how much of the error they hold, and the error elsewhere
+            t = run.refined.theta.t_s
+            flagged = np.zeros(t.size, bool)
+            for amb in run.ambiguous:
+                flagged |= (t >= amb.t0_s - 0.2) & (t <= amb.t1_s + 0.2)
+            row["ambiguous"] = [a.report() for a in run.ambiguous]
+            d = run.refined.theta.theta_rad - truth
+            d = d - 2 * math.pi * np.round(np.median(d) / (2 * math.pi))
+            row["error_share_flagged"] = float(np.sum(d[flagged] ** 2) / max(np.sum(d**2), 1e-300))
+            if (~flagged).sum() > 10:
+                row["refine_unflagged"] = _errors(run.refined.theta.theta_rad[~flagged], truth[~flagged])
             row["start"] = _errors(run.start.theta.theta_rad, truth)
             row["start_method"] = run.start.method
             row["recovery"] = run.recovery
@@ -143,11 +155,17 @@ def summarize(rows: list[dict]) -> str:
                        ("sloped floors", [r for r in rows if r.get("sloped")])):
         lines += [f"## {title}", "", "| method | captures | median RMS | p95 of RMS | worst RMS | worst p95 | over 2 mrad |",
                   "|---|---|---|---|---|---|---|"]
-        for key in ("refine", "slope", "start", "paper_robust", "paper"):
+        for key in ("refine", "refine_unflagged", "slope", "start", "paper_robust", "paper"):
             if any(key in r for r in sub):
                 lines.append(dist(key, sub))
         lines.append("")
     lines += [f"Refused by refine: {len(refused)}; crashed: {len(crashed)}.", ""]
+    over = [r for r in rows if "refine" in r and r["refine"]["rms"] > TARGET_RMS_MRAD]
+    explained = [r for r in over if r.get("error_share_flagged", 0.0) >= 0.8]
+    lines += [f"Captures over 2 mrad RMS: {len(over)}; of them {len(explained)} hold 80 % or more of their squared "
+              "error in stretches report.json flags as ambiguous (a rest with no floor in view, a mirror branch at "
+              "a vertical, the upright start): the row \"outside flagged stretches\" is the error where the report "
+              "claims the data decide.", ""]
     times = [r["refine_s"] for r in rows if "refine_s" in r]
     if times:
         lines += [f"Refine stage (scan, start, refine) per capture: median {np.median(times):.1f} s, "
@@ -164,8 +182,9 @@ def summarize(rows: list[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
-NAMES = {"refine": "refine (default)", "slope": "refine --model slope-heading", "start": "its start (floor lines)",
-         "paper_robust": "paper, robust channels (2nd percentile)", "paper": "paper's estimate (faithful)"}
+NAMES = {"refine": "refine (default)", "refine_unflagged": "refine, outside flagged stretches",
+         "slope": "refine --model slope-heading", "start": "its start (floor lines)",
+         "paper_robust": "paper, robust channels (5th percentile)", "paper": "paper's estimate (faithful)"}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -150,12 +150,15 @@ def test_sloped_floor_with_short_returns_starts_right():
 def test_forty_seconds_past_three_pillar_rows():
     """40 s through the car park (2000 beams, 0.2 % short returns): the issue's capture that
     lost whole stretches (249 mrad RMS) so that compare matched no pillar pair. theta meets the
-    targets and the cloud's pillar distances match the truth cloud's within 1 cm."""
+    targets, and rolled straight (no heading drift, which the 1-DoF model cannot see and which
+    would move pillars by centimetres) the cloud's pillar distances match the truth cloud's
+    within 1 cm."""
     from vilma_opt.compare.pillars import compare_pillars
     from vilma_opt.config import CompareConfig, ReconstructMode
     from vilma_opt.reconstruct import reconstruct
 
-    cfg, sim = _sim("simulate.sensor.short_return_probability=0.002", duration_s=40.0, beams=2000, seed=3)
+    cfg, sim = _sim("simulate.sensor.short_return_probability=0.002", "simulate.motion.heading_drift_m_per_10m=0",
+                    duration_s=40.0, beams=2000, seed=3)
     run = refine_source(sim.capture, cfg)
     e = _err(run.theta.theta_rad, sim)
     assert _rms(e) <= 2e-3 and _p95(e) <= 5e-3, (_rms(e), _p95(e))
@@ -166,3 +169,27 @@ def test_forty_seconds_past_three_pillar_rows():
     truth = sim.truth_cloud.points_xyz[rng.random(len(sim.truth_cloud)) < 0.3]
     summary = compare_pillars(xyz[np.abs(xyz[:, 0]) < 5.0], truth[np.abs(truth[:, 0]) < 5.0], CompareConfig()).summary
     assert summary.n_pairs >= 3 and summary.rms_error_m < 0.01, summary
+
+
+def _regressions() -> list[dict]:
+    import json
+    from pathlib import Path
+
+    return json.loads((Path(__file__).parent / "data" / "stress_regressions.json").read_text())["cases"]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("case", _regressions(), ids=lambda c: f"seed{c['seed']}")
+def test_stress_regressions(case):
+    """Every stress-benchmark capture that ever failed (tests/data/stress_regressions.json):
+    never refused, never a branch or a turn lost, and the targets where no physical limit
+    stands in the way (the file names the limit of the others)."""
+    from vilma_opt.simulate.scenarios import random_scenario
+
+    cfg = random_scenario(case["seed"]).config()
+    sim = simulate(cfg.simulate, cfg.device)
+    run = refine_source(sim.capture, cfg)
+    e = _err(run.theta.theta_rad, sim)
+    assert np.max(np.abs(e)) < 0.3, (case, np.max(np.abs(e)))
+    if case["expect"] == "targets":
+        assert _rms(e) <= 2e-3 and _p95(e) <= 5e-3, (case, _rms(e), _p95(e))

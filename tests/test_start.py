@@ -114,7 +114,7 @@ def test_rests_from_repeating_profiles_with_no_floor_needed():
     scanner = RestScanner(ac.capture.n_beams)
     for k in range(0, ac.capture.n_profiles, 200):  # in chunks, as the scan pass reads them
         scanner.add(ac.capture.select_profiles(slice(k, k + 200)))
-    rest, moving, _ = classify(scanner.changes())
+    rest, moving = classify(scanner.changes())
     t = 0.5 * (ac.capture.zenith_t_s()[1:] + ac.capture.zenith_t_s()[:-1])
     theta = ac.truth_at(t)
     speed = np.gradient(theta, t)
@@ -133,8 +133,8 @@ def test_rests_near_a_vertical_are_not_held():
     scanner = StartScanner(ac.capture.n_beams, DEVICE, StartConfig())
     scanner.add(ac.capture)
     data = scanner.finish()
-    rest, _, hard = classify(data.changes)
-    used = rest_pairs_used(rest, hard, data.lines, DEVICE)
+    rest, _ = classify(data.changes)
+    used = rest_pairs_used(rest, data.lines, DEVICE)
     assert not used.any()
 
 

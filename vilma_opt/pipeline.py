@@ -54,7 +54,7 @@ from .refine import RefineResult, Rests, backwards_error, observe_options, refin
 from .refine.observe import CandidateStore, FloorObservations, beam_steps, floor_candidates
 from .source import CaptureSource, MemorySource, as_source, iter_chunks, open_source, usable_beams
 from .start import NoStart, Start, StartData, StartScanner, choose_start
-from .start.recover import blind_rest_ambiguities, refine_with_recovery
+from .start.recover import blind_rest_ambiguities, refine_with_recovery, upright_start_ambiguity
 
 StageProgress = Callable[[str, float, float], None]
 ExtraOutputs = Callable[[StagedOutputDir, "ThetaRun", dict], None]
@@ -262,7 +262,8 @@ def _refine_with_recovery(scan: CaptureScan, start: Start, rests, config: VilmaC
     for interval in refined.backwards_s:
         if start.branch is None or start.explains(*interval) is False:
             raise backwards_error(scan.source, interval)
-    return refined, history, ambiguous + blind_rest_ambiguities(refined.theta, start)
+    return refined, history, (upright_start_ambiguity(refined.theta, start) + ambiguous
+                              + blind_rest_ambiguities(refined.theta, start))
 
 
 def _refine_slope_heading(source: CaptureSource, run: ThetaRun, config: VilmaConfig,

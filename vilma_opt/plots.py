@@ -235,6 +235,9 @@ def plot_trajectories(path: Path, trajectories: dict, comparison: TrajectoryComp
     return _save(fig, path)
 
 
+_AMBIGUITY_LABELS = {"mirror": "mirror", "rest with no floor": "no floor", "start held": "theta(0)=0"}
+
+
 def plot_refine(path: Path, theta, paper_theta, report: dict) -> Path:
     """Where the refinement is strong or weak, along the capture: the angular speed (refined
     and the paper's estimate) and theta's standard deviation, with the stretches without floor
@@ -269,7 +272,8 @@ def plot_refine(path: Path, theta, paper_theta, report: dict) -> Path:
         (a, b), spread = amb["t_s"], max(amb["spread_mrad"], 1e-3)
         ax2.plot([a, b], [spread, spread], color="C1", lw=3, solid_capstyle="butt",
                  label="ambiguous: theta open by (mrad)" if i == 0 else None)
-        ax2.annotate("mirror" if amb["kind"].startswith("mirror") else "no floor", (0.5 * (a + b), spread),
+        label = next((v for k, v in _AMBIGUITY_LABELS.items() if amb["kind"].startswith(k)), amb["kind"])
+        ax2.annotate(label, (0.5 * (a + b), spread),
                      textcoords="offset points", xytext=(0, 4), ha="center", fontsize=7, color="C1")
     ax2.set_ylabel("sigma (mrad)")
     ax2.set_xlabel("t (s)")

@@ -56,7 +56,9 @@ def demo_command(
         f"demo: {sim.scene.name}, {duration:g} s, {beams} beams -> {out}",
         [
             ("capture", f"{sim.capture.n_profiles:,} profiles, {sim.distance_rolled_m:.1f} m rolled"),
-            ("paper's estimate vs truth", errors(run.estimate.theta)),
+            ("paper's estimate vs truth", (errors(run.estimate.theta) if run.estimate is not None else "failed")
+             + " (channel minima: the sporadic short returns and rim returns the simulator makes break it)"),
+            (f"start ({run.start.method}) vs truth", errors(run.start.theta)),
             ("refined vs truth", errors(run.theta)),
             ("solver", f"{report['solver']}: {report['status']} ({run.refined.seconds['solve']:.2f} s)"),
             ("cloud", f"{written['cloud']['points']:,} points in {out / 'refine'}"),

@@ -101,17 +101,14 @@ def branch_observations(
       face across the path, a door recess or a pillar, on one);
     * with ``zenith_t_s`` and ``valid``: a half that shows none in a profile that holds returns
       says the floor is out of view, |cos theta| <= :func:`blind_cos_max` (a hinge);
-    * ``resting`` (P,): profiles in a rest; a rest with no floor in view at all gives one row
-      cos(theta) = 0 within the band's spread instead (:func:`blind_rest_sigma`).
+    * ``resting`` (P,): profiles in a rest; a rest with the floor out of view
+      (:func:`floor_out_of_view`) gives one row cos(theta) = 0 within the band's spread
+      (:func:`blind_rest_sigma`).
     """
     r0 = device.rolling_radius_m
     n_prof, _, n_cand, n_fields = lines.table.shape
     cos3 = lines.cos_theta(r0)  # (P, 2, J)
-    u3 = lines.table[..., U0]
-    other = u3[:, ::-1, None, :]  # the other half's candidates, (P, 2, 1, J)
-    near_other = np.isfinite(cos3[:, ::-1, None, :]) & (
-        np.abs(u3[..., None] - other) <= np.maximum(0.05, 0.05 * np.abs(u3[..., None])))
-    confirmed = near_other.any(axis=-1)  # (P, 2, J)
+    confirmed = _confirmed(lines, cos3)
     table = lines.table.reshape(-1, n_cand, n_fields)
     cos = cos3.reshape(-1, n_cand)
     confirmed = confirmed.reshape(-1, n_cand)
@@ -132,11 +129,9 @@ def branch_observations(
     zenith = np.asarray(zenith_t_s)
     cmax = blind_cos_max(lines, device, config)
     empty_half = ~(lines.table[..., COUNT] > 0).any(axis=2) & (np.asarray(valid) >= 20)[:, None]  # (P, 2)
-    # (the same test as _blind, per half)
     still = np.zeros(n_prof, bool) if resting is None else np.asarray(resting, bool)
-    blind = empty_half.all(axis=1)
-    hinge = empty_half & ~(blind & still)[:, None]
-    p, _ = np.nonzero(hinge)
+    blind = floor_out_of_view(lines, valid, r0, cmax)
+    p, _ = np.nonzero(empty_half)  # a hinge per empty half, at rest too: the band is a bound
     parts = [obs, BranchObservations(
         t_s=zenith[p], cos=np.full((p.size, 1), cmax), sigma=np.full((p.size, 1), _BLIND_SIGMA),
         prior=np.zeros((p.size, 1)), kind=np.full(p.size, BLIND, np.int8))]
@@ -154,6 +149,27 @@ def branch_observations(
 
 
 _ONE_SIDED_PRIOR = 1.0  # added cost of a line the other half of its profile does not show
+
+
+def _confirmed(lines: FloorLines, cos3: np.ndarray) -> np.ndarray:
+    """(P, 2, J): the other half of the profile shows a line at the same u (within 5 cm or 5 %)."""
+    u3 = lines.table[..., U0]
+    other = u3[:, ::-1, None, :]
+    near_other = np.isfinite(cos3[:, ::-1, None, :]) & (
+        np.abs(u3[..., None] - other) <= np.maximum(0.05, 0.05 * np.abs(u3[..., None])))
+    return near_other.any(axis=-1)
+
+
+def floor_out_of_view(lines: FloorLines, valid: np.ndarray, r0_m: float, cos_max: float) -> np.ndarray:
+    """(P,) profiles that hold returns (20 or more) but show the floor nowhere for sure: no
+    line both halves show over 0.3 m of X, and none that would put the floor clearly in view
+    (|cos| above twice cos_max). A lone, narrow line near the horizontal is more often a face
+    across the path (a door recess) than the floor."""
+    cos3 = lines.cos_theta(r0_m)
+    found = np.isfinite(cos3)
+    wide = lines.table[..., X_SPAN] >= 0.3
+    sure = found & ((_confirmed(lines, cos3) & wide) | (np.abs(np.nan_to_num(cos3)) > 2 * cos_max))
+    return ~sure.any(axis=(1, 2)) & (np.asarray(valid) >= 20)
 _TURN_IN_HALF_RAD = 0.003  # theta's spread over the floor returns of one half profile
 
 
@@ -311,8 +327,8 @@ def choose_start(
     from ..config import StartMethod
 
     none = np.zeros(max(data.n_profiles - 1, 0), bool)
-    rest, moving, hard = classify(data.changes) if config.rests and data.n_profiles > 1 else (none, none, none)
-    rest = rest_pairs_used(rest, hard, data.lines, device)
+    rest, moving = classify(data.changes) if config.rests and data.n_profiles > 1 else (none, none)
+    rest = rest_pairs_used(rest, data.lines, device)
     resting = np.r_[rest, False] | np.r_[False, rest]
     obs = branch_observations(data.lines, device, config, zenith_t_s=zenith_t_s, valid=data.valid,
                               resting=resting)
@@ -345,6 +361,7 @@ def choose_start(
         chosen = min(series, key=lambda k: (scores[k], k != "floor lines"))
         theta = series[chosen]
     tilt = _start_tilt(data.lines, device)
+    cos_max = blind_cos_max(data.lines, device, config)
     upright = initial_zero and tilt <= _UPRIGHT_START_RAD
     if upright and chosen != "given":
         # the paper's theta(0) = 0, where the floor lines show it: the start's own value near
@@ -356,20 +373,16 @@ def choose_start(
         theta=theta, method=chosen, scores=scores, branch=branch, observations=obs, rest_pairs=rest,
         moving_pairs=moving, upright=upright, start_tilt_rad=tilt, cap=cap, lines=data.lines,
         flatness_m=config.floor_flatness_m, r0_m=device.rolling_radius_m,
-        blind_rest_profiles=resting & _blind(data), cos_max=blind_cos_max(data.lines, device, config), notes=notes,
+        blind_rest_profiles=resting & floor_out_of_view(data.lines, data.valid, device.rolling_radius_m, cos_max),
+        cos_max=cos_max, notes=notes,
     )
-
-
-def _blind(data: StartData) -> np.ndarray:
-    """(P,) profiles that hold returns but show no floor line in either half."""
-    return ~(data.lines.table[..., COUNT] > 0).any(axis=(1, 2)) & (data.valid >= 20)
 
 
 class NoStart(ValueError):
     """No candidate start at all (the caller names the capture)."""
 
 
-_UPRIGHT_START_RAD = 0.15  # a start this close to the zenith-up pose is taken as theta(0) = 0
+_UPRIGHT_START_RAD = 0.05  # a start this close to the zenith-up pose is taken as theta(0) = 0
 
 
 def _turns_offset(theta0: float) -> float:
@@ -382,21 +395,20 @@ def _score(theta: ThetaSeries, obs: BranchObservations, cap: float) -> float:
     return float(np.mean(floor_line_cost(theta.interpolate(obs.t_s), obs, cap)))
 
 
-def _start_tilt(lines: FloorLines, device: DeviceConfig, *, profiles: int = 3) -> float:
-    """|theta| at the start from the first profiles' nearest floor lines (inf if the first
-    profiles see no floor below the axis): a rolling wheel turns ~0.06 rad per profile, so only
-    the earliest describe the start."""
+def _start_tilt(lines: FloorLines, device: DeviceConfig) -> float:
+    """|theta| at the start from the earliest floor lines (inf if the first five profiles see no
+    floor): the smaller of the first profile's two halves that show one, since a rolling wheel
+    turns ~0.06 rad per profile and the left half is recorded first."""
     c = lines.cos_theta(device.rolling_radius_m)[: min(lines.n_profiles, 5)]
     best = lines.best()[: c.shape[0]]
-    vals = [c[p, h, best[p, h]] for p in range(c.shape[0]) for h in range(2) if best[p, h] >= 0]
-    vals = [v for v in vals if np.isfinite(v)][: 2 * profiles]
-    if not vals:
-        return float("inf")
-    c0 = float(np.median(vals))
-    return float(np.arccos(np.clip(c0, -1.0, 1.0)))
+    for p in range(c.shape[0]):
+        vals = [c[p, h, best[p, h]] for h in range(2) if best[p, h] >= 0 and np.isfinite(c[p, h, best[p, h]])]
+        if vals:
+            return float(np.arccos(np.clip(max(vals), -1.0, 1.0)))
+    return float("inf")
 
 
-def rest_pairs_used(rest: np.ndarray, hard: np.ndarray, lines: FloorLines, device: DeviceConfig) -> np.ndarray:
+def rest_pairs_used(rest: np.ndarray, lines: FloorLines, device: DeviceConfig) -> np.ndarray:
     """Rests the start and the refinement hold: not within ~0.45 rad of a vertical (|cos| of
     the floor lines above 0.9). There the scan plane holds the normals of the floor, ceiling and
     side walls, every range changes only to second order in the turn, and a slowly rolling
@@ -414,9 +426,8 @@ def rest_pairs_used(rest: np.ndarray, hard: np.ndarray, lines: FloorLines, devic
     from ..estimate import true_runs
 
     for a, b in true_runs(out):
-        out[max(a, b - _REST_TRIM) : b] = False  # a slow restart looks still for a while
-        if not hard[a]:  # ... and so does a slow approach; a hard stop is sharp
-            out[a : min(b, a + _REST_TRIM)] = False
+        out[a : min(b, a + _REST_TRIM)] = False
+        out[max(a, b - _REST_TRIM) : b] = False
     return out
 
 

@@ -45,7 +45,7 @@ class BranchOptions:
     motion_cost: float = 3.0  # of zero speed while clearly moving
     window_steps: int = 1500
     overlap_steps: int = 400
-    sub_bins: int = 8  # resolution of the observation lookup tables, per bin
+    sub_bins: int = 4  # resolution of the observation lookup tables, per bin
 
 
 @dataclass(frozen=True, eq=False)

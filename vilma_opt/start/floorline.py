@@ -52,6 +52,7 @@ class FloorLineOptions:
     noise_m: float = 0.002  # floor of the line-fit scatter in the clipping
     min_span_m: float = 0.15  # a line spans this much of X at least (a wall is a line of constant X)
     inner_margin_m: float = 0.3  # the floor reaches this close to the innermost X the scanner sees
+    max_beams: int = 1300  # beams used per profile (a stride over denser profiles): ample for a start
 
 
 @dataclass(frozen=True, eq=False)
@@ -112,53 +113,58 @@ def detect_floor_lines(chunk, device, options: FloorLineOptions = FloorLineOptio
         float(options.min_span_m),
         float(options.inner_margin_m),
         math.tan(math.radians(device.dead_angle_deg / 2)),
+        max(1, -(-chunk.n_beams // options.max_beams)),
     )
     return FloorLines(table)
 
 
 @njit(cache=True)
 def _detect(rng, ang, valid, t0, dt, r0, offset, max_range, lateral, window, k_side, min_points,
-            max_slope, noise, min_span, inner_margin, dead_tan):
+            max_slope, noise, min_span, inner_margin, dead_tan, stride):
     n_prof, n_beam = rng.shape
     out = np.zeros((n_prof, 2, 2 * k_side, 7))
     au = np.empty(n_beam)
-    xs = np.empty(n_beam)
-    us = np.empty(n_beam)
-    ts = np.empty(n_beam)
+    # the returns of one profile, bucketed by half and side of the axis in one pass
+    counts = np.zeros(4, np.int64)
+    gx = np.empty((4, n_beam))
+    gu = np.empty((4, n_beam))
+    gt = np.empty((4, n_beam))
     for p in range(n_prof):
-        for half in range(2):
-            for side in range(2):
-                n = 0
-                for b in range(n_beam):
-                    if not valid[p, b]:
-                        continue
-                    a = ang[p, b]
-                    if (a >= 0.0) != (half == 1):
-                        continue
-                    r = rng[p, b]
-                    if r > max_range:
-                        continue
-                    x = r * np.sin(a)
-                    if abs(x) > lateral:
-                        continue
-                    u = r * np.cos(a) + offset
-                    if abs(u) < r0 - 0.01 or (u > 0.0) != (side == 1):
-                        continue
-                    au[n] = abs(u)
-                    xs[n] = x
-                    us[n] = u
-                    ts[n] = t0[p] + dt[p, b]
-                    n += 1
-                if n < min_points:
-                    continue
-                order = np.argsort(au[:n])
-                sa = au[:n][order]
-                sx = xs[:n][order]
-                su = us[:n][order]
-                st = ts[:n][order]
-                _candidates(sa, sx, su, st, window, k_side, min_points, max_slope, noise, min_span,
-                            inner_margin, dead_tan, offset, side == 1,
-                            out[p, half, side * k_side:(side + 1) * k_side])
+        counts[:] = 0
+        for b in range(0, n_beam, stride):
+            if not valid[p, b]:
+                continue
+            r = rng[p, b]
+            if r > max_range:
+                continue
+            a = ang[p, b]
+            x = r * np.sin(a)
+            if abs(x) > lateral:
+                continue
+            u = r * np.cos(a) + offset
+            if abs(u) < r0 - 0.01:
+                continue
+            g = 2 * (1 if a >= 0.0 else 0) + (1 if u > 0.0 else 0)
+            k = counts[g]
+            gx[g, k] = x
+            gu[g, k] = u
+            gt[g, k] = t0[p] + dt[p, b]
+            counts[g] = k + 1
+        for g in range(4):
+            n = counts[g]
+            if n < min_points:
+                continue
+            half, side = g // 2, g % 2
+            for i in range(n):
+                au[i] = abs(gu[g, i])
+            order = np.argsort(au[:n])
+            sa = au[:n][order]
+            sx = gx[g, :n][order]
+            su = gu[g, :n][order]
+            st = gt[g, :n][order]
+            _candidates(sa, sx, su, st, window, k_side, min_points, max_slope, noise, min_span,
+                        inner_margin, dead_tan, offset, side == 1,
+                        out[p, half, side * k_side:(side + 1) * k_side])
     return out
 
 

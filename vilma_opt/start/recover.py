@@ -216,3 +216,19 @@ def blind_rest_ambiguities(theta: ThetaSeries, start) -> list[Ambiguity]:
         edge = centre + (half if level >= centre else -half)
         out.append(Ambiguity(float(t[a]), float(t[b - 1]), "rest with no floor in view", level, edge, 0.0))
     return out
+
+
+def upright_start_ambiguity(theta: ThetaSeries, start) -> list[Ambiguity]:
+    """The paper's theta(0) = 0, held where the floor lines show the capture starting within
+    0.05 rad of upright: there the floor's distance changes by under R0 eps^2 / 2 = 0.3 mm, so
+    the start is the assumption's, not the data's, while the wheel stands still."""
+    if not start.upright:
+        return []
+    th = theta.theta_rad
+    moving = np.flatnonzero(np.abs(np.diff(th)) > 1e-5)
+    stop = int(moving[0]) if moving.size else th.size - 1
+    if stop < _REST_MIN_PROFILES:
+        return []
+    half = _MIRROR_UNSEEN
+    return [Ambiguity(float(theta.t_s[0]), float(theta.t_s[stop]), "start held upright (the paper's theta(0) = 0)",
+                      float(th[0]), float(th[0]) + half, float("nan"))]

@@ -31,7 +31,6 @@ class RestOptions:
     min_beams: int = 20  # fewest beams valid in both profiles for a comparison
     quantile: float = 0.9  # of the beams' range changes (see the module docstring)
     noise_factor: float = 2.0  # a rest's lag-1 change: at most this times the capture's 2nd percentile
-    hard_stop_factor: float = 10.0  # the change of the last moving profile before a hard stop
 
 
 @njit(cache=True)
@@ -103,16 +102,15 @@ def classify(changes: np.ndarray, options: RestOptions = RestOptions()) -> tuple
     Profile k is *still* when it repeats profiles k - 1, k - 8 and k - 32 up to noise (every
     change at the capture's noise floor, the ratios to the lag-1 change under ``rest_ratio``);
     theta being monotone, the pairs from k - 8 to k then rest. A slow roll seen only to second
-    order (near a vertical; outdoors near the horizontal) can pass the short lags, not the
-    32-profile one. A hard stop is sharper than that: where a run of profiles that repeat their
-    predecessor (lag 1 at noise) begins right after a profile that changed ``hard_stop_factor``
-    times the noise, and the run holds a still profile, the whole run rests from its first
-    profile. A pair moves clearly when the lag-8 change of its second profile is
-    ``moving_ratio`` times the lag-1 change. :func:`vilma_opt.start.rest_pairs_used` then leaves
-    out rests near a vertical and trims their uncertain ends.
+    order (near a vertical; near the horizontal where every visible surface is vertical) can
+    pass the short lags, not the 32-profile one; a rest is found a few profiles late rather
+    than a roll held still (extending rests back to where the profiles first repeat their
+    predecessor was tried: in a corridor near the horizontal a wheel slowing from 1 rad/s
+    repeats its profiles too, and was held 0.4 rad short). A pair moves clearly when the lag-8
+    change of its second profile is ``moving_ratio`` times the lag-1 change.
+    :func:`vilma_opt.start.rest_pairs_used` then leaves out rests near a vertical and trims
+    their uncertain ends.
     """
-    from ..estimate import true_runs
-
     n = changes.shape[0]
     d1 = changes[:, 0]
     with np.errstate(invalid="ignore", divide="ignore"):
@@ -134,13 +132,5 @@ def classify(changes: np.ndarray, options: RestOptions = RestOptions()) -> tuple
     np.add.at(cover, np.maximum(ks - span, 0), 1)
     np.add.at(cover, ks, -1)
     rest = np.cumsum(cover)[: n - 1] > 0
-    hard = np.zeros(n - 1, bool)
-    for a, b in true_runs(quiet1):
-        # braking takes a few profiles, and near the horizontal even a fast turn changes the
-        # ranges little from one profile to the next: look four back
-        before = np.nan_to_num(d1[max(0, a - 4) : a], nan=0.0)
-        if before.size and before.max() > options.hard_stop_factor * floor and still[a:b].any():
-            rest[a - 1 : b - 1] = True
-            hard[a - 1] = True
     moving = (np.isfinite(ratios[:, 0]) & (ratios[:, 0] > options.moving_ratio))[1:]
-    return rest, moving & ~rest, hard
+    return rest, moving & ~rest
