@@ -12,7 +12,8 @@ same captures, the same synthetic problems and the same subsets. Not part of the
 Suites: ``accuracy`` (``benchmarks/accuracy.py``: every theta method on the same simulated
 captures; the refine runs go through ``vilma_opt.batch`` on a local Dask cluster), ``stress``
 (``benchmarks/stress.py``: 200 random captures with real-scanner noise, reported as
-distributions: median, p95, worst, share over 2 mrad; 40 with ``--quick``), ``stages`` and
+distributions: median, p95, worst, share over 2 mrad; and 30 sloped ones through ``--model
+slope-heading`` too; 40 and 10 with ``--quick``), ``stages`` and
 ``solver`` (``benchmarks/cost.py``: every pipeline stage at 30 s, 10 min and 1 h, and the refine
 solver alone against the peers from 10^3 to 3*10^5 profiles).
 """
@@ -116,9 +117,11 @@ def main(argv: list[str] | None = None) -> int:
     elif (args.out / "accuracy.json").exists():
         acc_summary = report.accuracy_summary(json.loads((args.out / "accuracy.json").read_text())["rows"])
     if "stress" in suites:
-        log(f"stress: {40 if args.quick else 200} random captures on {args.jobs} processes")
-        stress.main(["--captures", str(40 if args.quick else 200), "--seed", str(args.seed), "--jobs", str(args.jobs),
-                     "--slope", "--out", str(args.out / "stress")])
+        n, n_slope = (40, 10) if args.quick else (200, 30)
+        log(f"stress: {n} random captures, and {n_slope} sloped ones with --model slope-heading, on {args.jobs} processes")
+        stress.main(["--captures", str(n), "--seed", str(args.seed), "--jobs", str(args.jobs), "--out", str(args.out / "stress")])
+        stress.main(["--captures", str(n_slope), "--floor", "sloped", "--seed", str(args.seed + 1000), "--jobs", str(args.jobs),
+                     "--slope", "--out", str(args.out / "stress_slope")])
     if "stages" in suites or "solver" in suites:
         t0 = time.perf_counter()
         old = _previous_cost(args.out)

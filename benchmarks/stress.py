@@ -53,7 +53,7 @@ def _errors(theta: np.ndarray, truth: np.ndarray) -> dict[str, float]:
 
 def run_case(seed: int, *, slope: bool = False, floor: str = "any") -> dict:
     """Simulate and refine one random scenario; never raises (errors are recorded)."""
-    from vilma_opt.config import ChannelStatistic, InitialPhase
+    from vilma_opt.config import ChannelStatistic, InitialPhase, RefineModel
     from vilma_opt.errors import VilmaError
     from vilma_opt.estimate import estimate_from_channels
     from vilma_opt.pipeline import refine_source
@@ -108,12 +108,16 @@ def run_case(seed: int, *, slope: bool = False, floor: str = "any") -> dict:
         except VilmaError as exc:
             row["refused"] = str(exc)
         if slope and row["sloped"] and "refused" not in row:
-            cfg_s = cfg.model_copy(update={"refine": cfg.refine.model_copy(update={"model": "slope-heading"})})
+            cfg_s = cfg.model_copy(update={"refine": cfg.refine.model_copy(update={"model": RefineModel.SLOPE_HEADING})})
             try:
                 t0 = time.perf_counter()
                 run_s = refine_source(sim.capture, cfg_s)
                 row["slope_s"] = time.perf_counter() - t0
-                row["slope"] = _errors(run_s.theta.theta_rad, truth)
+                row["slope"] = _errors(run_s.theta.theta_rad, truth)  # what --model slope-heading gives
+                if run_s.slope is None:
+                    row["slope_rejected"] = run_s.slope_rejected  # the 1-DoF result, with a note
+                else:
+                    row["slope_model"] = _errors(run_s.slope.theta.theta_rad, truth)
             except VilmaError as exc:
                 row["slope_refused"] = str(exc)
     except Exception:  # noqa: BLE001 - a benchmark records what broke and goes on
@@ -155,11 +159,17 @@ def summarize(rows: list[dict]) -> str:
                        ("sloped floors", [r for r in rows if r.get("sloped")])):
         lines += [f"## {title}", "", "| method | captures | median RMS | p95 of RMS | worst RMS | worst p95 | over 2 mrad |",
                   "|---|---|---|---|---|---|---|"]
-        for key in ("refine", "refine_unflagged", "slope", "start", "paper_robust", "paper"):
+        for key in ("refine", "refine_unflagged", "slope", "slope_model", "start", "paper_robust", "paper"):
             if any(key in r for r in sub):
                 lines.append(dist(key, sub))
         lines.append("")
     lines += [f"Refused by refine: {len(refused)}; crashed: {len(crashed)}.", ""]
+    tried = [r for r in rows if "slope" in r]
+    if tried:
+        rejected = [r for r in tried if "slope_rejected" in r]
+        lines += [f"--model slope-heading ran on {len(tried)} sloped captures; its result was rejected (its theta lost the "
+                  f"floor lines that the 1-DoF theta explains, so the 1-DoF result was written, and said) on "
+                  f"{len(rejected)}: seeds {', '.join(str(r['seed']) for r in rejected) or '-'}.", ""]
     over = [r for r in rows if "refine" in r and r["refine"]["rms"] > TARGET_RMS_MRAD]
     explained = [r for r in over if r.get("error_share_flagged", 0.0) >= 0.8]
     lines += [f"Captures over 2 mrad RMS: {len(over)}; of them {len(explained)} hold 80 % or more of their squared "
@@ -183,7 +193,8 @@ def summarize(rows: list[dict]) -> str:
 
 
 NAMES = {"refine": "refine (default)", "refine_unflagged": "refine, outside flagged stretches",
-         "slope": "refine --model slope-heading", "start": "its start (floor lines)",
+         "slope": "refine --model slope-heading (its result, or the 1-DoF one where it is rejected)",
+         "slope_model": "the slope-heading model where it was kept", "start": "its start (floor lines)",
          "paper_robust": "paper, robust channels (5th percentile)", "paper": "paper's estimate (faithful)"}
 
 

@@ -275,13 +275,7 @@ def test_floor_never_seen_is_an_input_error():
 
 # The real scanner's imperfections off (vilma_opt.simulate.sensor): the paper's estimate on the
 # data it was designed for. The tests below with them on show what they do to it.
-CLEAN = (
-    "simulate.sensor.short_return_probability=0",
-    "simulate.sensor.long_return_probability=0",
-    "simulate.sensor.dropout_burst_probability=0",
-    "simulate.sensor.rim_return_probability=0",
-    "simulate.sensor.profile_time_jitter_s=0",
-)
+from .simulate._helpers import CLEAN  # noqa: E402
 
 
 def _simulated(scene: str, duration_s: float, beams: int, seed: int = 0, *, clean: bool = True, sets=()):

@@ -193,3 +193,22 @@ def test_stress_regressions(case):
     assert np.max(np.abs(e)) < 0.3, (case, np.max(np.abs(e)))
     if case["expect"] == "targets":
         assert _rms(e) <= 2e-3 and _p95(e) <= 5e-3, (case, _rms(e), _p95(e))
+
+
+@pytest.mark.slow
+def test_slope_heading_result_that_loses_the_floor_is_not_used():
+    """A sloped random capture (scenario seed 1011, sloped floor) on which the slope-heading
+    model lost its way (145 mrad RMS against the 1-DoF start's 13): its theta no longer
+    explains the floor lines over seconds, so its result is rejected, the 1-DoF result is
+    written, and the report says why (a stage that can only work if the one before was right
+    checks it)."""
+    from vilma_opt.config import RefineModel
+    from vilma_opt.simulate.scenarios import random_scenario
+
+    cfg = random_scenario(1011, floor="sloped").config()
+    cfg = cfg.model_copy(update={"refine": cfg.refine.model_copy(update={"model": RefineModel.SLOPE_HEADING})})
+    sim = simulate(cfg.simulate, cfg.device)
+    run = refine_source(sim.capture, cfg)
+    assert run.slope is None and "lost the floor lines" in run.slope_rejected
+    assert np.array_equal(run.theta.theta_rad, run.refined.theta.theta_rad)
+    assert _rms(_err(run.theta.theta_rad, sim)) < 0.02

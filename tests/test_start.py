@@ -13,13 +13,12 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from vilma_opt.config import DeviceConfig, StartConfig
+from vilma_opt.config import StartConfig
 from vilma_opt.model import Capture, ThetaSeries
 from vilma_opt.start import (
     StartScanner,
     branch_observations,
     choose_start,
-    floor_line_cost,
     rest_pairs_used,
 )
 from vilma_opt.start.branch import BranchObservations, BranchOptions, solve_branch
@@ -27,7 +26,7 @@ from vilma_opt.start.floorline import COUNT, T_MEAN, detect_floor_lines
 from vilma_opt.start.recover import mirrored, splice, vertical_rests
 from vilma_opt.start.rest import RestScanner, classify
 
-from .analytic import Corridor, Motion, analytic_capture, pushed_motion, small_device
+from .analytic import Motion, analytic_capture, pushed_motion, small_device
 
 DEVICE = small_device(1201)
 
@@ -208,7 +207,7 @@ def test_floor_line_cost_prefers_the_truth(rolling):
     data = scanner.finish()
     obs = branch_observations(data.lines, DEVICE, StartConfig())
     truth = rolling.truth_at(obs.t_s)
-    cost = lambda th: float(np.mean(floor_line_cost(th, obs, 4.0)))  # noqa: E731
+    cost = lambda th: float(np.mean(obs.cost(th, 4.0)))  # noqa: E731
     assert cost(truth) < cost(truth + 0.1) and cost(truth) < cost(-truth + 0.5)
 
 

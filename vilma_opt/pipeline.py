@@ -53,8 +53,8 @@ from .reconstruct import reconstruct, trajectory_from_theta
 from .refine import RefineResult, Rests, backwards_error, observe_options, refine_from_candidates
 from .refine.observe import CandidateStore, FloorObservations, beam_steps, floor_candidates
 from .source import CaptureSource, MemorySource, as_source, iter_chunks, open_source, usable_beams
-from .start import NoStart, Start, StartData, StartScanner, choose_start
-from .start.recover import blind_rest_ambiguities, refine_with_recovery, upright_start_ambiguity
+from .start import NoStart, Start, StartData, StartScanner, choose_start, lost_stretches
+from .start.recover import blind_rest_ambiguities, refine_with_recovery, upright_start_ambiguity, widen_sigma
 
 StageProgress = Callable[[str, float, float], None]
 ExtraOutputs = Callable[[StagedOutputDir, "ThetaRun", dict], None]
@@ -146,6 +146,7 @@ class ThetaRun:
     estimate_error: str | None = None
     recovery: list[dict[str, Any]] = field(default_factory=list)
     ambiguous: list = field(default_factory=list)  # vilma_opt.start.recover.Ambiguity
+    slope_rejected: str | None = None  # refine.model = "slope-heading" ran but its result was not used: why
 
     @property
     def theta(self) -> ThetaSeries:
@@ -246,14 +247,35 @@ def _refine_with_recovery(scan: CaptureScan, start: Start, rests, config: VilmaC
     (:mod:`vilma_opt.start.recover`); a wheel rolling backwards is an error only where the
     start's monotone motion cannot explain the floor lines either."""
     blind_rests = start.blind_rests(config.device)
+    blind = start.blind()
+    local_config = config.refine.model_copy(update={"min_turns": 0.0})  # a window may turn less than once
 
-    def solve(guess: ThetaSeries) -> RefineResult:
+    def solve(guess: ThetaSeries, window: tuple[int, int] | None = None) -> RefineResult:
+        """Refine from ``guess``; with ``window`` = (lo, hi), profiles [lo, hi) alone (a local
+        comparison: the ends are free)."""
+        if window is None:
+            return refine_from_candidates(
+                scan.candidates, guess, config.device, config.refine, source=scan.source,
+                start_t_s=float(source.profile_t_s[0]), start_upright=start.upright, progress=progress, rests=rests,
+                check_backwards=False, blind=blind,
+                supplement=lambda g, have: FloorObservations.concatenate(
+                    [start.floor_observations(g, have, config.device), blind_rests]),
+            )
+        lo, hi = window
+        t = guess.t_s
+        t_lo, t_hi = float(t[lo]) - 0.01, float(t[hi - 1]) + 0.01
+
+        def local(obs: FloorObservations) -> FloorObservations:
+            return obs.select((obs.t_s >= t_lo) & (obs.t_s <= t_hi))
+
         return refine_from_candidates(
-            scan.candidates, guess, config.device, config.refine, source=scan.source,
-            start_t_s=float(source.profile_t_s[0]), start_upright=start.upright, progress=progress, rests=rests,
-            check_backwards=False, blind=start.blind(),
-            supplement=lambda guess, have: FloorObservations.concatenate(
-                [start.floor_observations(guess, have, config.device), blind_rests]),
+            scan.candidates.window(lo, hi), ThetaSeries(t_s=t[lo:hi], theta_rad=guess.theta_rad[lo:hi]),
+            config.device, local_config, source=scan.source,
+            start_t_s=float(source.profile_t_s[0]) if lo == 0 else None, start_upright=start.upright and lo == 0,
+            rests=None if rests is None else rests.window(lo, hi), check_backwards=False,
+            blind=None if blind is None else blind.window(t_lo, t_hi),
+            supplement=lambda g, have: local(FloorObservations.concatenate(
+                [start.floor_observations(g, have, config.device), blind_rests])),
         )
 
     refined, history, ambiguous = refine_with_recovery(
@@ -262,8 +284,9 @@ def _refine_with_recovery(scan: CaptureScan, start: Start, rests, config: VilmaC
     for interval in refined.backwards_s:
         if start.branch is None or start.explains(*interval) is False:
             raise backwards_error(scan.source, interval)
-    return refined, history, (upright_start_ambiguity(refined.theta, start) + ambiguous
-                              + blind_rest_ambiguities(refined.theta, start))
+    ambiguous = (upright_start_ambiguity(refined.theta, start) + ambiguous
+                 + blind_rest_ambiguities(refined.theta, start))
+    return replace(refined, theta=widen_sigma(refined.theta, ambiguous)), history, ambiguous
 
 
 def _refine_slope_heading(source: CaptureSource, run: ThetaRun, config: VilmaConfig,
@@ -280,7 +303,21 @@ def _refine_slope_heading(source: CaptureSource, run: ThetaRun, config: VilmaCon
         source, run, config.device, config.slope, refine_config=config.refine,
         progress=(lambda done, total: progress("slope", done, total)) if progress else None,
     )
-    return replace(run, slope=slope, seconds={**run.seconds, "slope": time.perf_counter() - t0})
+    seconds = {**run.seconds, "slope": time.perf_counter() - t0}
+    # The model starts from the 1-DoF theta and can lose its way where its own observations
+    # mislead it: its theta (floor-relative, like the floor lines') must explain the floor
+    # lines as well as the 1-DoF theta does, or its result is not used, and the report says so.
+    if run.start is not None:
+        lost = sum(b - a for a, b in lost_stretches(slope.theta, run.start))
+        lost_1dof = sum(b - a for a, b in lost_stretches(run.refined.theta, run.start))
+        if lost - lost_1dof > _SLOPE_LOST_S:
+            return replace(run, seconds=seconds, slope_rejected=(
+                f"its theta lost the floor lines over {lost:.2f} s (the 1-DoF theta over {lost_1dof:.2f} s); "
+                "the 1-DoF result is written instead"))
+    return replace(run, slope=slope, seconds=seconds)
+
+
+_SLOPE_LOST_S = 0.3  # more floor lines lost than the 1-DoF theta loses: the slope-heading result is not used
 
 
 def _reversed(theta: ThetaSeries) -> ThetaSeries:
@@ -537,6 +574,8 @@ def refine_to_folder(
     report = _report(run, config, cloud, seconds)
     if run.slope is not None:
         report["slope_heading"] = run.slope.report()
+    elif run.slope_rejected:
+        report["slope_heading"] = {"rejected": run.slope_rejected}
     stage.path("report.json").write_text(json.dumps(report, indent=2, default=_json_default) + "\n")
     stage.path("config.toml").write_text(config_to_toml(config))
     shutil.rmtree(work, ignore_errors=True)

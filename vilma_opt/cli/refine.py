@@ -101,6 +101,8 @@ def _slope_rows(sh: dict | None) -> list[tuple[str, str]]:
     """Summary lines of the slope-heading model (``--model slope-heading``)."""
     if not sh:
         return []
+    if "rejected" in sh:
+        return [("slope-heading", f"rejected: {sh['rejected']}")]
     st = sh["states"]
 
     def rng(name: str, scale: float, unit: str) -> str:

@@ -152,13 +152,17 @@ def floor_candidates(
         )
     fields = [f for f in FloorCandidates.__dataclass_fields__ if f != "order"]
     merged = {k: np.concatenate([getattr(c, k) for c in parts]) for k in fields}
-    # Within one profile half theta hardly changes, so a floor height is monotone in Z there:
-    # sorting by (half, Z) once gives every pass its per-half quantiles without a sort.
-    seg = 2 * (merged["profile"] - first_profile) + merged["right"]
-    z = merged["z_m"]
-    span = (np.nanmax(z) - np.nanmin(z)) * (1 + 1e-9) if z.size else 1.0
-    merged["order"] = np.argsort(seg + (z - np.nanmin(z if z.size else [0.0])) / (span or 1.0), kind="stable")
+    merged["order"] = _half_z_order(merged["profile"] - first_profile, merged["right"], merged["z_m"])
     return FloorCandidates(**merged)
+
+
+def _half_z_order(profile: np.ndarray, right: np.ndarray, z: np.ndarray) -> np.ndarray:
+    """Candidates sorted by (profile half, Z). Within one profile half theta hardly changes, so
+    a floor height is monotone in Z there: sorting once gives every pass its per-half
+    quantiles without a sort."""
+    seg = 2 * profile + right
+    span = (np.nanmax(z) - np.nanmin(z)) * (1 + 1e-9) if z.size else 1.0
+    return np.argsort(seg + (z - np.nanmin(z if z.size else [0.0])) / (span or 1.0), kind="stable")
 
 
 class CandidateStore:
@@ -195,6 +199,18 @@ class CandidateStore:
             if isinstance(part, Path):
                 part.unlink(missing_ok=True)
         self._parts = []
+
+    def window(self, lo: int, hi: int) -> CandidateStore:
+        """The candidates of profiles [lo, hi) only, in memory (a local re-solve)."""
+        out = CandidateStore()
+        for part in self:
+            keep = (part.profile >= lo) & (part.profile < hi)
+            if not keep.any():
+                continue
+            fields = {k: getattr(part, k)[keep] for k in FloorCandidates.__dataclass_fields__ if k != "order"}
+            fields["order"] = _half_z_order(fields["profile"] - lo, fields["right"], fields["z_m"])
+            out.add(FloorCandidates(**fields))
+        return out
 
     def __iter__(self) -> Iterator[FloorCandidates]:
         for part in self._parts:

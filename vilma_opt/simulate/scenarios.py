@@ -47,7 +47,7 @@ from typing import Any
 import numpy as np
 
 from ..config import DeviceConfig, SimMotionConfig, VilmaConfig, load_config
-from .motion import Motion, add_brake, brake_time_for_phase, simulate_motion
+from .motion import Motion, brake_time_for_phase, simulate_motion
 from .scene import Floor, load_floor
 
 SCENES = ("hallway", "carpark", "carpark-empty", "yard")

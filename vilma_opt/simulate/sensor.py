@@ -225,44 +225,42 @@ def _mixed_pixels(r: np.ndarray, cfg: SimSensorConfig, rng: np.random.Generator)
     return _Mixed(rows, target, near, weight)
 
 
-def _short_returns(
+def _scaled_returns(
     r: np.ndarray,
     ok: np.ndarray,
     spurious: np.ndarray,
-    device: DeviceConfig,
-    cfg: SimSensorConfig,
+    probability: float,
+    factor: Callable[[int], np.ndarray],
+    in_range: Callable[[np.ndarray], np.ndarray],
     rng: np.random.Generator,
+    *,
+    skip_spurious: bool,
 ) -> None:
-    """Some valid returns come back at a fraction of their range, in place (module docstring)."""
-    if cfg.short_return_probability == 0.0:
+    """Each valid return, with ``probability``, comes back at ``factor(n)`` times its range, in
+    place; ``in_range`` decides which of them the scanner still reports (module docstring)."""
+    if probability == 0.0:
         return
-    rows, cols = np.nonzero(rng.random(r.shape) < cfg.short_return_probability)
-    fraction = rng.uniform(cfg.short_return_min_fraction, 1.0, rows.size)
-    keep = ok[rows, cols]
+    rows, cols = np.nonzero(rng.random(r.shape) < probability)
+    scale = factor(rows.size)
+    keep = ok[rows, cols] & (~spurious[rows, cols] if skip_spurious else True)
     rows, cols = rows[keep], cols[keep]
-    r[rows, cols] *= fraction[keep]
-    ok[rows, cols] = r[rows, cols] >= device.min_range_m
+    r[rows, cols] *= scale[keep]
+    ok[rows, cols] = in_range(r[rows, cols])
     spurious[rows, cols] = True
 
 
-def _long_returns(
-    r: np.ndarray,
-    ok: np.ndarray,
-    spurious: np.ndarray,
-    device: DeviceConfig,
-    cfg: SimSensorConfig,
-    rng: np.random.Generator,
-) -> None:
-    """Some valid returns come back longer (multipath), in place (module docstring)."""
-    if cfg.long_return_probability == 0.0:
-        return
-    rows, cols = np.nonzero(rng.random(r.shape) < cfg.long_return_probability)
-    factor = 1.0 + (cfg.long_return_max_factor - 1.0) * (1.0 - rng.random(rows.size))  # (1, F]
-    keep = ok[rows, cols] & ~spurious[rows, cols]
-    rows, cols = rows[keep], cols[keep]
-    r[rows, cols] *= factor[keep]
-    ok[rows, cols] = r[rows, cols] <= device.max_range_m
-    spurious[rows, cols] = True
+def _short_returns(r, ok, spurious, device: DeviceConfig, cfg: SimSensorConfig, rng: np.random.Generator) -> None:
+    """Some valid returns come back at a fraction of their range (dust, mixed pixels, the rim)."""
+    _scaled_returns(r, ok, spurious, cfg.short_return_probability,
+                    lambda n: rng.uniform(cfg.short_return_min_fraction, 1.0, n),
+                    lambda v: v >= device.min_range_m, rng, skip_spurious=False)
+
+
+def _long_returns(r, ok, spurious, device: DeviceConfig, cfg: SimSensorConfig, rng: np.random.Generator) -> None:
+    """Some valid returns come back longer (multipath), by a factor in (1, long_return_max_factor]."""
+    _scaled_returns(r, ok, spurious, cfg.long_return_probability,
+                    lambda n: 1.0 + (cfg.long_return_max_factor - 1.0) * (1.0 - rng.random(n)),
+                    lambda v: v <= device.max_range_m, rng, skip_spurious=True)
 
 
 def _rim_returns(

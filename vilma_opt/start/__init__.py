@@ -15,9 +15,15 @@ started there loses those stretches for good. This stage removes that single poi
 4. :func:`choose_start`: the paper's estimates (faithful and robust) are candidates too; every
    candidate is scored by how well it explains the floor lines and the best one starts the
    refinement;
-5. :func:`lost_stretches`: after a solve, the stretches where the solution no longer explains
-   the floor lines while the start does: the refinement is restarted there
-   (``start.recovery_passes``).
+5. :mod:`.recover`: after a solve, the stretches where the solution no longer explains the
+   floor lines while the start does (:func:`lost_stretches`) are refined again from the
+   start's path, both mirror branches of a rest near a vertical are tried, and what the data
+   do not decide is reported (ambiguous stretches).
+
+:class:`Start` also hands the refinement what the floor lines say beyond the refinement's own
+floor candidates: lines farther than ``refine.max_floor_range_m`` where it has none
+(:meth:`Start.floor_observations`), the "no floor in view" bound (:meth:`Start.blind`) and the
+rests with the floor out of view (:meth:`Start.blind_rests`).
 """
 
 from __future__ import annotations
@@ -36,12 +42,12 @@ from .floorline import COUNT, N_FIELDS, SIGMA, T_MEAN, U0, X_SPAN, FloorLineOpti
 from .rest import RestScanner, classify
 
 __all__ = [
+    "NoStart",
     "Start",
     "StartScanner",
     "StartData",
     "choose_start",
     "lost_stretches",
-    "floor_line_cost",
 ]
 
 _FAR_PRIOR = 2.0  # added cost of taking a farther line of a half for the floor
@@ -203,11 +209,6 @@ def blind_cos_max(lines: FloorLines, device: DeviceConfig, config: StartConfig) 
     return float(max(1.25 * np.percentile(vals, 2), floor)) if vals.size else floor
 
 
-def floor_line_cost(theta: np.ndarray, obs: BranchObservations, cap: float) -> np.ndarray:
-    """(M,) each observation's cost under theta at its instant (:meth:`BranchObservations.cost`)."""
-    return obs.cost(theta, cap)
-
-
 @dataclass(frozen=True, eq=False)
 class Start:
     """The refinement's start and what it was chosen from."""
@@ -292,7 +293,7 @@ class Start:
         if inside.sum() < 4:
             return None
         sub = self.observations.select(inside)
-        cost = floor_line_cost(self.branch.interpolate(sub.t_s), sub, self.cap)
+        cost = sub.cost(self.branch.interpolate(sub.t_s), self.cap)
         return bool(np.mean(cost) < 0.25 * self.cap)
 
     def report(self) -> dict[str, Any]:
@@ -392,7 +393,7 @@ def _turns_offset(theta0: float) -> float:
 def _score(theta: ThetaSeries, obs: BranchObservations, cap: float) -> float:
     if obs.t_s.size == 0:
         return 0.0
-    return float(np.mean(floor_line_cost(theta.interpolate(obs.t_s), obs, cap)))
+    return float(np.mean(obs.cost(theta.interpolate(obs.t_s), cap)))
 
 
 def _start_tilt(lines: FloorLines, device: DeviceConfig) -> float:
@@ -443,8 +444,8 @@ def lost_stretches(
     obs = start.observations
     if start.branch is None or obs.t_s.size == 0:
         return []
-    mine = floor_line_cost(theta.interpolate(obs.t_s), obs, start.cap)
-    ref = floor_line_cost(start.branch.interpolate(obs.t_s), obs, start.cap)
+    mine = obs.cost(theta.interpolate(obs.t_s), start.cap)
+    ref = obs.cost(start.branch.interpolate(obs.t_s), start.cap)
     worse = mine > ref + margin * start.cap
     order = np.argsort(obs.t_s, kind="stable")
     t, bad = obs.t_s[order], worse[order]

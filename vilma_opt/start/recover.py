@@ -37,6 +37,7 @@ _REST_MIN_PROFILES = 20
 _DECISIVE = 4.0  # cost difference (in log-likelihood units) that decides between branches
 _MIRROR_UNSEEN = 0.05  # rad: nearer a vertical, the branches' floor distances differ < 0.3 mm
 _MIRROR_SOLVES = 3  # the longest decidable rests get a refinement on their mirror branch
+_MARGIN_PROFILES = 190  # ~2 s at 95 Hz either side of a rest: the local problem of its branch test
 
 
 @dataclass(frozen=True)
@@ -81,12 +82,12 @@ def splice(theta: ThetaSeries, reference: np.ndarray, lost: list[tuple[float, fl
 
 
 def vertical_rests(theta: ThetaSeries) -> list[tuple[int, int, float]]:
-    """[a, b) profile ranges where theta stands still for at least 20 profiles within
+    """[a, b) profile ranges where theta (nearly) stands still for at least 20 profiles within
     0.004..0.3 rad of a vertical, with that vertical (a multiple of pi)."""
     from ..estimate import true_runs
 
     th = theta.theta_rad
-    still = np.r_[np.abs(np.diff(th)) < 1e-5, False]
+    still = np.r_[np.abs(np.diff(th)) < 2e-4, False]  # 0.02 rad/s: no rest pairs hold it near a vertical
     out = []
     for a, b in true_runs(still):
         if b - a + 1 < _REST_MIN_PROFILES:
@@ -134,15 +135,16 @@ def branch_cost(theta: ThetaSeries, start, t0_s: float, t1_s: float, jerk_scale:
 
 
 def refine_with_recovery(
-    solve: Callable[[ThetaSeries], RefineResult],
+    solve: Callable[..., RefineResult],
     start,
     *,
     passes: int,
     jerk_scale: float,
     jerk_delta: float,
 ) -> tuple[RefineResult, list[dict[str, Any]], list[Ambiguity]]:
-    """``solve(start.theta)``, then the recovery of the module docstring. Returns the result,
-    what each recovery pass did (for the report) and the ambiguous stretches."""
+    """``solve(start.theta)``, then the recovery of the module docstring (``solve(guess, (lo,
+    hi))`` refines profiles [lo, hi) alone). Returns the result, what each recovery pass did
+    (for the report) and the ambiguous stretches."""
     from . import lost_stretches
 
     def lost_of(result: RefineResult) -> list[tuple[float, float]]:
@@ -180,21 +182,34 @@ def refine_with_recovery(
                                        2 * v - level, float("nan")))
     decidable = [r for r in rests if abs(level_of(r[0], r[1]) - r[2]) >= _MIRROR_UNSEEN]
     for a, b, v in sorted(decidable, key=lambda r: r[0] - r[1])[:_MIRROR_SOLVES]:
-        t0, t1 = float(t[max(0, a - 190)]), float(t[min(t.size - 1, b + 190)])  # +- 2 s
-        alt_guess = mirrored(refined.theta, a, b, v)
+        # Both branches refined alike on the rest and ~2 s either side (ends free), scored on
+        # the same floor lines; a global solve only when the mirror wins.
+        lo, hi = max(0, a - _MARGIN_PROFILES), min(t.size, b + _MARGIN_PROFILES)
+        t0, t1 = float(t[lo]), float(t[hi - 1])
         try:
-            alt = solve(alt_guess)
+            here = solve(refined.theta, (lo, hi))
+            alt = solve(mirrored(refined.theta, a, b, v), (lo, hi))
         except InputFileError:
             continue
-        mine = branch_cost(refined.theta, start, t0, t1, jerk_scale, jerk_delta)
+        mine = branch_cost(here.theta, start, t0, t1, jerk_scale, jerk_delta)
         theirs = branch_cost(alt.theta, start, t0, t1, jerk_scale, jerk_delta)
-        level, other = float(np.median(refined.theta.theta_rad[a:b])), float(np.median(alt.theta.theta_rad[a:b]))
-        history.append({"kind": "mirror branch at a vertical", "t_s": [round(float(t[a]), 3), round(float(t[b - 1]), 3)],
-                        "cost": round(mine, 3), "mirror_cost": round(theirs, 3), "kept": bool(theirs < mine)})
+        level = float(np.median(here.theta.theta_rad[a - lo : b - lo]))
+        other = float(np.median(alt.theta.theta_rad[a - lo : b - lo]))
+        entry = {"kind": "mirror branch at a vertical", "t_s": [round(float(t[a]), 3), round(float(t[b - 1]), 3)],
+                 "cost": round(mine, 3), "mirror_cost": round(theirs, 3), "kept": False}
+        history.append(entry)
         if abs(other - level) < 2 * _VERTICAL_REST_MIN:
             continue  # the solve slid back to this branch: the data hold it there
         if theirs < mine:
-            refined, (level, other), (mine, theirs) = alt, (other, level), (theirs, mine)
+            full = np.array(refined.theta.theta_rad)
+            full[lo:hi] = alt.theta.theta_rad
+            try:
+                again = solve(splice(refined.theta, full, [(t0, t1)], blend_s=0.05))
+            except InputFileError:
+                continue
+            entry["kept"] = True
+            refined, other, (mine, theirs) = again, level, (theirs, mine)
+            level = float(np.median(refined.theta.theta_rad[a:b]))
         if theirs - mine < _DECISIVE:
             ambiguous.append(Ambiguity(float(t[a]), float(t[b - 1]), "mirror branch at a vertical", level, other,
                                        theirs - mine))
@@ -213,9 +228,24 @@ def blind_rest_ambiguities(theta: ThetaSeries, start) -> list[Ambiguity]:
     for a, b in true_runs(start.blind_rest_profiles):
         level = float(np.median(theta.theta_rad[a:b]))
         centre = math.pi / 2 + math.pi * math.floor(level / math.pi)
-        edge = centre + (half if level >= centre else -half)
+        edge = centre - half if level >= centre else centre + half  # the band's farther edge
         out.append(Ambiguity(float(t[a]), float(t[b - 1]), "rest with no floor in view", level, edge, 0.0))
     return out
+
+
+def widen_sigma(theta: ThetaSeries, ambiguous: list[Ambiguity]) -> ThetaSeries:
+    """theta with its standard deviation at least what each ambiguous stretch leaves open: the
+    Laplace sigma describes the model's curvature, in which the motion prior stands in for the
+    data there (a mirror branch: half the distance to it; a band: its farther edge over sqrt 3)."""
+    if theta.sigma_rad is None or not ambiguous:
+        return theta
+    sigma = np.array(theta.sigma_rad)
+    for amb in ambiguous:
+        inside = (theta.t_s >= amb.t0_s) & (theta.t_s <= amb.t1_s)
+        spread = abs(amb.alternative_rad - amb.theta_rad)
+        floor = spread / 2 if amb.kind.startswith("mirror") or amb.kind.startswith("start") else spread / math.sqrt(3)
+        sigma[inside] = np.maximum(sigma[inside], floor)
+    return ThetaSeries(t_s=theta.t_s, theta_rad=theta.theta_rad, sigma_rad=sigma)
 
 
 def upright_start_ambiguity(theta: ThetaSeries, start) -> list[Ambiguity]:
