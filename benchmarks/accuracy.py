@@ -4,8 +4,8 @@ A case is one simulated capture (scene, range noise, seed, length). On it run
 
 * the paper's heuristic (:func:`vilma_opt.estimate.estimate_theta`);
 * the CasADi refinement with every loss choice kept, as ``vilma-opt refine`` runs it
-  (:func:`vilma_opt.pipeline.refine_file`): the captures are written to a folder and every
-  variant runs over them as one :mod:`vilma_opt.batch` run on the suite's Dask cluster
+  (:func:`vilma_opt.run.refine_file`): the captures are written to a folder and every
+  variant runs over them as one :mod:`vilma_opt.run.batch` run on the suite's Dask cluster
   (:func:`refine_all`); the metrics are computed from the outputs (``theta.csv``, ``report.json``);
 * the same heuristic with R2 (the down channel's upright floor range) calibrated on the capture
   itself, as a practitioner would: the median down-channel d_m of the first 20 profiles, where
@@ -152,11 +152,11 @@ def refine_config(changes: dict, beams: int):
 
 
 def refine_all(cases: list[Case], captures: list[str], folder: str, client, *, log=None) -> list[dict]:
-    """Every refine variant on every capture, as one ``vilma_opt.batch`` run on ``client``
+    """Every refine variant on every capture, as one ``vilma_opt.run.batch`` run on ``client``
     (``REFINE/<variant>/<case>``, each through ``refine_file``). Returns per case
     ``{variant label: (theta.csv path or None, seconds, status)}``; seconds are the refine's
     floor extraction (scan) and solve, from its report."""
-    from vilma_opt import batch
+    from vilma_opt.run import batch
 
     jobs, labels = [], []
     for k, (label, changes) in enumerate(REFINE_VARIANTS.items()):
@@ -187,9 +187,9 @@ def refine_all(cases: list[Case], captures: list[str], folder: str, client, *, l
 
 
 def refine_task(job):
-    """The batch's task (``vilma_opt.batch.run_capture``), then the cloud file removed: the suite
+    """The batch's task (``vilma_opt.run.batch.run_capture``), then the cloud file removed: the suite
     reconstructs its own cloud from theta, and a full run would keep ~10 GB of them."""
-    from vilma_opt import batch
+    from vilma_opt.run import batch
 
     row = batch.run_capture(job)
     for path in Path(job.out_dir).glob("cloud.*"):

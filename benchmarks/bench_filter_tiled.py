@@ -45,7 +45,7 @@ MOTION = Motion(
     knots=((0.0, 0.0), (0.3, 0.0), (0.6, 6.5), (5.5, 3.5), (5.8, 6.5), (11.5, 3.0)),
     mass_wobble=0.25,
 )
-CHUNK_PROFILES = 512  # vilma_opt.pipeline.CHUNK_PROFILES
+CHUNK_PROFILES = 512  # vilma_opt.run.CHUNK_PROFILES
 SECTION = "## Tiled (out-of-core) outlier removal"
 
 

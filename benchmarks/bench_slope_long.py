@@ -8,7 +8,7 @@ A capture of ``--duration`` seconds is simulated in the stretched hallway
 8 m (``--half-width``: the simulator's heading drift of the paper's size, 0.1 m per 10 m, is a
 random walk that nobody steers back, so it walks the wheel ~1 m sideways in 50 m: in the
 built-in 2.2 m corridor it would scrape the wall), with the floor's texture; then the 1-DoF
-refine and ``--model slope-heading`` on top of it, through :func:`vilma_opt.pipeline.refine_source`
+refine and ``--model slope-heading`` on top of it, through :func:`vilma_opt.run.refine_source`
 (what ``vilma-opt refine`` runs). Paths longer than ``slope.window_m`` + 2 ``window_overlap_m``
 (46 m) are solved in overlapping windows; this measures that the joined solution keeps its
 accuracy over the whole path and that time grows linearly.
@@ -51,7 +51,7 @@ def run(duration_s: float, beams: int, seed: int, half_width_m: float = 4.0, set
     from scenes import long_hallway_toml, steady_pushes
 
     from vilma_opt.config import load_config
-    from vilma_opt.pipeline import refine_source
+    from vilma_opt.run import refine_source
     from vilma_opt.simulate import simulate
     from vilma_opt.slope import reconstruct as reconstruct_slope
 
@@ -74,7 +74,7 @@ def run(duration_s: float, beams: int, seed: int, half_width_m: float = 4.0, set
     t0 = time.perf_counter()
     run2 = refine_source(sim.capture, cfg_slope)
     t_both = time.perf_counter() - t0
-    res = run2.slope
+    res = run2.placement
     truth = sim.theta_floor_truth
     path = sim.motion.path
     s_true = sim.motion.rolling_radius_m * path.rolled_rad

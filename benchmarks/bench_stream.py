@@ -4,7 +4,7 @@ The capture (342,000 profiles x 8534 beams = 2.9 billion beams at 95 Hz for 60 m
 generated chunk by chunk by the analytic corridor of ``tests/analytic.py`` (an endless box
 corridor, a pushed roll with an off-centre mass, 1 mm range noise) and never exists whole, in
 memory or on disk: the pipeline asks the source for profiles [a, b) and the source traces them.
-It runs the real pipeline (:func:`vilma_opt.pipeline.refine_to_folder`: one scan pass, the
+It runs the real pipeline (:func:`vilma_opt.run.refine_to_folder`: one scan pass, the
 paper's estimate, the windowed refinement from spilled floor candidates, one streaming pass of
 reconstruction, the sin(theta) filter and the LAZ writer) in this process, and reports peak
 memory (ru_maxrss, plus a sampler of the resident set per stage), wall time per stage,
@@ -96,7 +96,7 @@ def main() -> None:
 
     from vilma_opt.config import load_config
     from vilma_opt.io.atomic import StagedOutputDir
-    from vilma_opt.pipeline import refine_to_folder
+    from vilma_opt.run import refine_to_folder
 
     src = GeneratedSource(args.minutes, args.beams)
     d = src.device

@@ -10,7 +10,7 @@ the package versions and the date. Everything is seeded (``--seed``): the same s
 same captures, the same synthetic problems and the same subsets. Not part of the test run.
 
 Suites: ``accuracy`` (``benchmarks/accuracy.py``: every theta method on the same simulated
-captures; the refine runs go through ``vilma_opt.batch`` on a local Dask cluster), ``stress``
+captures; the refine runs go through ``vilma_opt.run.batch`` on a local Dask cluster), ``stress``
 (``benchmarks/stress.py``: 200 random captures with real-scanner noise, reported as
 distributions: median, p95, worst, share over 2 mrad; and 30 sloped ones through ``--model
 slope-heading`` too; 40 and 10 with ``--quick``), ``stages`` and
@@ -43,9 +43,9 @@ def log(message: str) -> None:
 
 
 def run_accuracy(args) -> tuple[list, dict | None]:
-    """Simulate the captures, refine them with every variant as one ``vilma_opt.batch`` run, score:
+    """Simulate the captures, refine them with every variant as one ``vilma_opt.run.batch`` run, score:
     all three on one local Dask cluster of ``--jobs`` worker processes."""
-    from vilma_opt.batch import batch_client
+    from vilma_opt.run.cluster import batch_client
 
     cases = accuracy.cases(quick=args.quick, seed=args.seed)
     example = next(i for i, c in enumerate(cases) if c.scene_label == "car park, sloped")

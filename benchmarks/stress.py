@@ -6,7 +6,7 @@
 Each capture is one :func:`vilma_opt.simulate.scenarios.random_scenario` (scene, floor, length,
 resolution, noise and the imperfections real scanners make, start phase, imbalance, friction,
 pushes, stops at any phase including with no floor in view, heading drift), simulated in memory
-and refined as ``vilma-opt refine`` does (:func:`vilma_opt.pipeline.refine_source`, the default
+and refined as ``vilma-opt refine`` does (:func:`vilma_opt.run.refine_source`, the default
 config). Recorded per capture: theta error against the floor-relative truth (RMS, p95, max) of
 the refinement, of its start and of the paper's estimate (faithful, channel minima) and its
 robust variant (5th percentile of the channels), whether refine refused the capture, and the
@@ -56,7 +56,7 @@ def run_case(seed: int, *, slope: bool = False, floor: str = "any") -> dict:
     from vilma_opt.config import ChannelStatistic, InitialPhase, RefineModel
     from vilma_opt.errors import VilmaError
     from vilma_opt.estimate import estimate_from_channels
-    from vilma_opt.pipeline import refine_source
+    from vilma_opt.run import refine_source
     from vilma_opt.simulate import simulate
     from vilma_opt.simulate.scenarios import random_scenario
 
@@ -114,10 +114,10 @@ def run_case(seed: int, *, slope: bool = False, floor: str = "any") -> dict:
                 run_s = refine_source(sim.capture, cfg_s)
                 row["slope_s"] = time.perf_counter() - t0
                 row["slope"] = _errors(run_s.theta.theta_rad, truth)  # what --model slope-heading gives
-                if run_s.slope is None:
-                    row["slope_rejected"] = run_s.slope_rejected  # the 1-DoF result, with a note
+                if run_s.model_note:
+                    row["slope_rejected"] = run_s.model_note  # the 1-DoF result, with a note
                 else:
-                    row["slope_model"] = _errors(run_s.slope.theta.theta_rad, truth)
+                    row["slope_model"] = _errors(run_s.placement.theta.theta_rad, truth)
             except VilmaError as exc:
                 row["slope_refused"] = str(exc)
     except Exception:  # noqa: BLE001 - a benchmark records what broke and goes on

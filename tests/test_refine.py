@@ -200,7 +200,7 @@ def test_too_short_and_floorless_captures_fail(wobbly):
 def test_pipeline_handles_a_start_in_any_orientation():
     """The paper assumes theta(0) = 0; run_refine checks it and detects the phase otherwise."""
     from vilma_opt.config import load_config
-    from vilma_opt.pipeline import run_refine
+    from vilma_opt.run import run_refine
 
     cfg = load_config(None, [f"device.upright_down_channel_distance_m={DEVICE.upright_down_channel_distance_m}",
                              "filter.enabled=false"])

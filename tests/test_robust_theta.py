@@ -2,7 +2,7 @@
 
 On captures with the sporadic short returns real scanners make, the paper's channel minima go
 radians wrong for whole stretches, and a refinement started there lost those stretches. These
-tests run ``vilma-opt refine``'s stages (:func:`vilma_opt.pipeline.refine_source`, the default
+tests run ``vilma-opt refine``'s stages (:func:`vilma_opt.run.refine_source`, the default
 config) on captures with the simulator's default imperfections (short and long returns,
 dropout bursts, rim returns, timing jitter: vilma_opt.simulate.sensor) and check theta against
 the simulator's floor-relative truth. Targets (the issue's): on flat floors RMS <= 2 mrad and
@@ -19,7 +19,7 @@ import pytest
 
 from vilma_opt.config import load_config
 from vilma_opt.model import ThetaSeries
-from vilma_opt.pipeline import refine_source
+from vilma_opt.run import refine_source
 from vilma_opt.simulate import simulate
 
 CARPARK = ("simulate.scene='carpark'", "simulate.floor_relief_scale=0", "simulate.tls.stations=1",
@@ -203,12 +203,13 @@ def test_slope_heading_result_that_loses_the_floor_is_not_used():
     written, and the report says why (a stage that can only work if the one before was right
     checks it)."""
     from vilma_opt.config import RefineModel
+    from vilma_opt.reconstruct import Eq8Placement
     from vilma_opt.simulate.scenarios import random_scenario
 
     cfg = random_scenario(1011, floor="sloped").config()
     cfg = cfg.model_copy(update={"refine": cfg.refine.model_copy(update={"model": RefineModel.SLOPE_HEADING})})
     sim = simulate(cfg.simulate, cfg.device)
     run = refine_source(sim.capture, cfg)
-    assert run.slope is None and "lost the floor lines" in run.slope_rejected
+    assert isinstance(run.placement, Eq8Placement) and "lost the floor lines" in run.model_note
     assert np.array_equal(run.theta.theta_rad, run.refined.theta.theta_rad)
     assert _rms(_err(run.theta.theta_rad, sim)) < 0.02

@@ -184,7 +184,7 @@ def _ramp(slope_rad: float, tilt_sigma: float):
     """The analytic corridor (tests/analytic.py, independent of the simulator) tilted by
     ``slope_rad``: its ceiling is parallel to the floor, only the end walls stand vertical."""
     from tests.analytic import Motion
-    from vilma_opt.pipeline import refine_source
+    from vilma_opt.run import refine_source
 
     dev = small_device(beams=1067)
     motion = Motion(knots=((0.0, 0.0), (0.3, 0.0), (0.8, 5.0), (6.0, 3.0), (6.5, 5.0), (11.0, 2.0)), mass_wobble=0.2)
@@ -214,7 +214,7 @@ def test_without_a_ceiling_the_floor_and_faces_carry_it():
     states of the flat analytic corridor stay near zero, and theta stays within 2x the 1-DoF
     model's error (the documented cost: one quadratic fit across the track per profile, which
     ignores cross curvature, is noisier than the 1-DoF model's two half-profile means)."""
-    from vilma_opt.pipeline import refine_source
+    from vilma_opt.run import refine_source
 
     dev = small_device(beams=601)
     ac = analytic_capture(pushed_motion(), 7.0, device=dev, corridor=Corridor(ceiling_m=60.0), noise_m=0.002)
@@ -246,7 +246,7 @@ def _sim_config(*extra: str) -> VilmaConfig:
 @functools.cache
 def _case(kind: str):
     """(sim, cfg, 1-DoF run, slope-heading result) of a short car-park capture."""
-    from vilma_opt.pipeline import refine_source
+    from vilma_opt.run import refine_source
     from vilma_opt.simulate import simulate
 
     extra = {"sloped": ("simulate.floor_relief_scale=1.0",),
@@ -397,7 +397,7 @@ def test_capture_ending_a_few_profiles_into_a_turn():
     sliver of the scene and is left out of the registration (its pairs once pulled the last
     profiles' theta 29 mrad off, where the 1-DoF model is 0.5 mrad off); the end stays as good
     as the 1-DoF model's."""
-    from vilma_opt.pipeline import refine_source
+    from vilma_opt.run import refine_source
     from vilma_opt.simulate import simulate
 
     cfg = load_config(None, ["simulate.duration_s=10.0", "device.beams_per_profile=1067", "simulate.seed=0",
@@ -524,9 +524,10 @@ def test_reconstruct_with_bad_states_is_one_line(tmp_path, damage):
 def test_streamed_slope_heading_equals_the_in_memory_pipeline(tmp_path, monkeypatch):
     """refine_file (native capture read chunk by chunk, cloud streamed in 50-profile chunks,
     both filters) gives run_refine's in-memory slope-heading theta and cloud."""
-    from vilma_opt import pipeline
+    from vilma_opt.run import cloud as pipeline_cloud
+    from vilma_opt.slope import SlopeHeadingResult
     from vilma_opt.io import read_cloud, read_theta, write_capture
-    from vilma_opt.pipeline import refine_file, run_refine
+    from vilma_opt.run import refine_file, run_refine
 
     dev = small_device(beams=601)
     corridor = Corridor(slope_rad=0.02, start_wall_y_m=-3.0, end_wall_y_m=12.0, half_width_m=1.5)
@@ -535,10 +536,10 @@ def test_streamed_slope_heading_equals_the_in_memory_pipeline(tmp_path, monkeypa
                              "device.beams_per_profile=601", "slope.level_tilt_sigma_rad=0.05",
                              "refine.model='slope-heading'", "output.cloud_formats=['ply']"])
     ref = run_refine(ac.capture, cfg)
-    assert ref.slope is not None
+    assert isinstance(ref.placement, SlopeHeadingResult)
     path = tmp_path / "capture.npz"
     write_capture(path, ac.capture)
-    monkeypatch.setattr(pipeline, "CHUNK_PROFILES", 50)
+    monkeypatch.setattr(pipeline_cloud, "CHUNK_PROFILES", 50)
     report = refine_file(path, tmp_path / "out", cfg)
     np.testing.assert_allclose(read_theta(tmp_path / "out" / "theta.csv").theta_rad, ref.theta.theta_rad, atol=2e-9)
     streamed = read_cloud(tmp_path / "out" / "cloud.ply")

@@ -9,14 +9,14 @@ import zipfile
 import numpy as np
 import pytest
 
-from vilma_opt import pipeline
+from vilma_opt.run import cloud as pipeline_cloud
 from vilma_opt.config import SinScore, load_config
 from vilma_opt.errors import InputFileError
 from vilma_opt.filtering import SinThetaStream, sin_theta_filter
 from vilma_opt.io import read_capture, read_cloud, read_theta, write_capture
 from vilma_opt.io.cloud_stream import CloudStreamWriter
 from vilma_opt.model import Cloud, ThetaSeries
-from vilma_opt.pipeline import refine_file, run_refine, scan_capture
+from vilma_opt.run import refine_file, run_refine, scan_capture
 from vilma_opt.source import MemorySource, open_native_source, open_source
 
 from .analytic import Motion, analytic_capture, small_device
@@ -93,7 +93,7 @@ def test_streamed_refine_equals_the_in_memory_pipeline(tmp_path, npz, rolling, m
     to PLY/LAZ in small chunks) gives the in-memory run_refine's theta and cloud."""
     cfg = load_config(None, [*SETS, f"filter.outlier={str(outlier).lower()}"])
     ref = run_refine(rolling.capture, cfg)
-    monkeypatch.setattr(pipeline, "CHUNK_PROFILES", 50)
+    monkeypatch.setattr(pipeline_cloud, "CHUNK_PROFILES", 50)
     out = tmp_path / "out"
     report = refine_file(npz, out, cfg)
     theta = read_theta(out / "theta.csv")
@@ -114,7 +114,7 @@ def test_results_do_not_depend_on_the_chunk_size(tmp_path, npz, monkeypatch):
     cfg = load_config(None, [*SETS, "filter.outlier=false", "output.cloud_formats=['ply']"])
     clouds = []
     for chunk in (33, 400):
-        monkeypatch.setattr(pipeline, "CHUNK_PROFILES", chunk)
+        monkeypatch.setattr(pipeline_cloud, "CHUNK_PROFILES", chunk)
         refine_file(npz, tmp_path / f"c{chunk}", cfg)
         clouds.append(read_cloud(tmp_path / f"c{chunk}" / "cloud.ply"))
     assert (tmp_path / "c33" / "theta.csv").read_text() == (tmp_path / "c400" / "theta.csv").read_text()

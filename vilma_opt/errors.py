@@ -32,3 +32,7 @@ class DataError(VilmaError):
 
 class OutputError(VilmaError):
     """An output could not be written."""
+
+
+class BatchError(VilmaError):
+    """A batch that cannot start: no captures, an unreachable scheduler, a bad input list."""

@@ -518,3 +518,37 @@ def _slope(
     n = min(b - a, over_points + 1)
     i, j = (a, a + n - 1) if head else (b - n, b - 1)
     return max(0.0, float((theta[j] - theta[i]) / (t[j] - t[i])))
+
+
+def paper_candidates(
+    d_up_m: np.ndarray,
+    d_down_m: np.ndarray,
+    d_robust_m: np.ndarray,
+    zenith_t_s: np.ndarray,
+    device: DeviceConfig,
+    config: EstimateConfig,
+    paper: ThetaEstimate | None,
+    *,
+    source: str = "<memory>",
+) -> dict[str, ThetaSeries]:
+    """The paper's estimate and its robust variant (channel percentiles ``d_robust_m``, (P, 2)),
+    each with the start phase the paper assumes (theta(0) = 0) or detected from the data when
+    that does not hold: the start's candidates (:func:`vilma_opt.start.choose_start`).
+    ``paper`` is the estimate already made with ``config`` (None: it failed)."""
+    out: dict[str, ThetaSeries] = {}
+    variants = [("paper", d_up_m, d_down_m, config)]
+    if config.channel_statistic is ChannelStatistic.MINIMUM:
+        robust_cfg = config.model_copy(update={"channel_statistic": ChannelStatistic.PERCENTILE})
+        variants.append(("paper, robust channels", d_robust_m[:, 0], d_robust_m[:, 1], robust_cfg))
+    for name, d_up, d_down, cfg in variants:
+        for phase in (InitialPhase.ZERO, InitialPhase.DETECT):
+            if name == "paper" and phase is cfg.initial_phase and paper is not None:
+                out[f"{name}, start {phase.value}"] = paper.theta
+                continue
+            try:
+                est = estimate_from_channels(
+                    d_up, d_down, zenith_t_s, device, cfg.model_copy(update={"initial_phase": phase}), source=source)
+            except InputFileError:
+                continue
+            out[f"{name}, start {phase.value}"] = est.theta
+    return out

@@ -1,6 +1,7 @@
 """Pictures of comparisons (matplotlib, Agg backend: no display needed).
 
-Only the CLI imports this module; the library never plots. Every function takes result objects
+Only :mod:`vilma_opt.run` (the commands' folder writers) imports this module; the stages never
+plot. Every function takes result objects
 (and point arrays where a picture needs them), writes one PNG atomically and returns its path.
 """
 
@@ -331,3 +332,12 @@ def plot_slope_heading(path: Path, result) -> Path:
                  f"iterations; horizontal levels {levels}", fontsize=10)
     fig.tight_layout()
     return _save(fig, path)
+
+
+def plot_placement(stage, placement) -> None:
+    """The pictures a model of the motion has beyond refine.png, into ``stage``: slope.png for
+    the slope-heading model (:func:`plot_slope_heading`); none for Eq. 8 under theta."""
+    from .slope import SlopeHeadingResult
+
+    if isinstance(placement, SlopeHeadingResult):
+        plot_slope_heading(stage.path("slope.png"), placement)

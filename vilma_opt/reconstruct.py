@@ -16,6 +16,9 @@ profile (about 8.8 ms at 95 Hz), so the paper's way skews the ends of every prof
 from __future__ import annotations
 
 from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -23,6 +26,62 @@ from .config import DeviceConfig, ReconstructMode
 from .model import Capture, Cloud, ThetaSeries, Trajectory
 
 ProgressFn = Callable[[float, float], None]
+PlaceFn = Callable[[np.ndarray, np.ndarray, np.ndarray, np.ndarray], np.ndarray]
+
+
+class Placement(Protocol):
+    """How a capture's beams become world points: what every model of the motion provides.
+
+    Eq. 8 under theta (:class:`Eq8Placement`) and the slope-heading model
+    (:class:`vilma_opt.slope.SlopeHeadingResult`, :class:`vilma_opt.slope.SlopeHeadingModel`)
+    both satisfy it, so the cloud, the trajectory and the outputs need no fork per model.
+    """
+
+    @property
+    def theta(self) -> ThetaSeries: ...  # the rotation angle at the profiles' instants
+
+    def place_fn(self, chunk: Capture) -> PlaceFn: ...  # world points of one chunk's beams
+
+    def trajectory(self) -> Trajectory: ...  # the sensor poses T_world_sensor at theta's instants
+
+    def extra_outputs(self) -> dict[str, Callable[[Path], None]]: ...  # file name -> writer, the model's own files
+
+    def report_sections(self) -> dict[str, Any]: ...  # the model's own sections of report.json
+
+
+@dataclass(frozen=True, eq=False)
+class Eq8Placement:
+    """The paper's model: Eq. 8 under ``theta``, per point or per profile (``mode``)."""
+
+    theta: ThetaSeries
+    device: DeviceConfig
+    mode: ReconstructMode = ReconstructMode.PER_POINT
+
+    def place_fn(self, chunk: Capture) -> PlaceFn:
+        return _eq8(chunk, self.theta, self.device, self.mode)
+
+    def trajectory(self) -> Trajectory:
+        return trajectory_from_theta(self.theta, self.device)
+
+    def extra_outputs(self) -> dict[str, Callable[[Path], None]]:
+        return {}  # theta.csv and trajectory.tum say it all
+
+    def report_sections(self) -> dict[str, Any]:
+        return {}
+
+
+def place(
+    capture: Capture,
+    placement: Placement,
+    *,
+    first_profile: int = 0,
+    chunk_profiles: int | None = None,
+    progress: ProgressFn | None = None,
+) -> Cloud:
+    """Every valid beam of ``capture`` (or of one chunk of a longer capture whose first profile
+    has index ``first_profile``) in the world frame under ``placement``."""
+    return place_beams(capture, placement.place_fn(capture), first_profile=first_profile,
+                       chunk_profiles=chunk_profiles, progress=progress)
 
 
 def sensor_position_yz(
@@ -54,9 +113,6 @@ def sensor_to_world(
     np.multiply(c, z_m, out=z)
     z += r0 + offset * c
     return out
-
-
-PlaceFn = Callable[[np.ndarray, np.ndarray, np.ndarray, np.ndarray], np.ndarray]
 
 
 def reconstruct(

@@ -15,7 +15,7 @@ from vilma_opt.io import write_capture
 from vilma_opt.io.e57 import _Field, _new_scan, _write_points, _writing, read_e57_capture
 from vilma_opt.io.e57_stream import E57Source, open_e57_source
 from vilma_opt.model import Capture
-from vilma_opt.pipeline import refine_file
+from vilma_opt.run import refine_file
 from vilma_opt.source import MemorySource, NativeSource, open_source
 
 from ..analytic import Motion, analytic_capture, small_device

@@ -59,7 +59,7 @@ def batch_command(
     worker that dies mid-capture has its capture rerun on another. Writes OUT/batch_summary.csv
     and OUT/batch_summary.md, one row per capture. Exit code 2 if any capture failed.
     """
-    from ..batch import STATUS_ERROR, STATUS_SKIPPED, run_batch
+    from ..run.batch import STATUS_ERROR, STATUS_SKIPPED, run_batch
 
     cfg = resolve_config(config, set_)
     state: dict[str, Any] = {"done": 0, "total": 0}

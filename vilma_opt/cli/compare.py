@@ -10,7 +10,6 @@ Three modes, exactly one per call:
 
 from __future__ import annotations
 
-import json
 import math
 from enum import Enum
 from pathlib import Path
@@ -23,13 +22,11 @@ from .common import (
     ConfigOpt,
     OutOpt,
     SetOpt,
-    StageTimer,
     VerboseOpt,
     guarded,
     print_summary,
     progress,
     resolve_config,
-    write_resolved_config,
 )
 
 
@@ -101,66 +98,20 @@ def compare_command(
         _trajectories(trajectory, reference, out, cfg)
 
 
-def _write_json(path: Path, data) -> None:
-    from ..io.atomic import atomic_path
-
-    with atomic_path(path) as tmp:
-        tmp.write_text(json.dumps(data, indent=2, allow_nan=False), encoding="utf-8")
-
-
-def _write_report(stage, report) -> None:
-    from ..io.atomic import atomic_path
-
-    for name, text in (("report.md", report.markdown()), ("report.html", report.html())):
-        with atomic_path(stage.path(name)) as tmp:
-            tmp.write_text(text, encoding="utf-8")
-
-
 def _clouds(cloud_path: Path, reference_path: Path, initial_path: Optional[Path], out: Path, cfg) -> None:
-    from .. import plots
-    from ..compare import compare_clouds, read_transform, to_jsonable
-    from ..compare.report import cloud_report
-    from ..io import read_cloud
-    from ..io.atomic import StagedOutputDir
+    from ..run import compare_cloud_files
 
-    timer = StageTimer()
-    with timer("read"):
-        cloud = read_cloud(cloud_path)
-        reference = read_cloud(reference_path)
-        initial = read_transform(initial_path) if initial_path else None
-    with timer("compare"), progress("comparing") as update:
-        result = compare_clouds(cloud, reference, cfg.compare, initial_transform=initial, progress=update)
-    with StagedOutputDir(out) as stage:
-        with timer("plots"):
-            ref_xyz = result.reference_in_cloud_frame(reference)
-            images = {
-                "overlay": plots.plot_overlay(stage.path("overlay_top.png"), cloud.points_xyz, ref_xyz, result).name,
-                "drift": plots.plot_drift(stage.path("drift.png"), result).name,
-                "histogram": plots.plot_distance_histogram(stage.path("distance_histogram.png"), result).name,
-                "distance_top": plots.plot_distance_top(stage.path("distance_top.png"), cloud.points_xyz, result).name,
-                "pillars": plots.plot_pillars(stage.path("pillars.png"), result).name,
-            }
-        metrics = to_jsonable(result) | {"cloud": str(cloud_path), "reference": str(reference_path), "seconds": timer.seconds}
-        _write_json(stage.path("metrics.json"), metrics)
-        _write_report(stage, cloud_report(result, cloud_name=cloud_path.name, reference_name=reference_path.name, images=images))
-        _write_transform(stage.path("T_reference_cloud.txt"), result.registration.T_reference_cloud)
-        write_resolved_config(stage.path("config.toml"), cfg)
-    _print_cloud_summary(cloud_path, reference_path, out, result, timer)
-
-
-def _write_transform(path: Path, T) -> None:
-    from ..io.atomic import atomic_path
-
-    rows = "\n".join(" ".join(f"{v:.12f}" for v in row) for row in T)
-    with atomic_path(path) as tmp:
-        tmp.write_text(f"# T_reference_cloud (4x4): p_reference = T @ [p_cloud, 1]\n{rows}\n", encoding="utf-8")
+    with progress("comparing") as update:
+        run = compare_cloud_files(cloud_path, reference_path, out, cfg, initial_transform=initial_path,
+                                  progress=update)
+    _print_cloud_summary(cloud_path, reference_path, out, run.result, run.seconds)
 
 
 def _mm(v: float) -> str:
     return "n/a" if v is None or not math.isfinite(v) else f"{1e3 * v:.1f} mm"
 
 
-def _print_cloud_summary(cloud_path, reference_path, out, r, timer) -> None:
+def _print_cloud_summary(cloud_path, reference_path, out, r, seconds: dict) -> None:
     reg = r.registration
     rows = [("points", f"{r.n_cloud:,} cloud, {r.n_reference:,} reference")]
     for b in reg.backends:
@@ -188,34 +139,14 @@ def _print_cloud_summary(cloud_path, reference_path, out, r, timer) -> None:
         rows.append(("face tilt |cloud| / |ref|", f"{ts.cloud_mean_abs_deg:.3f} / {ts.reference_mean_abs_deg:.3f} deg ({ts.n_faces} faces)"))
     sm = r.drift.summary
     rows.append(("drift dx per 10 m / dz range", f"{_mm(sm.dx_per_10m_m)} / {_mm(sm.dz_range_m)}"))
-    rows.append(("time", ", ".join(f"{k} {v:.1f} s" for k, v in {**timer.seconds, **r.timing_s}.items())))
+    rows.append(("time", ", ".join(f"{k} {v:.1f} s" for k, v in {**seconds, **r.timing_s}.items())))
     print_summary(f"compare {cloud_path} against {reference_path} -> {out}", rows)
 
 
-def _names(paths) -> dict:
-    """Labels for two files: their stems, or their folders' names when the stems are equal."""
-    a, b = Path(paths[0]), Path(paths[1])
-    if a.stem != b.stem:
-        return {a.stem: a, b.stem: b}
-    if a.parent.name != b.parent.name:
-        return {a.parent.name: a, b.parent.name: b}
-    return {"A": a, "B": b}
-
-
 def _theta(paths, truth_path: Optional[Path], out: Path, cfg) -> None:
-    from .. import plots
-    from ..compare import compare_theta, to_jsonable
-    from ..compare.report import theta_report
-    from ..io import read_theta
+    from ..run import compare_theta_files
 
-    series = {name: read_theta(p) for name, p in _names(paths).items()}
-    truth = read_theta(truth_path) if truth_path else None
-    result = compare_theta(series, truth, rolling_radius_m=cfg.device.rolling_radius_m, delta_m=cfg.compare.trajectory_delta_m)
-    _publish_series(
-        out, cfg, paths, truth_path, to_jsonable(result),
-        lambda stage: {"theta": plots.plot_theta(stage.path("theta.png"), series, result, truth).name},
-        lambda images: theta_report(result, images=images),
-    )
+    result = compare_theta_files(paths, truth_path, out, cfg)
     rows = []
     if result.difference_rad is not None:
         d = result.difference_rad
@@ -226,32 +157,10 @@ def _theta(paths, truth_path: Optional[Path], out: Path, cfg) -> None:
     print_summary(f"compare theta -> {out}", rows)
 
 
-def _publish_series(out: Path, cfg, paths, truth_path: Optional[Path], metrics: dict, plot, report) -> None:
-    """metrics.json, the plot, the report and config.toml of a theta or trajectory comparison."""
-    from ..io.atomic import StagedOutputDir
-
-    with StagedOutputDir(out) as stage:
-        images = plot(stage)
-        files = {"files": [str(p) for p in paths], "truth": str(truth_path) if truth_path else None}
-        _write_json(stage.path("metrics.json"), metrics | files)
-        _write_report(stage, report(images))
-        write_resolved_config(stage.path("config.toml"), cfg)
-
-
 def _trajectories(paths, truth_path: Optional[Path], out: Path, cfg) -> None:
-    from .. import plots
-    from ..compare import compare_trajectories, to_jsonable
-    from ..compare.report import trajectory_report
-    from ..io import read_trajectory
+    from ..run import compare_trajectory_files
 
-    trajs = {name: read_trajectory(p) for name, p in _names(paths).items()}
-    truth = read_trajectory(truth_path) if truth_path else None
-    result = compare_trajectories(trajs, truth, delta_m=cfg.compare.trajectory_delta_m)
-    _publish_series(
-        out, cfg, paths, truth_path, to_jsonable(result),
-        lambda stage: {"trajectory": plots.plot_trajectories(stage.path("trajectory.png"), trajs, result, truth).name},
-        lambda images: trajectory_report(result, images=images),
-    )
+    result = compare_trajectory_files(paths, truth_path, out, cfg)
     rows = []
     if result.difference_m is not None:
         d = result.difference_m

@@ -28,22 +28,14 @@ def demo_command(
     """Simulate a capture (DIR/capture.npz with its truth) and refine it (DIR/refine/)."""
     import numpy as np
 
-    from ..io import write_capture, write_theta
-    from ..io.atomic import StagedOutputDir
-    from ..pipeline import refine_to_folder
-    from ..simulate import simulate
+    from ..run import demo
 
     overrides = [*(set_ or []), f"simulate.scene={scene!r}", f"simulate.duration_s={duration}",
                  f"device.beams_per_profile={beams}"]
     cfg = resolve_config(config, overrides)
-    with progress("simulating") as update:
-        sim = simulate(cfg.simulate, cfg.device, progress=update)
-    with StagedOutputDir(out) as stage:
-        write_capture(stage.path("capture.npz"), sim.capture)
-        write_theta(stage.path("truth_theta_floor.csv"), sim.theta_floor_truth)
-        write_theta(stage.path("truth_theta.csv"), sim.theta_truth)
-    with StagedOutputDir(out / "refine") as stage, progress("refining") as update:
-        run, written = refine_to_folder(sim.capture, stage, cfg, progress=lambda name, d, t: update(d, t))
+    with progress("simulating and refining") as update:
+        result = demo(out, cfg, progress=lambda name, d, t: update(d, t))
+    sim, run, written = result.simulation, result.run, result.report
 
     truth = sim.theta_floor_truth
 
@@ -65,6 +57,6 @@ def demo_command(
             ("next", f"vilma-opt info {out / 'refine' / 'cloud.laz'}"),
             *([("beyond the paper", f"vilma-opt refine {out / 'capture.npz'} --out {out / 'slope'} --model "
                                     f"slope-heading --set device.beams_per_profile={beams}")]
-              if run.slope is None else []),
+              if cfg.refine.model.value == "theta" else []),
         ],
     )

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 from enum import Enum
 from pathlib import Path
 from typing import Annotated, Optional
@@ -13,13 +12,11 @@ from .common import (
     ConfigOpt,
     OutOpt,
     SetOpt,
-    StageTimer,
     VerboseOpt,
     guarded,
     print_summary,
     progress,
     resolve_config,
-    write_resolved_config,
 )
 
 CaptureArg = Annotated[Path, typer.Argument(help="Capture (.e57 .npz .bag ROS2 folder).")]
@@ -57,10 +54,7 @@ def estimate_command(
     patched, where the floor was not seen) and config.toml.
     """
     from ..config import InitialPhase
-    from ..estimate import estimate_source
-    from ..io import write_theta
-    from ..io.atomic import StagedOutputDir, atomic_path
-    from ..source import open_source
+    from ..run import estimate_file
 
     cfg = resolve_config(config, set_)
     if start is not None:
@@ -71,17 +65,9 @@ def estimate_command(
                 )
             }
         )
-    timer = StageTimer()
-    with timer("read"):
-        src = open_source(capture, cfg)  # native .npz: read chunk by chunk while estimating
-    with timer("estimate"), progress("estimating theta") as update:
-        est = estimate_source(src, cfg.device, cfg.estimate, progress=update)
-    diagnostics = est.diagnostics() | {"capture": str(capture), "seconds": timer.seconds}
-    with StagedOutputDir(out) as stage:
-        write_theta(stage.path("theta.csv"), est.theta)
-        with atomic_path(stage.path("estimate.json")) as tmp:
-            tmp.write_text(json.dumps(diagnostics, indent=2), encoding="utf-8")
-        write_resolved_config(stage.path("config.toml"), cfg)
+    with progress("estimating theta") as update:
+        run = estimate_file(capture, out, cfg, progress=update)
+    est, diagnostics = run.estimate, run.diagnostics
     print_summary(
         f"theta of {capture} -> {out}",
         [
@@ -143,82 +129,23 @@ def reconstruct_command(
     places the points (and the poses) instead of Eq. 8.
     """
     from ..config import ReconstructMode
-    from ..errors import ConfigError, InputFileError
-    from ..io import read_theta, write_trajectory
-    from ..io.atomic import StagedOutputDir, atomic_path
-    from ..pipeline import open_cloud_writers, scratch_dir, stream_cloud
-    from ..reconstruct import trajectory_from_theta
-    from ..source import open_source
+    from ..run import reconstruct_file
 
     cfg = resolve_config(config, set_)
-    if mode is not None:
-        cfg = cfg.model_copy(
-            update={
-                "reconstruct": cfg.reconstruct.model_copy(
-                    update={"mode": ReconstructMode(mode.value)}
-                )
-            }
-        )
     if filter_ is not None:
         cfg = cfg.model_copy(update={"filter": cfg.filter.model_copy(update={"enabled": filter_})})
-    timer = StageTimer()
-    with timer("read"):
-        src = open_source(capture, cfg)  # native .npz: read chunk by chunk below
-        series = read_theta(theta)
-    t0, t1 = src.profile_t_s[0], src.profile_t_s[-1]
-    if series.t_s[-1] < t0 or series.t_s[0] > t1:
-        raise InputFileError(
-            theta,
-            f"theta covers {series.t_s[0]:.3f} .. {series.t_s[-1]:.3f} s but the capture runs "
-            f"{t0:.3f} .. {t1:.3f} s: not the theta of this capture",
-        )
-    slope_model = None
-    if states is not None:
-        from ..slope import read_states_csv
-
-        if mode is not None and mode.value != ReconstructMode.PER_POINT.value:
-            raise ConfigError("--states places every point at its own time: use --mode per-point (or leave it out)")
-        slope_model = read_states_csv(states, series, cfg.device)
-        cfg = cfg.model_copy(update={"reconstruct": cfg.reconstruct.model_copy(
-            update={"mode": ReconstructMode.PER_POINT})})
-    names = [f"cloud.{fmt.value}" for fmt in cfg.output.cloud_formats]
-    with StagedOutputDir(out) as stage:
-        writers = open_cloud_writers(stage, series, cfg)
-        try:
-            with timer("reconstruct"), progress("reconstructing") as update:
-                counts = stream_cloud(
-                    src, series, cfg, writers, work_dir=scratch_dir(stage), mode=cfg.reconstruct.mode,
-                    chunk_profiles=cfg.reconstruct.chunk_profiles, progress=update, slope_model=slope_model,
-                )
-        except BaseException:
-            for w in writers:
-                w.abort()
-            raise
-        n_all, kept = counts["reconstructed"], counts["points"] or 0
-        rows = [("points", f"{n_all:,}"), ("mode", cfg.reconstruct.mode.value
-                                            + (", slope-heading states" if slope_model is not None else ""))]
-        report: dict = {"capture": str(capture), "theta": str(theta), "points": n_all,
-                        "model": "slope-heading" if slope_model is not None else "theta",
-                        **({"states": str(states)} if states is not None else {})}
-        if cfg.filter.enabled:
-            sin_kept = counts["after_sin_filter"]
-            report |= {
-                "sin_theta_kept": sin_kept,
-                "outlier_kept": kept,
-                "kept_fraction": kept / n_all if n_all else 0.0,
-                "outlier_filter": counts["outlier_filter"],
-            }
-            rows += [
-                ("kept by sin(theta) score", f"{sin_kept:,} ({100 * sin_kept / max(n_all, 1):.1f} %)"),
-                ("kept by both filters", f"{kept:,} ({100 * kept / max(n_all, 1):.1f} %)"),
-            ]
-        report["seconds"] = timer.seconds
-        if slope_model is not None:
-            write_trajectory(stage.path("trajectory.tum"), slope_model.trajectory())
-        else:
-            write_trajectory(stage.path("trajectory.tum"), trajectory_from_theta(series, cfg.device))
-        write_resolved_config(stage.path("config.toml"), cfg)
-        with atomic_path(stage.path("reconstruct.json")) as tmp:
-            tmp.write_text(json.dumps(report, indent=2), encoding="utf-8")
-    rows += [("wrote", ", ".join([*names, "trajectory.tum"]))]
+    with progress("reconstructing") as update:
+        run = reconstruct_file(capture, theta, out, cfg, mode=None if mode is None else ReconstructMode(mode.value),
+                               states_path=states, progress=update)
+    report, used = run.report, run.config
+    n_all = report["points"]
+    rows = [("points", f"{n_all:,}"), ("mode", used.reconstruct.mode.value
+                                        + (", slope-heading states" if states is not None else ""))]
+    if used.filter.enabled:
+        sin_kept, kept = report["sin_theta_kept"], report["outlier_kept"]
+        rows += [
+            ("kept by sin(theta) score", f"{sin_kept:,} ({100 * sin_kept / max(n_all, 1):.1f} %)"),
+            ("kept by both filters", f"{kept:,} ({100 * kept / max(n_all, 1):.1f} %)"),
+        ]
+    rows += [("wrote", ", ".join(run.files))]
     print_summary(f"cloud of {capture} -> {out}", rows)

@@ -52,21 +52,12 @@ def refine_command(
     and trajectory.tum holds the full 6-DoF poses.
     """
     from ..io import read_theta
-    from ..pipeline import refine_file
+    from ..run import refine_file
 
     cfg = resolve_config(config, [*(set_ or []), *([f"refine.model={model!r}"] if model else [])])
     start = read_theta(initial) if initial else None
-    def plots(stage, run, report) -> None:
-        from ..plots import plot_refine, plot_slope_heading
-
-        plot_refine(stage.path("refine.png"), run.theta, run.estimate.theta if run.estimate else None, report)
-        if run.slope is not None:
-            plot_slope_heading(stage.path("slope.png"), run.slope)
-
     with progress("refine") as update:
-        report = refine_file(
-            capture, out, cfg, initial=start, progress=lambda name, d, t: update(d, t), extra_outputs=plots
-        )
+        report = refine_file(capture, out, cfg, initial=start, progress=lambda name, d, t: update(d, t), plots=True)
     cap, ref, est, st = report["capture"], report["refine"], report["initial_estimate"], report["start"]
     sigma = ref["theta_sigma_rad"]
     ambiguous = st.get("ambiguous", [])

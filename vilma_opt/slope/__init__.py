@@ -26,7 +26,7 @@ overlapping windows along s, each tied to the previous one's heading, drift and 
 their overlap, so memory and time grow linearly. :func:`reconstruct_slope_heading` and
 :func:`trajectory_slope_heading` turn the result into a cloud (chunk by chunk) and TUM poses;
 ``--model slope-heading`` of ``vilma-opt refine`` runs all of it
-(:func:`vilma_opt.pipeline.refine_source`).
+(:func:`vilma_opt.run.refine_source`).
 
 Assumptions (and where they break): the wheel does not slip; horizontal levels (a ceiling, beam
 soffits) are level in the world (``slope.level_tilt_sigma_rad``; raise it on ramps, where the
@@ -215,7 +215,7 @@ def refine_slope_heading(
     """Solve theta and the slow states of a capture jointly (module docstring).
 
     ``theta``: the 1-DoF refinement's theta (a :class:`ThetaSeries` at the profiles' zenith
-    instants, or a :class:`~vilma_opt.pipeline.ThetaRun`, whose start check is then used).
+    instants, or a :class:`~vilma_opt.run.ThetaRun`, whose start check is then used).
     ``capture_or_source``: the capture (or a chunked source) the theta belongs to; it is read
     once more, chunk by chunk, unless ``data`` (from :func:`collect`) is given.
     ``refine_config``: theta's priors (jerk, start anchor), as the 1-DoF refinement's.

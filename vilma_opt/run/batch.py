@@ -1,4 +1,4 @@
-"""Many captures at once: one :func:`vilma_opt.pipeline.refine_file` per capture, as Dask tasks.
+"""Many captures at once: one :func:`vilma_opt.run.refine_file` per capture, as Dask tasks.
 
 A survey campaign is dozens of captures. :func:`run_batch` finds them (a folder, explicit paths,
 or a text file listing paths), gives each its own output folder ``OUT/<capture stem>``, skips
@@ -42,15 +42,15 @@ import shutil
 import socket
 import time
 import uuid
-from collections.abc import Callable, Iterator, Sequence
-from contextlib import contextmanager
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from . import __version__
-from .config import VilmaConfig, config_to_toml
-from .errors import InputFileError, VilmaError
+from .. import __version__
+from ..config import VilmaConfig, config_to_toml
+from ..errors import BatchError, InputFileError, VilmaError
+from .cluster import available_cores, batch_client
 
 MARKER = "batch.json"
 SUMMARY_CSV = "batch_summary.csv"
@@ -59,7 +59,6 @@ LIST_SUFFIXES = {".txt", ".lst", ".list"}
 STATUS_OK = "ok"
 STATUS_ERROR = "error"
 STATUS_SKIPPED = "skipped (done)"
-DEFAULT_ALLOWED_FAILURES = 2  # worker deaths tolerated per capture: a third death is an error row
 DEFAULT_RETRIES = 1  # reruns after an unexpected exception (not after a VilmaError)
 DEFAULT_NO_WORKERS_TIMEOUT_S = 120.0  # a cluster without any worker this long ends the batch
 
@@ -71,10 +70,6 @@ COLUMNS = (
 )
 
 RowCallback = Callable[[dict[str, Any]], None]
-
-
-class BatchError(VilmaError):
-    """A batch that cannot start: no captures, an unreachable scheduler, a bad input list."""
 
 
 @dataclass(frozen=True)
@@ -127,13 +122,13 @@ def _is_rosbag2_dir(path: Path) -> bool:
 
 
 def _is_capture_file(path: Path) -> bool:
-    from .io import CAPTURE_SUFFIXES
+    from ..io import CAPTURE_SUFFIXES
 
     suffix = path.suffix.lower()
     if suffix not in CAPTURE_SUFFIXES or not path.is_file():
         return False
     if suffix == ".e57":  # an E57 may hold a cloud (a TLS reference beside the captures)
-        from .io import FileKind, guess_kind
+        from ..io import FileKind, guess_kind
 
         try:
             return guess_kind(path) is FileKind.CAPTURE
@@ -191,7 +186,7 @@ def discover_captures(
     file listing captures one per line (``@FILE``, or a file ending in .txt/.lst/.list). Listed
     captures that do not exist are kept: their runs report "file not found" as error rows.
     """
-    from .io import CAPTURE_SUFFIXES
+    from ..io import CAPTURE_SUFFIXES
 
     excluded = [Path(x) for x in exclude]
     found: list[Path] = []
@@ -387,7 +382,7 @@ def _clean_stale(out_dir: Path) -> int:
     if not out_dir.is_dir():
         return 0
     try:  # owner-aware (a live run's staging folder is never touched), where io.atomic has it
-        from .io.atomic import remove_stale
+        from ..io.atomic import remove_stale
     except ImportError:  # older io.atomic: in a batch, the capture's folder is this task's alone
         remove_stale = _remove_leftovers
     return sum(1 for p in remove_stale(out_dir) if p.name.startswith(".staging-"))
@@ -414,10 +409,10 @@ def run_capture(job: Job, *, progress: Callable[[str, float, float], None] | Non
 
     A :class:`VilmaError` (a bad capture, no floor, ...) is the capture's result, an error row;
     anything else propagates, so the scheduler's retries apply. ``progress`` is passed on to
-    :func:`~vilma_opt.pipeline.refine_file` (in the worker process).
+    :func:`~vilma_opt.run.refine_file` (in the worker process).
     """
-    from .io.atomic import atomic_path
-    from .pipeline import refine_file
+    from ..io.atomic import atomic_path
+    from .refine import refine_file
 
     start = time.perf_counter()
     out = Path(job.out_dir)
@@ -453,65 +448,6 @@ def run_capture(job: Job, *, progress: Callable[[str, float, float], None] | Non
         worker=f"{socket.gethostname()}:{os.getpid()}",
     )
     return row
-
-
-# ----------------------------------------------------------------------------- the cluster
-
-
-def available_cores() -> int:
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:  # not Linux
-        return os.cpu_count() or 1
-
-
-@contextmanager
-def batch_client(
-    scheduler: str | None = None,
-    *,
-    workers: int | None = None,
-    allowed_failures: int = DEFAULT_ALLOWED_FAILURES,
-    memory_limit: str | float | None = "auto",
-    log_level: int = logging.CRITICAL,
-) -> Iterator[Any]:
-    """A dask.distributed ``Client``: on the scheduler at ``scheduler``, or on a local cluster.
-
-    The local cluster has ``workers`` single-threaded worker processes (default: one per core),
-    tolerates ``allowed_failures`` worker deaths per task, has no dashboard and closes on exit.
-    An existing cluster is left running; its own ``allowed-failures`` setting applies.
-    ``log_level``: the local cluster's logging (its errors are the rows' messages already).
-    """
-    from distributed import Client, LocalCluster
-
-    if scheduler:
-        try:
-            client = Client(scheduler, timeout="10s", set_as_default=False)
-        except (OSError, TimeoutError, ValueError) as exc:
-            raise BatchError(f"{scheduler}: cannot reach the Dask scheduler ({' '.join(str(exc).split())})") from None
-        try:
-            yield client
-        finally:
-            client.close()
-        return
-    n = max(1, int(workers or available_cores()))
-    cluster = LocalCluster(
-        n_workers=n,
-        threads_per_worker=1,
-        processes=True,
-        dashboard_address=None,
-        silence_logs=log_level,
-        memory_limit=memory_limit,
-        # no dashboard; the scheduler's HTTP server (health, metrics) on a free port, not 8787
-        scheduler_kwargs={"allowed_failures": int(allowed_failures), "dashboard_address": ":0"},
-    )
-    try:
-        client = Client(cluster, set_as_default=False)
-        try:
-            yield client
-        finally:
-            client.close()
-    finally:
-        cluster.close()
 
 
 def run_jobs(

@@ -1,0 +1,139 @@
+"""``vilma-opt compare`` as library calls: a cloud against a TLS reference, two theta series, or
+two trajectories (against a truth when one is given), each to a folder of metrics.json,
+report.md/.html, PNG pictures and config.toml, published only when every step succeeded."""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from ..config import VilmaConfig
+from ..io.atomic import StagedOutputDir, atomic_path
+from ..numerics import ProgressFn
+from .folder import StageTimer, write_resolved_config
+
+
+@dataclass(frozen=True, eq=False)
+class CloudComparisonRun:
+    result: Any  # vilma_opt.compare.Comparison
+    seconds: dict[str, float]  # read, compare, plots
+
+
+def compare_cloud_files(cloud_path: Path, reference_path: Path, out_dir: Path, config: VilmaConfig, *,
+                        initial_transform: Path | None = None, progress: ProgressFn | None = None
+                        ) -> CloudComparisonRun:
+    """Registration, C2C and M3C2 distances, pillar distances and tilts, drift along the path
+    (:func:`vilma_opt.compare.compare_clouds`); also T_reference_cloud.txt."""
+    from .. import plots
+    from ..compare import compare_clouds, read_transform, to_jsonable
+    from ..compare.report import cloud_report
+    from ..io import read_cloud
+
+    timer = StageTimer()
+    with timer("read"):
+        cloud = read_cloud(cloud_path)
+        reference = read_cloud(reference_path)
+        initial = read_transform(initial_transform) if initial_transform else None
+    with timer("compare"):
+        result = compare_clouds(cloud, reference, config.compare, initial_transform=initial, progress=progress)
+    with StagedOutputDir(out_dir) as stage:
+        with timer("plots"):
+            ref_xyz = result.reference_in_cloud_frame(reference)
+            images = {
+                "overlay": plots.plot_overlay(stage.path("overlay_top.png"), cloud.points_xyz, ref_xyz, result).name,
+                "drift": plots.plot_drift(stage.path("drift.png"), result).name,
+                "histogram": plots.plot_distance_histogram(stage.path("distance_histogram.png"), result).name,
+                "distance_top": plots.plot_distance_top(stage.path("distance_top.png"), cloud.points_xyz,
+                                                        result).name,
+                "pillars": plots.plot_pillars(stage.path("pillars.png"), result).name,
+            }
+        metrics = to_jsonable(result) | {"cloud": str(cloud_path), "reference": str(reference_path),
+                                         "seconds": timer.seconds}
+        _write_json(stage.path("metrics.json"), metrics)
+        _write_report(stage, cloud_report(result, cloud_name=cloud_path.name, reference_name=reference_path.name,
+                                          images=images))
+        _write_transform(stage.path("T_reference_cloud.txt"), result.registration.T_reference_cloud)
+        write_resolved_config(stage.path("config.toml"), config)
+    return CloudComparisonRun(result, timer.seconds)
+
+
+def compare_theta_files(paths: tuple[Path, Path], truth_path: Path | None, out_dir: Path, config: VilmaConfig):
+    """Two theta series (e.g. the paper's and the refined), against a truth when given; returns
+    the :class:`~vilma_opt.compare.trajectory.ThetaComparison`."""
+    from .. import plots
+    from ..compare import compare_theta, to_jsonable
+    from ..compare.report import theta_report
+    from ..io import read_theta
+
+    series = {name: read_theta(p) for name, p in series_names(paths).items()}
+    truth = read_theta(truth_path) if truth_path else None
+    result = compare_theta(series, truth, rolling_radius_m=config.device.rolling_radius_m,
+                           delta_m=config.compare.trajectory_delta_m)
+    _publish_series(
+        out_dir, config, paths, truth_path, to_jsonable(result),
+        lambda stage: {"theta": plots.plot_theta(stage.path("theta.png"), series, result, truth).name},
+        lambda images: theta_report(result, images=images),
+    )
+    return result
+
+
+def compare_trajectory_files(paths: tuple[Path, Path], truth_path: Path | None, out_dir: Path,
+                             config: VilmaConfig):
+    """Two TUM trajectories, against a truth when given; returns the
+    :class:`~vilma_opt.compare.trajectory.TrajectoryComparison`."""
+    from .. import plots
+    from ..compare import compare_trajectories, to_jsonable
+    from ..compare.report import trajectory_report
+    from ..io import read_trajectory
+
+    trajs = {name: read_trajectory(p) for name, p in series_names(paths).items()}
+    truth = read_trajectory(truth_path) if truth_path else None
+    result = compare_trajectories(trajs, truth, delta_m=config.compare.trajectory_delta_m)
+    _publish_series(
+        out_dir, config, paths, truth_path, to_jsonable(result),
+        lambda stage: {"trajectory": plots.plot_trajectories(stage.path("trajectory.png"), trajs, result,
+                                                             truth).name},
+        lambda images: trajectory_report(result, images=images),
+    )
+    return result
+
+
+def series_names(paths) -> dict:
+    """Labels for two files: their stems, or their folders' names when the stems are equal."""
+    a, b = Path(paths[0]), Path(paths[1])
+    if a.stem != b.stem:
+        return {a.stem: a, b.stem: b}
+    if a.parent.name != b.parent.name:
+        return {a.parent.name: a, b.parent.name: b}
+    return {"A": a, "B": b}
+
+
+def _publish_series(out: Path, config: VilmaConfig, paths, truth_path: Path | None, metrics: dict,
+                    plot: Callable[[StagedOutputDir], dict], report: Callable[[dict], Any]) -> None:
+    """metrics.json, the plot, the report and config.toml of a theta or trajectory comparison."""
+    with StagedOutputDir(out) as stage:
+        images = plot(stage)
+        files = {"files": [str(p) for p in paths], "truth": str(truth_path) if truth_path else None}
+        _write_json(stage.path("metrics.json"), metrics | files)
+        _write_report(stage, report(images))
+        write_resolved_config(stage.path("config.toml"), config)
+
+
+def _write_json(path: Path, data) -> None:
+    with atomic_path(path) as tmp:
+        tmp.write_text(json.dumps(data, indent=2, allow_nan=False), encoding="utf-8")
+
+
+def _write_report(stage: StagedOutputDir, report) -> None:
+    for name, text in (("report.md", report.markdown()), ("report.html", report.html())):
+        with atomic_path(stage.path(name)) as tmp:
+            tmp.write_text(text, encoding="utf-8")
+
+
+def _write_transform(path: Path, T) -> None:
+    rows = "\n".join(" ".join(f"{v:.12f}" for v in row) for row in T)
+    with atomic_path(path) as tmp:
+        tmp.write_text(f"# T_reference_cloud (4x4): p_reference = T @ [p_cloud, 1]\n{rows}\n", encoding="utf-8")

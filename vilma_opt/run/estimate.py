@@ -1,0 +1,40 @@
+"""``vilma-opt estimate`` as a library call: the paper's theta of a capture, to a folder."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from ..config import VilmaConfig
+from ..estimate import ThetaEstimate, estimate_source
+from ..io import write_theta
+from ..io.atomic import StagedOutputDir, atomic_path
+from ..numerics import ProgressFn
+from ..source import open_source
+from .folder import StageTimer, write_resolved_config
+
+
+@dataclass(frozen=True, eq=False)
+class EstimateRun:
+    estimate: ThetaEstimate
+    diagnostics: dict[str, Any]  # estimate.json
+
+
+def estimate_file(capture: str | Path, out_dir: str | Path, config: VilmaConfig, *,
+                  progress: ProgressFn | None = None) -> EstimateRun:
+    """The paper's estimate (Sec. 3.2) of ``capture``: theta.csv, estimate.json (what was
+    patched, where the floor was not seen) and config.toml in ``out_dir``, published together."""
+    timer = StageTimer()
+    with timer("read"):
+        src = open_source(capture, config)  # native .npz: read chunk by chunk while estimating
+    with timer("estimate"):
+        est = estimate_source(src, config.device, config.estimate, progress=progress)
+    diagnostics = est.diagnostics() | {"capture": str(capture), "seconds": timer.seconds}
+    with StagedOutputDir(out_dir) as stage:
+        write_theta(stage.path("theta.csv"), est.theta)
+        with atomic_path(stage.path("estimate.json")) as tmp:
+            tmp.write_text(json.dumps(diagnostics, indent=2), encoding="utf-8")
+        write_resolved_config(stage.path("config.toml"), config)
+    return EstimateRun(est, diagnostics)

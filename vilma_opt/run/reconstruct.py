@@ -1,0 +1,86 @@
+"""``vilma-opt reconstruct`` as a library call: a capture and its theta (and, optionally, the
+slope-heading states) to a cloud folder."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from ..config import ReconstructMode, VilmaConfig
+from ..errors import ConfigError, InputFileError
+from ..io import read_theta, write_trajectory
+from ..io.atomic import StagedOutputDir, atomic_path
+from ..numerics import ProgressFn
+from ..reconstruct import Eq8Placement, Placement
+from ..source import open_source
+from .cloud import write_cloud_stream
+from .folder import StageTimer, write_resolved_config
+
+
+@dataclass(frozen=True, eq=False)
+class ReconstructRun:
+    config: VilmaConfig  # as used: --states forces per-point placement
+    report: dict[str, Any]  # reconstruct.json
+    files: list[str]
+
+
+def reconstruct_file(
+    capture: str | Path,
+    theta_path: str | Path,
+    out_dir: str | Path,
+    config: VilmaConfig,
+    *,
+    mode: ReconstructMode | None = None,
+    states_path: str | Path | None = None,
+    progress: ProgressFn | None = None,
+) -> ReconstructRun:
+    """Eq. 8 (in ``reconstruct.mode``) and the Sec. 3.3 filters for every beam of ``capture``
+    under the theta of ``theta_path`` (``mode`` overrides the config's), or with ``states_path`` (a ``slope_states.csv``) the
+    slope-heading model, per point. Writes cloud.<format> for every output.cloud_formats,
+    trajectory.tum (the sensor poses at theta's instants), reconstruct.json and config.toml."""
+    if mode is not None:
+        config = config.model_copy(update={"reconstruct": config.reconstruct.model_copy(update={"mode": mode})})
+    timer = StageTimer()
+    with timer("read"):
+        src = open_source(capture, config)  # native .npz: read chunk by chunk below
+        series = read_theta(theta_path)
+    t0, t1 = src.profile_t_s[0], src.profile_t_s[-1]
+    if series.t_s[-1] < t0 or series.t_s[0] > t1:
+        raise InputFileError(
+            theta_path,
+            f"theta covers {series.t_s[0]:.3f} .. {series.t_s[-1]:.3f} s but the capture runs "
+            f"{t0:.3f} .. {t1:.3f} s: not the theta of this capture",
+        )
+    placement: Placement = Eq8Placement(series, config.device, config.reconstruct.mode)
+    if states_path is not None:
+        from ..slope import read_states_csv
+
+        if mode is not None and mode is not ReconstructMode.PER_POINT:
+            raise ConfigError("--states places every point at its own time: use --mode per-point (or leave it out)")
+        placement = read_states_csv(states_path, series, config.device)
+        config = config.model_copy(update={"reconstruct": config.reconstruct.model_copy(
+            update={"mode": ReconstructMode.PER_POINT})})
+    names = [f"cloud.{fmt.value}" for fmt in config.output.cloud_formats]
+    with StagedOutputDir(out_dir) as stage:
+        with timer("reconstruct"):
+            counts = write_cloud_stream(stage, src, placement, config, chunk_profiles=config.reconstruct.chunk_profiles,
+                                        progress=progress)
+        n_all, kept = counts["reconstructed"], counts["points"] or 0
+        report: dict = {"capture": str(capture), "theta": str(theta_path), "points": n_all,
+                        "model": "slope-heading" if states_path is not None else "theta",
+                        **({"states": str(states_path)} if states_path is not None else {})}
+        if config.filter.enabled:
+            report |= {
+                "sin_theta_kept": counts["after_sin_filter"],
+                "outlier_kept": kept,
+                "kept_fraction": kept / n_all if n_all else 0.0,
+                "outlier_filter": counts["outlier_filter"],
+            }
+        report["seconds"] = timer.seconds
+        write_trajectory(stage.path("trajectory.tum"), placement.trajectory())
+        write_resolved_config(stage.path("config.toml"), config)
+        with atomic_path(stage.path("reconstruct.json")) as tmp:
+            tmp.write_text(json.dumps(report, indent=2), encoding="utf-8")
+    return ReconstructRun(config, report, [*names, "trajectory.tum"])

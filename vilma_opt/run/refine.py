@@ -1,0 +1,204 @@
+"""``vilma-opt refine`` as library calls: theta, the cloud and every output of a capture.
+
+``refine_file`` reads a capture and writes a folder; ``refine_to_folder`` streams into a
+staged folder the caller publishes; ``run_refine`` runs the same stages and keeps the cloud in
+memory (for library users and tests). Memory is bounded for any capture length: the beams are
+read in chunks of profiles in two passes only (:mod:`vilma_opt.run.scan`, then
+:mod:`vilma_opt.run.cloud`); between them everything is per profile.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .. import __version__
+from ..config import ReconstructMode, VilmaConfig
+from ..estimate import ThetaEstimate
+from ..filtering import FilteredCloud, filter_cloud
+from ..io import write_theta, write_trajectory
+from ..io.atomic import StagedOutputDir
+from ..model import Capture, Cloud, ThetaSeries
+from ..reconstruct import Placement, place
+from ..refine import RefineResult
+from ..source import CaptureSource, MemorySource, as_source, open_source, usable_beams
+from . import cloud as cloud_pass
+from .cloud import scratch_dir, write_cloud_stream
+from .folder import write_resolved_config
+from .theta import StageProgress, ThetaRun, refine_source
+
+@dataclass(frozen=True, eq=False)
+class RefineRun:
+    """:func:`run_refine`'s result: theta and the cloud, in memory."""
+
+    capture: Capture
+    estimate: ThetaEstimate | None
+    refined: RefineResult
+    cloud: Cloud  # after filtering (all points when filtering is off)
+    filtered: FilteredCloud | None
+    placement: Placement  # Eq. 8 under the refined theta, or the slope-heading model
+    seconds: dict[str, float] = field(default_factory=dict)
+    start_upright: bool = True  # theta(0) = 0 was held (the paper's assumption, checked)
+
+    @property
+    def theta(self) -> ThetaSeries:
+        return self.placement.theta
+
+
+def run_refine(
+    capture: Capture,
+    config: VilmaConfig,
+    *,
+    initial: ThetaSeries | None = None,
+    progress: StageProgress | None = None,
+) -> RefineRun:
+    """Estimate (paper), refine, reconstruct per point and filter one capture, in memory.
+
+    The same stages as :func:`refine_to_folder` (which streams the cloud to files); tests check
+    that both give the same theta and the same cloud.
+    """
+    run = refine_source(capture, config, initial=initial, progress=progress)
+    seconds = dict(run.seconds)
+
+    def stage(name: str):
+        return (lambda done, total: progress(name, done, total)) if progress else None
+
+    t0 = time.perf_counter()
+    cloud = place(usable_beams(capture, config.device), run.placement, chunk_profiles=cloud_pass.CHUNK_PROFILES,
+                  progress=stage("reconstruct"))
+    seconds["reconstruct"] = time.perf_counter() - t0
+    filtered = None
+    if config.filter.enabled:
+        t0 = time.perf_counter()
+        filtered = filter_cloud(cloud, run.theta, config.filter, progress=stage("filter"))
+        cloud = filtered.cloud
+        seconds["filter"] = time.perf_counter() - t0
+    return RefineRun(capture, run.estimate, run.refined, cloud, filtered, run.placement, seconds, run.start_upright)
+
+
+def refine_to_folder(
+    source: CaptureSource | Capture,
+    stage: StagedOutputDir,
+    config: VilmaConfig,
+    *,
+    initial: ThetaSeries | None = None,
+    progress: StageProgress | None = None,
+    read_s: float = 0.0,
+    plots: bool = False,
+) -> tuple[ThetaRun, dict[str, Any]]:
+    """Refine a capture and stream every output into ``stage`` (published by the caller's
+    context manager only if this returns). Returns theta and the report (also report.json).
+
+    ``plots``: also refine.png (speed and theta sigma along the capture) and the model's own
+    pictures (:meth:`~vilma_opt.reconstruct.Placement.extra_outputs`'s PNGs are drawn here).
+    """
+    source = as_source(source)
+    work = scratch_dir(stage)
+    spill = None if isinstance(source, MemorySource) else work
+    run = refine_source(source, config, initial=initial, spill_dir=spill, progress=progress)
+    run.scan.candidates.release()  # theta is solved: free their memory or disk for the cloud pass
+    seconds = {"read": read_s, **run.seconds} if read_s else dict(run.seconds)
+    t0 = time.perf_counter()
+    write_theta(stage.path("theta.csv"), run.theta)
+    if run.estimate is not None:
+        write_theta(stage.path("theta_paper.csv"), run.estimate.theta)
+    write_trajectory(stage.path("trajectory.tum"), run.placement.trajectory())
+    for name, write in run.placement.extra_outputs().items():
+        write(stage.path(name))
+    sigma = run.theta.sigma_rad
+    if sigma is not None:
+        np.savetxt(stage.path("theta_sigma.csv"), np.column_stack([run.theta.t_s, sigma]),
+                   fmt=("%.9f", "%.9f"), delimiter=",", header="t,sigma", comments="")
+    cloud = write_cloud_stream(stage, source, run.placement, config,
+                               progress=(lambda d, t: progress("cloud", d, t)) if progress else None)
+    seconds["cloud"] = time.perf_counter() - t0
+    report = _report(run, config, cloud, seconds)
+    stage.path("report.json").write_text(json.dumps(report, indent=2, default=_json_default) + "\n")
+    write_resolved_config(stage.path("config.toml"), config)
+    shutil.rmtree(work, ignore_errors=True)
+    if plots:
+        _plots(stage, run, report)
+    return run, report
+
+
+def refine_file(
+    capture_path: str | Path,
+    out_dir: str | Path,
+    config: VilmaConfig,
+    *,
+    initial: ThetaSeries | None = None,
+    progress: StageProgress | None = None,
+    plots: bool = False,
+) -> dict[str, Any]:
+    """``vilma-opt refine`` as a library call: read, refine, write all outputs into ``out_dir``.
+
+    Native ``.npz`` captures are read chunk by chunk (any length); other formats are read whole.
+    Outputs are staged and published together only when every stage succeeded (a failed or
+    killed run leaves the folder as it was). Returns the report written to report.json.
+    """
+    with StagedOutputDir(out_dir) as stage:
+        t0 = time.perf_counter()
+        source = open_source(capture_path, config)
+        _, report = refine_to_folder(
+            source, stage, config, initial=initial, progress=progress, read_s=time.perf_counter() - t0, plots=plots,
+        )
+    return report
+
+
+def _plots(stage: StagedOutputDir, run: ThetaRun, report: dict[str, Any]) -> None:
+    from ..plots import plot_placement, plot_refine
+
+    plot_refine(stage.path("refine.png"), run.theta, run.estimate.theta if run.estimate else None, report)
+    plot_placement(stage, run.placement)
+
+
+def _report(run: ThetaRun, config: VilmaConfig, cloud: dict[str, Any], seconds: dict[str, float]) -> dict[str, Any]:
+    scan = run.scan
+    no_returns = scan.valid_per_profile == 0
+    return {
+        "vilma_opt": __version__,
+        "capture": {
+            "source": scan.source,
+            "profiles": scan.n_profiles,
+            "beams": scan.n_beams,
+            "duration_s": scan.duration_s,
+            "valid_points": scan.n_valid,
+            "profiles_without_returns": int(no_returns.sum()),
+        },
+        "initial_estimate": run.estimate.diagnostics() if run.estimate is not None else {"error": run.estimate_error},
+        "start": {
+            "phase": "upright: theta(0) = 0 held" if run.start_upright else "detected from the floor lines",
+            **(run.start.report() if run.start is not None else {}),
+            "recovery": run.recovery,
+            "ambiguous": [a.report() for a in run.ambiguous],
+        },
+        "refine": run.refined.report(config.refine.weak_sigma_rad),
+        "reconstruct": {"mode": ReconstructMode.PER_POINT.value},
+        "cloud": {
+            **cloud,
+            "filtered": bool(config.filter.enabled),
+            "kept_fraction": (cloud["points"] / cloud["reconstructed"]) if cloud.get("reconstructed") else 0.0,
+            "formats": [f.value for f in config.output.cloud_formats],
+        },
+        "floor_candidates": {"count": scan.candidates.n_candidates, "spilled": scan.candidates.spill_dir is not None},
+        "seconds": seconds,
+        "distance_rolled_m": float(
+            config.device.rolling_radius_m * (run.theta.theta_rad[-1] - run.theta.theta_rad[0])
+        ),
+        **run.placement.report_sections(),
+        **({"slope_heading": {"rejected": run.model_note}} if run.model_note else {}),
+    }
+
+
+def _json_default(value: Any) -> Any:
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    raise TypeError(type(value).__name__)

@@ -1,0 +1,144 @@
+"""``vilma-opt simulate`` and ``vilma-opt demo`` as library calls: a simulated capture with its
+ground truth and a TLS reference, to a folder; the demo also refines it."""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .. import __version__
+from ..config import CloudFormat, VilmaConfig
+from ..io import write_capture, write_cloud, write_theta, write_trajectory
+from ..io.atomic import StagedOutputDir, atomic_path
+from ..numerics import ProgressFn
+from .folder import StageTimer, write_resolved_config
+from .refine import refine_to_folder
+from .theta import StageProgress, ThetaRun
+
+CAPTURE_FORMATS = ("npz", "e57")
+
+
+@dataclass(frozen=True, eq=False)
+class SimulationRun:
+    simulation: Any  # vilma_opt.simulate.Simulation
+    seconds: dict[str, float]  # the simulator's stages and the writing
+    files: list[str]
+
+
+def simulate_folder(out_dir: str | Path, config: VilmaConfig, *, capture_formats: Sequence[str] = CAPTURE_FORMATS,
+                    cloud_formats: Sequence[CloudFormat] | None = None,
+                    progress: ProgressFn | None = None) -> SimulationRun:
+    """Simulate ``config.simulate`` and write capture.npz / capture.e57, truth_theta.csv (world
+    theta at each profile's zenith instant), truth_theta_floor.csv (floor-relative theta),
+    truth_theta_full.csv and truth_trajectory.tum (full rate), truth_cloud.*, tls_reference.*
+    with tls_transform.json / .txt (T_tls_world), config.toml and simulation.json. Nothing is
+    published if a step fails."""
+    from ..simulate import simulate
+
+    captures = list(dict.fromkeys(capture_formats))
+    clouds = list(dict.fromkeys(cloud_formats or list(config.simulate.cloud_formats)))
+    sim = simulate(config.simulate, config.device, progress=progress)
+    timer = StageTimer()
+    files = _write_outputs(Path(out_dir), sim, config, captures, clouds, timer)
+    return SimulationRun(sim, {**sim.timing_s, **timer.seconds}, files)
+
+
+@dataclass(frozen=True, eq=False)
+class DemoRun:
+    simulation: Any  # vilma_opt.simulate.Simulation
+    run: ThetaRun
+    report: dict[str, Any]  # refine's report.json
+
+
+def demo(out_dir: str | Path, config: VilmaConfig, *, progress: StageProgress | None = None) -> DemoRun:
+    """Simulate ``config.simulate`` (DIR/capture.npz with its truth) and refine it (DIR/refine/)."""
+    from ..simulate import simulate
+
+    out = Path(out_dir)
+    sim = simulate(config.simulate, config.device, progress=(lambda d, t: progress("simulate", d, t))
+                   if progress else None)
+    with StagedOutputDir(out) as stage:
+        write_capture(stage.path("capture.npz"), sim.capture)
+        write_theta(stage.path("truth_theta_floor.csv"), sim.theta_floor_truth)
+        write_theta(stage.path("truth_theta.csv"), sim.theta_truth)
+    with StagedOutputDir(out / "refine") as stage:
+        run, report = refine_to_folder(sim.capture, stage, config, progress=progress)
+    return DemoRun(sim, run, report)
+
+
+def _write_outputs(
+    out: Path, sim: Any, cfg: Any, captures: list, clouds: list, timer: StageTimer
+) -> list[str]:
+    names: list[str] = []
+
+    def path(name: str) -> Path:
+        names.append(name)
+        return stage.path(name)
+
+    with StagedOutputDir(out) as stage:
+        for fmt in captures:
+            with timer(f"write capture.{fmt}"):
+                write_capture(path(f"capture.{fmt}"), sim.capture)
+        with timer("write truth"):
+            write_theta(path("truth_theta.csv"), sim.theta_truth)
+            write_theta(path("truth_theta_floor.csv"), sim.theta_floor_truth)
+            write_theta(path("truth_theta_full.csv"), sim.theta_truth_full)
+            write_trajectory(path("truth_trajectory.tum"), sim.trajectory)
+        for fmt in clouds:
+            with timer(f"write clouds .{fmt.value}"):
+                write_cloud(path(f"truth_cloud.{fmt.value}"), sim.truth_cloud, cfg.output)
+                write_cloud(path(f"tls_reference.{fmt.value}"), sim.tls_reference, cfg.output)
+        _write_transform(path("tls_transform.txt"), path("tls_transform.json"), sim)
+        write_resolved_config(path("config.toml"), cfg)
+        files = sorted([*names, "simulation.json"])
+        report = _report(sim, cfg, timer, files)
+        with atomic_path(path("simulation.json")) as tmp:
+            tmp.write_text(json.dumps(report, indent=2) + "\n", encoding="utf-8")
+    return files
+
+
+def _write_transform(txt: Path, js: Path, sim: Any) -> None:
+    T = sim.T_tls_world
+    with atomic_path(txt) as tmp:
+        np.savetxt(
+            tmp, T, fmt="%.12f", header="T_tls_world (4x4): p_tls = T_tls_world @ [p_world, 1]"
+        )
+    payload = {
+        "T_tls_world": T.tolist(),
+        "meaning": "p_tls = T_tls_world @ [x, y, z, 1] of a world point; world = the capture's frame",
+        "stations_world_xyz_m": sim.tls_stations_xyz.tolist(),
+    }
+    with atomic_path(js) as tmp:
+        tmp.write_text(json.dumps(payload, indent=2) + "\n", encoding="utf-8")
+
+
+def _report(sim: Any, cfg: Any, timer: StageTimer, files: list[str]) -> dict:
+    cap = sim.capture
+    theta = sim.theta_truth.theta_rad
+    return {
+        "vilma_opt_version": __version__,
+        "scene": sim.scene.name,
+        "scene_source": sim.scene.source,
+        "seed": sim.seed,
+        "duration_s": cfg.simulate.duration_s,
+        "profiles": cap.n_profiles,
+        "beams_per_profile": cap.n_beams,
+        "valid_beams": cap.n_valid,
+        "invalid_fraction": round(cap.invalid_fraction, 6),
+        "mixed_pixels": int(sim.mixed_pixel.sum()),
+        "spurious_returns": int(sim.spurious_return.sum()),
+        "truth_cloud_points": len(sim.truth_cloud),
+        "tls_points": len(sim.tls_reference),
+        "tls_stations": len(sim.tls_stations_xyz),
+        "distance_rolled_m": round(sim.distance_rolled_m, 4),
+        "turns": round(float(theta[-1] - theta[0]) / (2 * 3.141592653589793), 4),
+        "rolling_radius_m": cfg.device.rolling_radius_m,
+        "ptf_floor_distance_m": cfg.device.ptf_floor_distance_m,
+        "timing_s": {k: round(v, 3) for k, v in {**sim.timing_s, **timer.seconds}.items()},
+        "files": files,
+    }
