@@ -14,16 +14,16 @@ import numpy as np
 import pytest
 
 from tests.analytic import analytic_capture, constant_speed, small_device
-from vilma_opt import filtering
 from vilma_opt.config import FilterConfig, OutlierMethod, ReconstructMode
 from vilma_opt.errors import ConfigError, DataError
 from vilma_opt.filtering import (
     TiledOutlierFilter,
-    _ExactMoments,
     knn_distance_stats_kdtree,
     statistical_outlier_filter,
     tiled_statistical_outlier_filter,
 )
+from vilma_opt.filtering import knn as filtering_knn
+from vilma_opt.filtering.moments import ExactMoments
 from vilma_opt.model import Cloud
 from vilma_opt.reconstruct import reconstruct
 
@@ -99,7 +99,7 @@ def _assert_identical(result, reference) -> None:
 
 def test_engines_give_the_same_distances_bit_for_bit(clusters, monkeypatch):
     """open3d (float32 candidates, float64 distances) == scipy (float64 tree), exactly."""
-    monkeypatch.setattr(filtering, "_O3D_MIN_POINTS", 0)  # open3d even for this small cloud
+    monkeypatch.setattr(filtering_knn, "_O3D_MIN_POINTS", 0)  # open3d even for this small cloud
     pts = clusters.points_xyz
     a = knn_distance_stats_kdtree(pts, 50, engine="scipy")
     b = knn_distance_stats_kdtree(pts, 50, engine="open3d")
@@ -108,7 +108,7 @@ def test_engines_give_the_same_distances_bit_for_bit(clusters, monkeypatch):
     res = statistical_outlier_filter(clusters)  # default engine open3d
     _assert_identical(res, _reference(clusters))
     # No spare candidates: every query fails the float32 check and is asked again with 4x more.
-    monkeypatch.setattr(filtering, "_O3D_EXTRA", 0)
+    monkeypatch.setattr(filtering_knn, "_O3D_EXTRA", 0)
     c = knn_distance_stats_kdtree(pts, 50, engine="open3d")
     np.testing.assert_array_equal(a[0], c[0])
     few = knn_distance_stats_kdtree(pts[:60], 50, engine="open3d")  # candidates: all points
@@ -118,21 +118,21 @@ def test_engines_give_the_same_distances_bit_for_bit(clusters, monkeypatch):
 def test_exact_moments_are_exact_and_grouping_free():
     rng = np.random.default_rng(2)
     x = np.exp(rng.normal(-3, 2, 50_001))  # spread over many binary exponents
-    whole = _ExactMoments()
+    whole = ExactMoments()
     whole.add(x)
     exact_sum = sum(Fraction(v) for v in x.tolist())
     assert whole.mean() == float(exact_sum / x.size)  # correctly rounded
     head = [Fraction(v) for v in x[:2000].tolist()]
     head_mean = sum(head) / len(head)
     exact_var = sum((v - head_mean) ** 2 for v in head) / len(head)
-    few = _ExactMoments()
+    few = ExactMoments()
     few.add(x[:2000])
     assert few.std() ** 2 == pytest.approx(float(exact_var), rel=1e-15)
     below, above = Fraction(few.std()), Fraction(np.nextafter(few.std(), np.inf))
     assert below**2 <= exact_var < above**2 or abs(few.std() ** 2 / float(exact_var) - 1) < 3e-16
     assert whole.mean() == pytest.approx(x.mean(), rel=1e-15)
     assert whole.std() == pytest.approx(x.std(), rel=1e-14)
-    parts = _ExactMoments()
+    parts = ExactMoments()
     order = rng.permutation(x.size)
     for chunk in np.array_split(x[order], 17):
         parts.add(chunk)

@@ -322,7 +322,7 @@ class FilterConfig(_Section):
     outlier: bool = Field(True, description="Step 2, statistical outlier removal.")
     outlier_method: OutlierMethod = Field(
         OutlierMethod.PAPER_KDTREE,
-        description="paper-kdtree (exact), paper-grid (approximate, see filtering.py) or open3d.",
+        description="paper-kdtree (exact), paper-grid (approximate, filtering/grid.py) or open3d.",
     )
     outlier_neighbors: int = Field(50, ge=1, le=1000, description="Nearest neighbours (paper: 50).")
     outlier_std_multiplier: float = Field(

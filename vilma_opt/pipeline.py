@@ -44,7 +44,7 @@ from .config import (
 )
 from .errors import ConfigError, InputFileError
 from .estimate import ThetaEstimate, estimate_from_channels
-from .filtering import FilteredCloud, filter_cloud
+from .filtering import FilteredCloud, filter_cloud, outlier_stage
 from .io import write_theta, write_trajectory
 from .io.atomic import StagedOutputDir
 from .io.cloud_stream import CloudStreamWriter
@@ -413,7 +413,7 @@ def stream_cloud(
     fcfg = config.filter
     sin = SinThetaStream(theta, score=fcfg.sin_score, accept_score=fcfg.sin_accept_score) if (
         fcfg.enabled and fcfg.sin_theta) else None
-    outlier = _outlier_stage(fcfg, work_dir)
+    outlier = outlier_stage(fcfg, work_dir)
     counts = {"reconstructed": 0, "after_sin_filter": 0}
     kept = 0
     for a, chunk in iter_chunks(source, chunk_profiles or CHUNK_PROFILES, device=config.device):
@@ -445,54 +445,6 @@ def stream_cloud(
     for w in writers:
         w.close()
     return {**counts, "points": kept, "outlier_filter": stats}
-
-
-class _InMemoryOutlier:
-    """Step two for clouds that fit in memory (collects the survivors, filters them at once)."""
-
-    def __init__(self, config):
-        self.config = config
-        self.parts: list[Cloud] = []
-        self.result = None
-
-    def add(self, cloud: Cloud) -> None:
-        self.parts.append(cloud)
-
-    def finish(self):
-        from .filtering import statistical_outlier_filter
-
-        cloud = Cloud.concatenate(self.parts) if self.parts else None
-        self.parts = []
-        if cloud is None or len(cloud) <= self.config.outlier_neighbors:
-            if cloud is not None:
-                yield cloud
-            return
-        c = self.config
-        self.result = statistical_outlier_filter(
-            cloud, method=c.outlier_method, neighbors=c.outlier_neighbors,
-            std_multiplier=c.outlier_std_multiplier, beam_window=c.grid_beam_window,
-            profile_window=c.grid_profile_window, cross_beams=c.grid_cross_beams,
-        )
-        yield cloud.select(self.result.keep)
-
-    def stats(self) -> dict[str, Any]:
-        if self.result is None:
-            return {}
-        return {"method": self.result.method.value, "threshold_m": self.result.threshold_m,
-                "kept": int(self.result.keep.sum()), "tiled": False}
-
-
-def _outlier_stage(fcfg, work_dir: Path | None):
-    """Step two: tiled and spilled to ``work_dir`` (bounded memory, the same decisions) for the
-    paper's k-d tree rule; the other methods need the whole cloud in memory."""
-    from .config import OutlierMethod
-    from .filtering import TiledOutlierFilter
-
-    if not (fcfg.enabled and fcfg.outlier):
-        return None
-    if work_dir is not None and OutlierMethod(fcfg.outlier_method) is OutlierMethod.PAPER_KDTREE:
-        return TiledOutlierFilter(work_dir, fcfg)
-    return _InMemoryOutlier(fcfg)
 
 
 def scratch_dir(stage: StagedOutputDir) -> Path:
