@@ -12,7 +12,7 @@ is their 134-beam cost times the ratio of the two 30 s runs, stage by stage.
 **Solver.** Synthetic floor observations (two per profile, as the profile halves give them, on a
 flat floor, 0.3 mm height noise, none where the scan plane is within 9 deg of parallel to the
 floor) from an analytic pushed motion with an off-centre mass; the refine's solver
-(:func:`vilma_opt.refine._solve_windowed`, the stage's own private entry to its solver, windows as
+(:func:`vilma_opt.refine.api._solve_windowed`, the stage's own private entry to its solver, windows as
 the stage uses them, one solve from a guess
 30 mrad off) against the peers on the same number of profiles (their input: the truth plus 20
 mrad white noise, with the no-floor gaps of a real capture). A method is not run at the next size
@@ -135,7 +135,7 @@ def solver_methods():
     """label -> fn(tau, obs, guess, raw, device) -> theta (P,)."""
     from vilma_opt.config import RefineConfig
     from vilma_opt.peers import PEERS
-    from vilma_opt.refine import _solve_windowed
+    from vilma_opt.refine.api import _solve_windowed
 
     def refine(changes):
         config = RefineConfig(**changes)

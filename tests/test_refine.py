@@ -16,8 +16,8 @@ from vilma_opt.config import RefineConfig, VilmaConfig
 from vilma_opt.errors import InputFileError
 from vilma_opt.estimate import estimate_theta
 from vilma_opt.model import Capture, ThetaSeries
+from vilma_opt.numerics import Loss
 from vilma_opt.refine import build_problem, refine_theta
-from vilma_opt.refine.problem import Loss
 from vilma_opt.refine.solvers import solve_gauss_newton, solve_reference
 
 from .analytic import Motion, analytic_capture, pushed_motion, small_device

@@ -117,7 +117,7 @@ def test_a_rest_with_no_floor_in_view():
     truth = sim.theta_floor_truth.theta_rad
     t = sim.theta_floor_truth.t_s
     # the rest: from the brake until the next push (the wheel stays where the brake left it)
-    from vilma_opt.estimate import true_runs
+    from vilma_opt.numerics import true_runs
 
     still = np.r_[np.abs(np.diff(truth)) < 1e-9, False]
     a, b = next((a, b) for a, b in true_runs(still) if t[a] <= t_brake + 0.3 < t[b - 1])

@@ -31,7 +31,8 @@ from vilma_opt.slope import (
     trajectory_slope_heading,
 )
 from vilma_opt.slope.kinematics import world_points
-from vilma_opt.slope.problem import Layout, _MonotoneQP, _StepSolver
+from vilma_opt.slope.problem import Layout
+from vilma_opt.slope.solvers import _MonotoneQP, _StepSolver
 
 # ----------------------------------------------------------------------------- kinematics
 
@@ -124,7 +125,7 @@ def test_surface_observations_are_exact_on_the_analytic_corridor():
     data = collect(ac.capture, truth, dev, SlopeConfig())
     assert len(data.floor) > 300 and len(data.ceiling) > 300 and len(data.sweeps) >= 3
     model = SlopeHeadingModel.of(truth, SlowStates.zeros(-2, 10, 0.25, 0.0), dev)
-    from vilma_opt.slope import _surface_heights
+    from vilma_opt.slope.api import _surface_heights
 
     floor_h = _surface_heights(data.floor, model)  # the floor is at z = 0
     ceil_h = _surface_heights(data.ceiling, model)

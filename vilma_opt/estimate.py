@@ -55,7 +55,6 @@ Each profile's theta belongs to its zenith beam's instant (:meth:`Capture.zenith
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
 from dataclasses import dataclass
 from enum import IntEnum
 from typing import Any
@@ -65,8 +64,7 @@ import numpy as np
 from .config import ChannelStatistic, DeviceConfig, EstimateConfig, InitialPhase
 from .errors import InputFileError
 from .model import Capture, ThetaSeries
-
-ProgressFn = Callable[[float, float], None]
+from .numerics import ProgressFn, true_runs
 
 
 class Phase(IntEnum):
@@ -311,13 +309,6 @@ def estimate_from_channels(
         initial_phase=config.initial_phase,
         start_upright=bool(sees_floor[0] and d_down[0] < d_up[0]),
     )
-
-
-def true_runs(mask: np.ndarray) -> list[tuple[int, int]]:
-    """[start, stop) of every run of True."""
-    m = np.concatenate([[False], np.asarray(mask, bool), [False]])
-    edges = np.flatnonzero(np.diff(m.astype(np.int8)))
-    return list(zip(edges[::2].tolist(), edges[1::2].tolist()))
 
 
 def _segments(

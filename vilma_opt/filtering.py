@@ -52,7 +52,7 @@ import shutil
 import tempfile
 import time
 import weakref
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from dataclasses import asdict, dataclass, field
 from fractions import Fraction
 from pathlib import Path
@@ -64,8 +64,7 @@ from ._kernels import sin_score_keep
 from .config import FilterConfig, OutlierMethod, SinScore
 from .errors import ConfigError, DataError
 from .model import Cloud, ThetaSeries
-
-ProgressFn = Callable[[float, float], None]
+from .numerics import ProgressFn
 
 
 @dataclass(frozen=True, eq=False)

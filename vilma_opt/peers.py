@@ -38,7 +38,7 @@ from scipy.linalg import solveh_banded
 
 from .errors import DataError
 from .model import ThetaSeries
-from .refine.problem import third_difference_matrix
+from .numerics import third_difference_matrix
 
 JERK_SCALE_RAD_S3 = 100.0
 ACCEL_SCALE_RAD_S2 = 2.0
@@ -106,7 +106,7 @@ def whittaker_monotone(
 
     Minimises ``sum_i w_i (y_i - z_i)^2 / noise^2 + sum_k (jerk_k(z) / jerk_scale)^2`` with
     ``jerk_k`` the third divided difference at the real instants (rad/s^3, the refinement's own
-    prior, :func:`~vilma_opt.refine.problem.third_difference_matrix`) and ``w_i = 0`` where no
+    prior, :func:`~vilma_opt.numerics.third_difference_matrix`) and ``w_i = 0`` where no
     floor was seen. One banded SPD solve, O(P). ``noise_rad`` defaults to
     :func:`robust_noise_rad` of the samples.
     """

@@ -21,8 +21,7 @@ import numpy as np
 
 from .config import DeviceConfig, ReconstructMode
 from .model import Capture, Cloud, ThetaSeries, Trajectory
-
-ProgressFn = Callable[[float, float], None]
+from .numerics import ProgressFn
 
 
 def sensor_position_yz(

@@ -30,11 +30,11 @@ import numpy as np
 
 from ..config import DeviceConfig
 from ..model import Capture, ThetaSeries
-
+from ..numerics import ArrayRows
 
 
 @dataclass(frozen=True, eq=False)
-class FloorObservations:
+class FloorObservations(ArrayRows):
     """One row per profile half that saw enough floor.
 
     t_s: instant described; a_m, b_m: the coefficients of the height residual above;
@@ -53,15 +53,6 @@ class FloorObservations:
 
     def __len__(self) -> int:
         return int(self.t_s.size)
-
-    def select(self, mask: np.ndarray) -> FloorObservations:
-        return FloorObservations(**{k: getattr(self, k)[mask] for k in self.__dataclass_fields__})
-
-    @staticmethod
-    def concatenate(parts: list[FloorObservations]) -> FloorObservations:
-        return FloorObservations(
-            **{k: np.concatenate([getattr(p, k) for p in parts]) for k in FloorObservations.__dataclass_fields__}
-        )
 
 
 @dataclass(frozen=True)

@@ -24,34 +24,15 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
-from .problem import (
+from ..numerics import (
     Loss,
-    Problem,
+    backtrack,
     banded_to_sparse,
     first_difference_matrix,
     irls_weight,
     newton_weight,
 )
-
-
-def backtrack(evaluate, x: np.ndarray, step: np.ndarray, cost: float, slope: float, *,
-              monotone: int | None = None, halvings: int = 30):
-    """Armijo backtracking along ``step`` from ``x`` (objective ``cost``, directional derivative
-    ``slope``): halve the step until F(x + a step) <= F(x) + 1e-4 a min(slope, 0). With
-    ``monotone`` the first ``monotone`` entries (theta) are made non-decreasing in every trial.
-    ``evaluate(trial)`` returns F or a tuple whose first item is F; returns (trial, what
-    ``evaluate`` returned, accepted)."""
-    alpha = 1.0
-    for _ in range(halvings):
-        trial = x + alpha * step
-        if monotone is not None:
-            trial[:monotone] = np.maximum.accumulate(trial[:monotone])
-        value = evaluate(trial)
-        f = value[0] if isinstance(value, tuple) else value
-        if f <= cost + 1e-4 * alpha * min(slope, 0.0):
-            return trial, value, True
-        alpha *= 0.5
-    return trial, value, False
+from .problem import Problem
 
 
 @dataclass(frozen=True)

@@ -37,6 +37,7 @@ import numpy as np
 
 from ..config import DeviceConfig, SlopeConfig
 from ..model import Capture, ThetaSeries
+from ..numerics import ArrayRows
 from ..source import CaptureSource, as_source, iter_chunks
 
 FLOOR, CEILING = 0, 1
@@ -45,7 +46,7 @@ _MAX_LINE_SLOPE = 0.05  # a horizontal line tilts across the scan only by the ro
 
 
 @dataclass(frozen=True, eq=False)
-class SurfaceObservations:
+class SurfaceObservations(ArrayRows):
     """One row per profile half that showed enough of a floor (kind 0) or ceiling (kind 1) line."""
 
     kind: np.ndarray  # int8
@@ -61,16 +62,9 @@ class SurfaceObservations:
     def __len__(self) -> int:
         return int(self.t_s.size)
 
-    def select(self, mask: np.ndarray) -> SurfaceObservations:
-        return SurfaceObservations(**{k: getattr(self, k)[mask] for k in self.__dataclass_fields__})
-
-    @staticmethod
-    def concatenate(parts: list[SurfaceObservations]) -> SurfaceObservations:
-        if not parts:
-            return _EMPTY_SURFACE
-        return SurfaceObservations(
-            **{k: np.concatenate([getattr(p, k) for p in parts]) for k in SurfaceObservations.__dataclass_fields__}
-        )
+    @classmethod
+    def empty(cls) -> SurfaceObservations:
+        return _EMPTY_SURFACE
 
 
 _EMPTY_SURFACE = SurfaceObservations(

@@ -35,6 +35,7 @@ import numpy as np
 
 from ..config import DeviceConfig, StartConfig
 from ..model import ThetaSeries
+from ..numerics import true_runs
 from ..refine import Blind
 from ..refine.observe import FloorObservations
 from .branch import BLIND, BLIND_REST, BranchObservations, BranchOptions, BranchSolution, solve_branch
@@ -142,7 +143,6 @@ def branch_observations(
         t_s=zenith[p], cos=np.full((p.size, 1), cmax), sigma=np.full((p.size, 1), _BLIND_SIGMA),
         prior=np.zeros((p.size, 1)), kind=np.full(p.size, BLIND, np.int8))]
     # one row per blind rest: the band's whole information about that one angle
-    from ..estimate import true_runs
 
     mids = [(a + b - 1) // 2 for a, b in true_runs(blind & still)]
     if mids:
@@ -424,7 +424,6 @@ def rest_pairs_used(rest: np.ndarray, lines: FloorLines, device: DeviceConfig) -
     out = rest & ~near_pair
     # the ends of a rest are its least certain part (a slow roll looks still where the scene
     # changes only to second order): the motion prior bridges them
-    from ..estimate import true_runs
 
     for a, b in true_runs(out):
         out[a : min(b, a + _REST_TRIM)] = False
@@ -450,7 +449,6 @@ def lost_stretches(
     order = np.argsort(obs.t_s, kind="stable")
     t, bad = obs.t_s[order], worse[order]
     out: list[tuple[float, float]] = []
-    from ..estimate import true_runs
 
     for a, b in true_runs(bad):
         if b - a >= 2 * min_profiles:  # two halves per profile

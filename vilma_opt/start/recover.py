@@ -28,8 +28,8 @@ import numpy as np
 
 from ..errors import InputFileError
 from ..model import ThetaSeries
+from ..numerics import Loss, rho, third_difference_matrix, true_runs
 from ..refine import RefineResult
-from ..refine.problem import Loss, rho, third_difference_matrix
 
 _VERTICAL_REST_MAX = 0.3  # rad from a vertical: a rest this near has a mirror branch
 _VERTICAL_REST_MIN = 0.004  # nearer, the two branches differ by less than 8 mrad
@@ -84,7 +84,6 @@ def splice(theta: ThetaSeries, reference: np.ndarray, lost: list[tuple[float, fl
 def vertical_rests(theta: ThetaSeries) -> list[tuple[int, int, float]]:
     """[a, b) profile ranges where theta (nearly) stands still for at least 20 profiles within
     0.004..0.3 rad of a vertical, with that vertical (a multiple of pi)."""
-    from ..estimate import true_runs
 
     th = theta.theta_rad
     still = np.r_[np.abs(np.diff(th)) < 2e-4, False]  # 0.02 rad/s: no rest pairs hold it near a vertical
@@ -220,7 +219,6 @@ def blind_rest_ambiguities(theta: ThetaSeries, start) -> list[Ambiguity]:
     """Rests with no floor in view: the data bound theta to the band |cos theta| <= cos_max
     about the horizontal, and the value kept is the band's centre combined with the motion
     into and out of the rest (see :func:`vilma_opt.start.blind_rest_sigma`)."""
-    from ..estimate import true_runs
 
     out = []
     t = theta.t_s
