@@ -335,12 +335,10 @@ class _Scorer:
 
     def _cloud_metrics(self, theta, model=None) -> dict[str, float]:
         from vilma_opt.config import ReconstructMode
-        from vilma_opt.reconstruct import reconstruct
+        from vilma_opt.reconstruct import place, reconstruct
 
         if model is not None:
-            from vilma_opt import slope
-
-            cloud = slope.reconstruct(self.sim.capture, model)
+            cloud = place(self.sim.capture, model, chunk_profiles=2048)
         else:
             cloud = reconstruct(self.sim.capture, theta, self.cfg.device, ReconstructMode.PER_POINT)
         d, _ = self.tree.query(cloud.points_xyz[self.subset])

@@ -76,7 +76,7 @@ def run_case(case: Case, log=print) -> list[dict]:
     from vilma_opt.run import refine_source
     from vilma_opt.reconstruct import reconstruct
     from vilma_opt.simulate import simulate
-    from vilma_opt.slope import reconstruct as reconstruct_slope
+    from vilma_opt.reconstruct import place
     from vilma_opt.slope import refine_slope_heading
 
     cfg = load_config(None, case.overrides())
@@ -85,12 +85,13 @@ def run_case(case: Case, log=print) -> list[dict]:
     run = refine_source(sim.capture, cfg)
     t_1dof = run.seconds.get("refine", time.perf_counter() - t0)
     t0 = time.perf_counter()
-    res = refine_slope_heading(sim.capture, run, cfg.device, cfg.slope, refine_config=cfg.refine)
+    res = refine_slope_heading(sim.capture, run.theta, cfg.device, cfg.slope, refine_config=cfg.refine,
+                               start_upright=run.start_upright)
     t_slope = time.perf_counter() - t0
     clouds = {
         ONE_DOF: (run.theta, reconstruct(sim.capture, run.theta, cfg.device, ReconstructMode.PER_POINT), t_1dof,
                   "ok"),
-        SLOPE: (res.theta, reconstruct_slope(sim.capture, res), t_slope, res.status),
+        SLOPE: (res.theta, place(sim.capture, res, chunk_profiles=2048), t_slope, res.status),
         TRUTH: (None, sim.truth_cloud, 0.0, "ok"),
     }
     rows = []

@@ -53,7 +53,7 @@ def run(duration_s: float, beams: int, seed: int, half_width_m: float = 4.0, set
     from vilma_opt.config import load_config
     from vilma_opt.run import refine_source
     from vilma_opt.simulate import simulate
-    from vilma_opt.slope import reconstruct as reconstruct_slope
+    from vilma_opt.reconstruct import place
 
     work = Path(tempfile.mkdtemp(prefix="slope-long-"))
     scene = long_hallway_toml(work / "hallway.toml", 1.0 * duration_s + 10.0, half_width_m=half_width_m)
@@ -110,7 +110,7 @@ def run(duration_s: float, beams: int, seed: int, half_width_m: float = 4.0, set
     from scipy.spatial import cKDTree
 
     tree = cKDTree(sim.truth_cloud.points_xyz)
-    cloud = reconstruct_slope(sim.capture, res)
+    cloud = place(sim.capture, res, chunk_profiles=2048)
     pick = np.random.default_rng(seed).choice(len(cloud), min(50_000, len(cloud)), replace=False)
     d, _ = tree.query(cloud.points_xyz[pick])
     out["cloud_to_truth_median_mm"] = 1e3 * float(np.median(d))

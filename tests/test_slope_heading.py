@@ -20,18 +20,11 @@ import scipy.sparse as sp
 
 from tests.analytic import Corridor, analytic_capture, pushed_motion, small_device
 from vilma_opt.config import SlopeConfig, VilmaConfig, load_config
-from vilma_opt.reconstruct import sensor_to_world
-from vilma_opt.slope import (
-    SlopeHeadingModel,
-    SlowStates,
-    collect,
-    reconstruct,
-    reconstruct_slope_heading,
-    refine_slope_heading,
-    trajectory_slope_heading,
-)
+from vilma_opt.reconstruct import place, sensor_to_world
+from vilma_opt.slope import SlopeHeadingModel, SlowStates, collect, refine_slope_heading
 from vilma_opt.slope.kinematics import world_points
-from vilma_opt.slope.problem import Layout, _MonotoneQP, _StepSolver
+from vilma_opt.slope.problem import Layout
+from vilma_opt.slope.solvers import _MonotoneQP, _StepSolver
 
 # ----------------------------------------------------------------------------- kinematics
 
@@ -100,7 +93,7 @@ def test_model_poses_match_the_simulator():
     truth = motion.trajectory(t)
     assert np.ptp(motion.path.tilt_rad) > 0.02 and np.ptp(motion.path.roll_rad) > 0.01
     model = SlopeHeadingModel.of(motion.theta_series(t, floor_relative=True), _truth_states(motion.path, dev.rolling_radius_m), dev)
-    traj = trajectory_slope_heading(model)
+    traj = model.trajectory()
     np.testing.assert_allclose(traj.positions_xyz, truth.positions_xyz, atol=2e-4)  # 2 cm knots: < 0.2 mm
     dots = np.abs(np.einsum("ij,ij->i", traj.quat_xyzw, truth.quat_xyzw))
     assert np.degrees(2 * np.arccos(np.clip(dots, -1, 1))).max() < 0.01
@@ -124,7 +117,7 @@ def test_surface_observations_are_exact_on_the_analytic_corridor():
     data = collect(ac.capture, truth, dev, SlopeConfig())
     assert len(data.floor) > 300 and len(data.ceiling) > 300 and len(data.sweeps) >= 3
     model = SlopeHeadingModel.of(truth, SlowStates.zeros(-2, 10, 0.25, 0.0), dev)
-    from vilma_opt.slope import _surface_heights
+    from vilma_opt.slope.api import _surface_heights
 
     floor_h = _surface_heights(data.floor, model)  # the floor is at z = 0
     ceil_h = _surface_heights(data.ceiling, model)
@@ -138,8 +131,8 @@ def test_chunked_reconstruction_equals_whole():
     grid = SlowStates.zeros(-2, 10, 0.25, 0.0)
     model = SlopeHeadingModel.of(ac.truth(), grid.with_values(
         np.tile([0.01, -0.005, 0.02, 0.0, 0.0], (grid.n_knots, 1))), dev)
-    whole = reconstruct(ac.capture, model, chunk_profiles=10_000)
-    parts = [reconstruct_slope_heading(ac.capture.select_profiles(slice(a, a + 97)), model, first_profile=a)
+    whole = place(ac.capture, model, chunk_profiles=10_000)
+    parts = [place(ac.capture.select_profiles(slice(a, a + 97)), model, first_profile=a)
              for a in range(0, ac.capture.n_profiles, 97)]
     np.testing.assert_array_equal(np.concatenate([p.points_xyz for p in parts]), whole.points_xyz)
     np.testing.assert_array_equal(np.concatenate([p.profile_index for p in parts]), whole.profile_index)
@@ -191,7 +184,8 @@ def _ramp(slope_rad: float, tilt_sigma: float):
     corridor = Corridor(slope_rad=slope_rad, start_wall_y_m=-3.0, end_wall_y_m=16.0, half_width_m=1.5)
     ac = analytic_capture(motion, 11.0, device=dev, corridor=corridor, noise_m=0.002)
     run = refine_source(ac.capture, VilmaConfig(device=dev))
-    res = refine_slope_heading(ac.capture, run, dev, SlopeConfig(level_tilt_sigma_rad=tilt_sigma))
+    res = refine_slope_heading(ac.capture, run.theta, dev, SlopeConfig(level_tilt_sigma_rad=tilt_sigma),
+                               start_upright=run.start_upright)
     return ac, run, res
 
 
@@ -219,7 +213,7 @@ def test_without_a_ceiling_the_floor_and_faces_carry_it():
     dev = small_device(beams=601)
     ac = analytic_capture(pushed_motion(), 7.0, device=dev, corridor=Corridor(ceiling_m=60.0), noise_m=0.002)
     run = refine_source(ac.capture, VilmaConfig(device=dev))
-    res = refine_slope_heading(ac.capture, run, dev, SlopeConfig())
+    res = refine_slope_heading(ac.capture, run.theta, dev, SlopeConfig(), start_upright=run.start_upright)
     assert res.status == "converged" and len(res.levels_m) == 0
     s = _inside(res, 0.3)
     assert np.max(np.abs(res.state("pitch", s))) < 0.003 and np.max(np.abs(res.state("roll", s))) < 0.002
@@ -254,7 +248,8 @@ def _case(kind: str):
     cfg = _sim_config(*extra)
     sim = simulate(cfg.simulate, cfg.device)
     run = refine_source(sim.capture, cfg)
-    res = refine_slope_heading(sim.capture, run, cfg.device, cfg.slope, refine_config=cfg.refine)
+    res = refine_slope_heading(sim.capture, run.theta, cfg.device, cfg.slope, refine_config=cfg.refine,
+                               start_upright=run.start_upright)
     return sim, cfg, run, res
 
 
@@ -327,9 +322,9 @@ def test_windows_join_like_one_solve():
     """A long path is solved in overlapping windows (bounded memory); on this capture split into
     three, the joined solution equals the one-window solution within a fraction of the targets."""
     sim, cfg, run, res = _case("sloped")
-    windowed = refine_slope_heading(sim.capture, run, cfg.device,
+    windowed = refine_slope_heading(sim.capture, run.theta, cfg.device,
                                     cfg.slope.model_copy(update={"window_m": 5.0, "window_overlap_m": 2.0}),
-                                    refine_config=cfg.refine)
+                                    refine_config=cfg.refine, start_upright=run.start_upright)
     assert windowed.counts["windows"] >= 2
     s = _inside(res)
     for name, bound in (("pitch", 5e-4), ("roll", 2e-4), ("heading", 5e-4), ("lateral", 0.003), ("elevation", 0.002)):
@@ -405,7 +400,8 @@ def test_capture_ending_a_few_profiles_into_a_turn():
                              "simulate.tls.angular_step_deg=5.0"])
     sim = simulate(cfg.simulate, cfg.device)
     run = refine_source(sim.capture, cfg)
-    res = refine_slope_heading(sim.capture, run, cfg.device, cfg.slope, refine_config=cfg.refine)
+    res = refine_slope_heading(sim.capture, run.theta, cfg.device, cfg.slope, refine_config=cfg.refine,
+                               start_upright=run.start_upright)
     assert res.counts["partial_sweeps_left_out"] == 1
     truth = sim.theta_floor_truth
     e_1 = np.abs(run.theta.theta_rad - truth.interpolate(run.theta.t_s))

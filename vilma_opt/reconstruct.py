@@ -24,8 +24,8 @@ import numpy as np
 
 from .config import DeviceConfig, ReconstructMode
 from .model import Capture, Cloud, ThetaSeries, Trajectory
+from .numerics import ProgressFn
 
-ProgressFn = Callable[[float, float], None]
 PlaceFn = Callable[[np.ndarray, np.ndarray, np.ndarray, np.ndarray], np.ndarray]
 
 
@@ -156,7 +156,7 @@ def place_beams(
     """Every valid beam of ``capture`` as a cloud, its world points from
     ``place(x_m, z_m, t_s, rows)``: sensor-frame X and Z, each beam's own time and its row in
     ``capture``. The one loop behind Eq. 8 (:func:`reconstruct`, :func:`reconstruct_chunk`) and
-    the slope-heading model (:func:`vilma_opt.slope.reconstruct_slope_heading`); ``capture``
+    the slope-heading model (:func:`place` under any :class:`Placement`); ``capture``
     may be a chunk of a longer capture whose first profile has index ``first_profile``."""
     n = capture.n_profiles
     step = chunk_profiles or max(n, 1)

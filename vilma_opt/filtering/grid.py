@@ -19,7 +19,8 @@ import numpy as np
 
 from ..errors import DataError
 from ..model import Cloud
-from .knn import ProgressFn, distance_stats, knn_distance_stats_kdtree
+from ..numerics import ProgressFn
+from .knn import distance_stats, knn_distance_stats_kdtree
 
 
 def knn_distance_stats_grid(

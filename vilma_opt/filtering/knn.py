@@ -4,14 +4,10 @@ from), and the mean and std of each point's distances to its nearest others."""
 
 from __future__ import annotations
 
-from collections.abc import Callable
-
 import numpy as np
 
 from ..errors import DataError
-
-ProgressFn = Callable[[float, float], None]
-
+from ..numerics import ProgressFn
 
 _O3D_EXTRA = 4  # candidates beyond the kq needed (at 3 M points 0.05 % of queries then retry)
 _F32_SLACK = 2.0**-21  # |float32 distance - true distance| <= slack * (R + d), R = largest |coord|

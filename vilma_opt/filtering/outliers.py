@@ -34,8 +34,9 @@ import numpy as np
 from ..config import OutlierMethod
 from ..errors import ConfigError, DataError
 from ..model import Cloud
+from ..numerics import ProgressFn
 from .grid import knn_distance_stats_grid
-from .knn import ProgressFn, knn_distance_stats_kdtree
+from .knn import knn_distance_stats_kdtree
 from .moments import ExactMoments
 from .tiled import TiledOutlierFilter
 from .tiles import TiledOutlierStats

@@ -13,7 +13,7 @@ import numpy as np
 
 from ..config import FilterConfig, OutlierMethod
 from ..model import Cloud, ThetaSeries
-from .knn import ProgressFn
+from ..numerics import ProgressFn
 from .outliers import OutlierResult, statistical_outlier_filter
 from .sin_score import sin_theta_filter
 from .tiled import TiledOutlierFilter

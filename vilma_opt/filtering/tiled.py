@@ -17,7 +17,8 @@ import numpy as np
 from ..config import FilterConfig, OutlierMethod
 from ..errors import ConfigError, DataError
 from ..model import Cloud
-from .knn import KnnIndex, ProgressFn, distance_stats
+from ..numerics import ProgressFn
+from .knn import KnnIndex, distance_stats
 from .moments import ExactMoments
 from .tiles import (
     IO_ROWS,

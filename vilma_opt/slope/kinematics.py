@@ -175,6 +175,16 @@ class SlopeHeadingModel:
         return world_points(np.asarray(x_m, float), self.sensor_offset_m + np.asarray(z_m, float), th, st,
                             self.states.along_m(s), self.r0_m)
 
+    def place_fn(self, chunk=None):
+        """The :class:`~vilma_opt.reconstruct.Placement` protocol: every beam at its own time."""
+        return lambda x, z, t, rows: self.points(x, z, t)
+
+    def extra_outputs(self) -> dict:
+        return {}  # the states came from a file; nothing of the model's own to write
+
+    def report_sections(self) -> dict:
+        return {}
+
     def trajectory(self, t_s: np.ndarray | None = None) -> Trajectory:
         """Sensor poses T_world_sensor (TUM convention) at ``t_s`` (default: theta's instants)."""
         from scipy.spatial.transform import Rotation
