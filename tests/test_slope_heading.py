@@ -347,7 +347,7 @@ def test_verticals_come_out_vertical():
         t = np.array([f.tilt_deg for p in feats.pillars for f in p.faces])
         return t[np.isfinite(t)]
 
-    slope_cloud = reconstruct(sim.capture, res).points_xyz[sub]
+    slope_cloud = place(sim.capture, res, chunk_profiles=2048).points_xyz[sub]
     one_dof = reconstruct_1dof(sim.capture, run.theta, cfg.device, ReconstructMode.PER_POINT).points_xyz[sub]
     t_slope, t_1dof = tilts(slope_cloud), tilts(one_dof)
     assert t_slope.size >= 4
@@ -378,7 +378,7 @@ def test_flat_straight_capture_not_worse_than_one_dof():
     assert np.max(np.abs(lateral - np.polyval(np.polyfit(s, lateral, 1), s))) < 0.005
     pick = np.random.default_rng(0).choice(sim.capture.n_valid, 50_000, replace=False)
     ref = sim.truth_cloud.points_xyz[pick]
-    e_slope = _rigid_residuals(reconstruct(sim.capture, res).points_xyz[pick], ref)
+    e_slope = _rigid_residuals(place(sim.capture, res, chunk_profiles=2048).points_xyz[pick], ref)
     e_1dof = _rigid_residuals(
         reconstruct_1dof(sim.capture, run.theta, cfg.device, ReconstructMode.PER_POINT).points_xyz[pick], ref)
     # the flat, straight world is the 1-DoF model's own: it is exact there up to its theta; the
