@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from vilma_opt.config import DeviceConfig
-from vilma_opt.io.e57 import write_e57_capture
+from vilma_opt.io.e57_writer import write_e57_capture
 from vilma_opt.model import Capture
 
 RESULTS = Path(__file__).resolve().parent / "results" / "io_e57.md"

@@ -39,7 +39,7 @@ from cost import synthetic_motion  # noqa: E402
 
 
 class GeneratedSource:
-    """A :class:`vilma_opt.source.CaptureSource` that traces its profiles on request."""
+    """A :class:`vilma_opt.model.CaptureSource` that traces its profiles on request."""
 
     def __init__(self, minutes: float, beams: int, seed: int = 0):
         self.device = small_device(beams)

@@ -1,8 +1,8 @@
 """Interrupted runs: a killed run leaves no corrupt output; the re-run restarts cleanly.
 
 The CLI runs in a subprocess on an analytic capture that takes a few seconds and is killed at
-several moments: SIGKILL early, mid-run and between two renames of the publishing (the internal
-hook VILMA_OPT_TEST_PAUSE_PUBLISH sleeps before each rename); SIGTERM and SIGINT mid-run and
+several moments: SIGKILL early, mid-run and between two renames of the publishing (started
+through tests/_slow_publish.py, which sleeps before each rename); SIGTERM and SIGINT mid-run and
 while publishing. The rule under test (vilma_opt/io/atomic.py): report.json present = the set is
 complete and from one run; a dead run leaves only hidden ``.staging-*`` folders, which the next
 run removes (never a live run's).
@@ -47,13 +47,20 @@ def _env(**extra: str) -> dict[str, str]:
     env = dict(os.environ)
     root = str(Path(vilma_opt.__file__).resolve().parents[1])  # the vilma_opt these tests import
     env["PYTHONPATH"] = os.pathsep.join([root, *filter(None, [env.get("PYTHONPATH")])])
-    env.pop("VILMA_OPT_TEST_PAUSE_PUBLISH", None)
     return env | extra
 
 
-def _start(*args: str, **env: str) -> subprocess.Popen:
+SLOW_PUBLISH = Path(__file__).with_name("_slow_publish.py")
+
+
+def _start(*args: str, pause_publish_s: float | None = None, **env: str) -> subprocess.Popen:
+    """The CLI in a subprocess; with ``pause_publish_s``, each rename of the publishing waits."""
+    if pause_publish_s is None:
+        command = [sys.executable, "-m", "vilma_opt.cli.main", *args]
+    else:
+        command = [sys.executable, str(SLOW_PUBLISH), str(pause_publish_s), *args]
     return subprocess.Popen(
-        [sys.executable, "-m", "vilma_opt.cli.main", *args],
+        command,
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_env(**env),
         # A test runner may ignore SIGINT (jobs started with &); the CLI respects an inherited
         # "ignore", so give the child the default disposition.
@@ -61,8 +68,8 @@ def _start(*args: str, **env: str) -> subprocess.Popen:
     )
 
 
-def _refine(capture: Path, out: Path, **env: str) -> subprocess.Popen:
-    return _start("refine", str(capture), "--out", str(out), *SETS, **env)
+def _refine(capture: Path, out: Path, **kwargs) -> subprocess.Popen:
+    return _start("refine", str(capture), "--out", str(out), *SETS, **kwargs)
 
 
 def _finish(proc: subprocess.Popen, timeout: float = 120) -> tuple[int, str, str]:
@@ -195,7 +202,7 @@ def test_sigkill_early_and_mid_run_keeps_previous_output(tmp_path, captures, bas
 def test_sigkill_while_publishing_never_looks_complete_and_rerun_restarts(tmp_path, captures, baseline):
     out = _copy(baseline, tmp_path / "out")
     old = _inodes(out)
-    proc = _refine(captures["y"], out, VILMA_OPT_TEST_PAUSE_PUBLISH="0.3")
+    proc = _refine(captures["y"], out, pause_publish_s=0.3)
     _wait_for(lambda: any(_inodes(out).get(n) not in (None, i) for n, i in old.items()), proc,
               what="the first rename")
     _kill(proc)
@@ -236,7 +243,7 @@ def test_sigterm_and_sigint_unwind_like_ctrl_c(tmp_path, captures, baseline, sig
 def test_sigterm_while_publishing_completes_the_set_then_exits_143(tmp_path, captures, baseline):
     out = _copy(baseline, tmp_path / "out")
     inodes = {p.name: p.stat().st_ino for p in out.iterdir()}
-    proc = _refine(captures["y"], out, VILMA_OPT_TEST_PAUSE_PUBLISH="0.1")
+    proc = _refine(captures["y"], out, pause_publish_s=0.1)
     _wait_for(lambda: not (out / "report.json").exists(), proc, what="publishing")
     rc, _, stderr = _kill(proc, signal.SIGTERM)
     # The signal is held back during the renames: the new set is complete, then the run stops.

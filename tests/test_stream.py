@@ -13,11 +13,11 @@ from vilma_opt import pipeline
 from vilma_opt.config import SinScore, load_config
 from vilma_opt.errors import InputFileError
 from vilma_opt.filtering import SinThetaStream, sin_theta_filter
-from vilma_opt.io import read_capture, read_cloud, read_theta, write_capture
+from vilma_opt.io import open_source, read_capture, read_cloud, read_theta, write_capture
 from vilma_opt.io.cloud_stream import CloudStreamWriter
-from vilma_opt.model import Cloud, ThetaSeries
+from vilma_opt.io.native import open_native_source
+from vilma_opt.model import Cloud, MemorySource, ThetaSeries
 from vilma_opt.pipeline import refine_file, run_refine, scan_capture
-from vilma_opt.source import MemorySource, open_native_source, open_source
 
 from .analytic import Motion, analytic_capture, small_device
 

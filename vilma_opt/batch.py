@@ -51,6 +51,7 @@ from typing import Any
 from . import __version__
 from .config import VilmaConfig, config_to_toml
 from .errors import InputFileError, VilmaError
+from .io import CAPTURE_SUFFIXES, is_capture_file, is_rosbag2_dir
 
 MARKER = "batch.json"
 SUMMARY_CSV = "batch_summary.csv"
@@ -122,37 +123,17 @@ class BatchResult:
 # ----------------------------------------------------------------------------- discovery
 
 
-def _is_rosbag2_dir(path: Path) -> bool:
-    return path.is_dir() and (path / "metadata.yaml").exists()
-
-
-def _is_capture_file(path: Path) -> bool:
-    from .io import CAPTURE_SUFFIXES
-
-    suffix = path.suffix.lower()
-    if suffix not in CAPTURE_SUFFIXES or not path.is_file():
-        return False
-    if suffix == ".e57":  # an E57 may hold a cloud (a TLS reference beside the captures)
-        from .io import FileKind, guess_kind
-
-        try:
-            return guess_kind(path) is FileKind.CAPTURE
-        except VilmaError:
-            return True  # unreadable: let its run report the problem
-    return True
-
-
 def _scan_folder(folder: Path, recursive: bool, exclude: Sequence[Path]) -> list[Path]:
     found: list[Path] = []
     for entry in sorted(folder.iterdir()):
         if entry.name.startswith(".") or any(_same_or_inside(entry, x) for x in exclude):
             continue
-        if _is_rosbag2_dir(entry):
+        if is_rosbag2_dir(entry):
             found.append(entry)
         elif entry.is_dir():
             if recursive:
                 found.extend(_scan_folder(entry, recursive, exclude))
-        elif _is_capture_file(entry):
+        elif is_capture_file(entry):
             found.append(entry)
     return found
 
@@ -191,8 +172,6 @@ def discover_captures(
     file listing captures one per line (``@FILE``, or a file ending in .txt/.lst/.list). Listed
     captures that do not exist are kept: their runs report "file not found" as error rows.
     """
-    from .io import CAPTURE_SUFFIXES
-
     excluded = [Path(x) for x in exclude]
     found: list[Path] = []
     for item in inputs:
@@ -203,7 +182,7 @@ def discover_captures(
         path = Path(item)
         if not path.exists():
             raise InputFileError(path, "file not found")
-        if _is_rosbag2_dir(path):
+        if is_rosbag2_dir(path):
             found.append(path)
         elif path.is_dir():
             found.extend(_scan_folder(path, recursive, excluded))
@@ -416,7 +395,7 @@ def run_capture(job: Job, *, progress: Callable[[str, float, float], None] | Non
     anything else propagates, so the scheduler's retries apply. ``progress`` is passed on to
     :func:`~vilma_opt.pipeline.refine_file` (in the worker process).
     """
-    from .io.atomic import atomic_path
+    from .io.atomic import write_json
     from .pipeline import refine_file
 
     start = time.perf_counter()
@@ -443,8 +422,7 @@ def run_capture(job: Job, *, progress: Callable[[str, float, float], None] | Non
             "seconds": round(seconds, 3),
             "finished_unix_s": round(time.time(), 3),
         }
-        with atomic_path(out / MARKER) as tmp:
-            tmp.write_text(json.dumps(marker, indent=2) + "\n", encoding="utf-8")
+        write_json(out / MARKER, marker)
         row = _row(job, STATUS_OK, **summarize_report(report))
     row.update(
         seconds=round(time.perf_counter() - start, 3),

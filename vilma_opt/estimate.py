@@ -64,7 +64,7 @@ import numpy as np
 
 from .config import ChannelStatistic, DeviceConfig, EstimateConfig, InitialPhase
 from .errors import InputFileError
-from .model import Capture, ThetaSeries
+from .model import Capture, ThetaSeries, as_source, iter_chunks, usable_beams
 
 ProgressFn = Callable[[float, float], None]
 
@@ -197,8 +197,6 @@ def estimate_theta(
         raise InputFileError(
             capture.source, f"{capture.n_profiles} profiles; theta needs at least 3"
         )
-    from .source import usable_beams
-
     capture = usable_beams(capture, device)
     config = config or EstimateConfig()
     d_up, d_down = channel_distances(capture, device, percentile=channel_percentile(config))
@@ -217,10 +215,8 @@ def estimate_source(
     chunk_profiles: int = 512,
     progress: ProgressFn | None = None,
 ) -> ThetaEstimate:
-    """:func:`estimate_theta` of a :class:`~vilma_opt.source.CaptureSource` read chunk by chunk
+    """:func:`estimate_theta` of a :class:`~vilma_opt.model.CaptureSource` read chunk by chunk
     (any capture length: only the per-profile channel distances are kept)."""
-    from .source import as_source, iter_chunks
-
     source = as_source(source)
     config = config or EstimateConfig()
     n = source.n_profiles

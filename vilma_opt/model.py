@@ -14,17 +14,23 @@ Frames and conventions (the same in every reader and writer):
   belongs to the instant it describes, not to the profile's start.
 * **theta**: cumulative radians, 0 when the zenith points straight up, growing while rolling
   forwards.
+
+Captures are read as a stream of profile chunks (:class:`CaptureSource`, :func:`iter_chunks`):
+how the pipeline reads its input in bounded memory.
 """
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
 
 import numpy as np
 
 from .errors import DataError
+
+if TYPE_CHECKING:  # annotations only: the data model does not depend on the configuration
+    from .config import DeviceConfig
 
 
 def _frozen(array: Any, dtype: Any, name: str, ndim: int) -> np.ndarray:
@@ -175,6 +181,94 @@ class Capture:
             source=self.source,
             meta=self.meta,
         )
+
+
+@runtime_checkable
+class CaptureSource(Protocol):
+    """A capture read as consecutive chunks of profiles: the pipeline's input in bounded memory.
+
+    An hour at full Faro resolution is ~342,000 profiles x 8534 beams = 2.9 billion beams, some
+    50 GB as a :class:`Capture` grid, which does not fit in RAM. The pipeline therefore never
+    needs the whole grid: every stage that touches beams (the paper's channel distances, floor
+    candidates, reconstruction) runs over consecutive chunks of profiles, and only per-profile
+    quantities (times, theta, floor observations) are held for the whole capture.
+
+    A source is what those stages read: its per-profile times in memory, and its beams chunk by
+    chunk. Sources:
+
+    - :class:`MemorySource`: a capture already in memory (E57 and bag files are read whole);
+    - :class:`~vilma_opt.io.native.NativeSource`: the native ``.npz`` (stored uncompressed) read
+      member by member at file offsets, so a capture of any length is read chunk by chunk
+      straight from the file;
+    - :class:`~vilma_opt.io.e57_stream.E57Source`: a large structured E57 scan;
+    - anything else with the same attributes (the streaming benchmark generates its capture
+      chunk by chunk and never holds it whole).
+    """
+
+    source: str
+    n_profiles: int
+    n_beams: int
+    profile_t_s: np.ndarray  # (P,) float64, strictly increasing
+
+    def chunk(self, start: int, stop: int) -> Capture:
+        """Profiles [start, stop) as a capture (their times are the source's)."""
+        ...
+
+
+class MemorySource:
+    """A :class:`Capture` in memory, seen as a source."""
+
+    def __init__(self, capture: Capture):
+        self.capture = capture
+        self.source = capture.source
+        self.n_profiles = capture.n_profiles
+        self.n_beams = capture.n_beams
+        self.profile_t_s = capture.profile_t_s
+
+    def chunk(self, start: int, stop: int) -> Capture:
+        if start == 0 and stop >= self.n_profiles:
+            return self.capture
+        return self.capture.select_profiles(slice(start, stop))
+
+
+def usable_beams(chunk: Capture, device: DeviceConfig) -> Capture:
+    """``chunk`` with returns outside the device's range limits marked invalid.
+
+    A return nearer than ``device.min_range_m`` or farther than ``max_range_m`` is not one the
+    scanner can measure (a glitch, or a placeholder such as 1e9); the bag reader applies the
+    same limits from the messages. Every pipeline stage sees the beams through this.
+    """
+    with np.errstate(invalid="ignore"):
+        outside = chunk.valid & (
+            (chunk.range_m < device.min_range_m) | (chunk.range_m > device.max_range_m)
+        )
+    if not outside.any():
+        return chunk
+    return Capture(
+        profile_t_s=chunk.profile_t_s, angle_rad=chunk.angle_rad, range_m=chunk.range_m,
+        intensity=chunk.intensity, valid=chunk.valid & ~outside, point_dt_s=chunk.point_dt_s,
+        source=chunk.source, meta=chunk.meta,
+    )
+
+
+def as_source(capture: Capture | CaptureSource) -> CaptureSource:
+    return MemorySource(capture) if isinstance(capture, Capture) else capture
+
+
+def iter_chunks(
+    source: CaptureSource,
+    chunk_profiles: int,
+    start: int = 0,
+    stop: int | None = None,
+    *,
+    device: DeviceConfig | None = None,
+) -> Iterator[tuple[int, Capture]]:
+    """(first profile, chunk) over profiles [start, stop) in chunks of ``chunk_profiles``;
+    with ``device``, through :func:`usable_beams`."""
+    stop = source.n_profiles if stop is None else min(stop, source.n_profiles)
+    for a in range(start, stop, chunk_profiles):
+        chunk = source.chunk(a, min(a + chunk_profiles, stop))
+        yield a, chunk if device is None else usable_beams(chunk, device)
 
 
 @dataclass(frozen=True, eq=False)

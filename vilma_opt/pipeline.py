@@ -7,7 +7,7 @@ beam's own time) and the Sec. 3.3 filters. Library code: no printing; progress t
 callback, timings in the result.
 
 Memory is bounded for any capture length: the beams are read in chunks of profiles
-(:mod:`vilma_opt.source`) in two passes only --
+(:class:`~vilma_opt.model.CaptureSource`) in two passes only --
 
 1. :func:`scan_capture`: per-profile channel distances and zenith instants (the paper's
    estimate), floor lines and profile changes (the start) and the floor candidates (the
@@ -21,7 +21,6 @@ and keeps the cloud in memory (for library users and tests).
 
 from __future__ import annotations
 
-import json
 import shutil
 import time
 from collections.abc import Callable
@@ -45,14 +44,22 @@ from .config import (
 from .errors import ConfigError, InputFileError
 from .estimate import ThetaEstimate, estimate_from_channels
 from .filtering import FilteredCloud, filter_cloud
-from .io import write_theta, write_trajectory
-from .io.atomic import StagedOutputDir
+from .io import open_source, write_theta, write_trajectory
+from .io.atomic import StagedOutputDir, write_json
 from .io.cloud_stream import CloudStreamWriter
-from .model import Capture, Cloud, ThetaSeries
+from .model import (
+    Capture,
+    CaptureSource,
+    Cloud,
+    MemorySource,
+    ThetaSeries,
+    as_source,
+    iter_chunks,
+    usable_beams,
+)
 from .reconstruct import reconstruct, trajectory_from_theta
 from .refine import RefineResult, Rests, backwards_error, observe_options, refine_from_candidates
 from .refine.observe import CandidateStore, FloorObservations, beam_steps, floor_candidates
-from .source import CaptureSource, MemorySource, as_source, iter_chunks, open_source, usable_beams
 from .start import NoStart, Start, StartData, StartScanner, choose_start, lost_stretches
 from .start.recover import blind_rest_ambiguities, refine_with_recovery, upright_start_ambiguity, widen_sigma
 
@@ -576,7 +583,7 @@ def refine_to_folder(
         report["slope_heading"] = run.slope.report()
     elif run.slope_rejected:
         report["slope_heading"] = {"rejected": run.slope_rejected}
-    stage.path("report.json").write_text(json.dumps(report, indent=2, default=_json_default) + "\n")
+    write_json(stage.path("report.json"), report, default=_json_default)
     stage.path("config.toml").write_text(config_to_toml(config))
     shutil.rmtree(work, ignore_errors=True)
     if extra_outputs is not None:

@@ -4,14 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from .model import Capture, Cloud
-from .source import CaptureSource
+from .model import Capture, CaptureSource, Cloud, as_source, iter_chunks
 
 
 def describe_capture(capture: Capture | CaptureSource, chunk_profiles: int = 2048) -> list[tuple[str, str]]:
     """Rows describing a capture, read chunk by chunk (a source of any length)."""
-    from .source import as_source, iter_chunks
-
     src = as_source(capture)
     lo, hi, n_valid, last_dt = np.inf, -np.inf, 0, 0.0
     for _, chunk in iter_chunks(src, chunk_profiles):

@@ -13,14 +13,8 @@ from pye57 import libe57
 
 from vilma_opt.config import DeviceConfig, InputConfig
 from vilma_opt.errors import InputFileError
-from vilma_opt.io.e57 import (
-    e57_holds_cloud,
-    read_e57_capture,
-    read_e57_cloud,
-    split_profiles,
-    write_e57_capture,
-    write_e57_cloud,
-)
+from vilma_opt.io.e57 import e57_holds_cloud, read_e57_capture, read_e57_cloud, split_profiles
+from vilma_opt.io.e57_writer import write_e57_capture, write_e57_cloud
 from vilma_opt.model import Capture, Cloud
 
 DEVICE = DeviceConfig()

@@ -8,15 +8,16 @@ import numpy as np
 import pytest
 from pye57 import libe57
 
-import vilma_opt.source as source_module
+import vilma_opt.io as io_module
 from vilma_opt.config import load_config
 from vilma_opt.errors import InputFileError
-from vilma_opt.io import write_capture
-from vilma_opt.io.e57 import _Field, _new_scan, _write_points, _writing, read_e57_capture
+from vilma_opt.io import open_source, write_capture
+from vilma_opt.io.e57 import read_e57_capture
 from vilma_opt.io.e57_stream import E57Source, open_e57_source
-from vilma_opt.model import Capture
+from vilma_opt.io.e57_writer import PointField, add_scan, create_e57, write_points
+from vilma_opt.io.native import NativeSource
+from vilma_opt.model import Capture, MemorySource
 from vilma_opt.pipeline import refine_file
-from vilma_opt.source import MemorySource, NativeSource, open_source
 
 from ..analytic import Motion, analytic_capture, small_device
 from ..conftest import make_grid_capture
@@ -53,12 +54,17 @@ def _write_custom(path, capture: Capture, *, order=None, timestamps=True, drop_i
     cells = np.arange(n_p * n_b) if order is None else np.asarray(order)
     if drop_invalid:
         cells = cells[capture.valid.ravel()[cells]]
-    fields = [_Field("cartesianX", "double"), _Field("cartesianY", "double"),
-              _Field("cartesianZ", "double"), _Field("cartesianInvalidState", "int", 0, 2),
-              _Field("rowIndex", "int", 0, n_b - 1), _Field("columnIndex", "int", 0, n_p - 1),
-              _Field("intensity", "single", 0.0, 1.0)]
+    fields = [
+        PointField("cartesianX", "double"),
+        PointField("cartesianY", "double"),
+        PointField("cartesianZ", "double"),
+        PointField("cartesianInvalidState", "int", 0, 2),
+        PointField("rowIndex", "int", 0, n_b - 1),
+        PointField("columnIndex", "int", 0, n_p - 1),
+        PointField("intensity", "single", 0.0, 1.0),
+    ]
     if timestamps:
-        fields.append(_Field("timeStamp", "double"))
+        fields.append(PointField("timeStamp", "double"))
     angle, rng_m = capture.angle_rad.ravel(), capture.range_m.ravel()
     valid, dt = capture.valid.ravel(), capture.point_dt_s.ravel()
 
@@ -79,14 +85,14 @@ def _write_custom(path, capture: Capture, *, order=None, timestamps=True, drop_i
         if timestamps:
             out["timeStamp"][:] = capture.profile_t_s[profile] + dt[c].astype(np.float64)
 
-    with _writing(path) as imf:
-        scan, points = _new_scan(imf, "custom", "test", fields)
+    with create_e57(path) as imf:
+        scan, points = add_scan(imf, "custom", "test", fields)
         bounds = libe57.StructureNode(imf)
         for key, value in (("row", n_b - 1), ("column", n_p - 1), ("return", 0)):
             bounds.set(f"{key}Minimum", libe57.IntegerNode(imf, 0))
             bounds.set(f"{key}Maximum", libe57.IntegerNode(imf, int(value)))
         scan.set("indexBounds", bounds)
-        _write_points(imf, points, fields, cells.size, fill)
+        write_points(imf, points, fields, cells.size, fill)
 
 
 def _assert_same(chunk: Capture, whole: Capture, a: int, b: int) -> None:
@@ -137,9 +143,10 @@ def test_writer_output_of_grid_capture(tmp_path):
 
 def test_profile_spanning_libe57_buffers(tmp_path, monkeypatch):
     """Profiles cut across libE57 read buffers, and sparse profiles with missing stamps."""
-    from vilma_opt.io import e57
+    from vilma_opt.io import e57_format, e57_writer
 
-    monkeypatch.setattr(e57, "CHUNK_POINTS", 97)  # not a multiple of the 48 beams
+    for module in (e57_format, e57_writer):  # read and written in buffers of 97 points
+        monkeypatch.setattr(module, "CHUNK_POINTS", 97)  # not a multiple of the 48 beams
     path = tmp_path / "grid.e57"
     _write_custom(path, _grid_with_nan_angles(), drop_invalid=True)
     assert isinstance(_check_source(path, sizes=(1, 4, 64)), E57Source)
@@ -241,9 +248,9 @@ def _other_tool_scans() -> dict[str, dict]:
 
 @pytest.mark.parametrize("name", list(_other_tool_scans()))
 def test_other_tools_files_stream_identically(tmp_path, monkeypatch, name):
-    from vilma_opt.io import e57
+    from vilma_opt.io import e57_format
 
-    monkeypatch.setattr(e57, "CHUNK_POINTS", 40)  # profiles across read buffers
+    monkeypatch.setattr(e57_format, "CHUNK_POINTS", 40)  # profiles across read buffers
     path = tmp_path / f"{name}.e57"
     write_raw_e57(path, [_other_tool_scans()[name]])
     assert isinstance(_check_source(path, sizes=(1, 3, 64)), E57Source)
@@ -284,7 +291,7 @@ def test_open_source_streams_large_e57_and_refine_matches_npz(tmp_path, rolling,
     e57_path = tmp_path / "rolling.e57"
     write_capture(e57_path, rolling)
     assert isinstance(open_source(e57_path, CONFIG), MemorySource)  # small: read whole
-    monkeypatch.setattr(source_module, "E57_STREAM_MIN_POINTS", 1000)
+    monkeypatch.setattr(io_module, "E57_STREAM_MIN_POINTS", 1000)
     assert isinstance(open_source(e57_path, CONFIG), E57Source)
     npz_path = tmp_path / "rolling.npz"
     write_capture(npz_path, read_e57_capture(e57_path, CONFIG.device, CONFIG.input))

@@ -258,16 +258,16 @@ def test_theta_csv_reads_sigma_column(tmp_path):
 def test_failed_write_leaves_nothing(tmp_path, monkeypatch, cloud):
     import vilma_opt.io.las as las_mod
 
-    original = las_mod._las_intensity
+    original = las_mod.las_intensity
 
     def boom(values):
         raise RuntimeError("disk full")
 
-    monkeypatch.setattr(las_mod, "_las_intensity", boom)
+    monkeypatch.setattr(las_mod, "las_intensity", boom)
     with pytest.raises(RuntimeError):
         write_cloud(tmp_path / "c.laz", cloud)
     assert list(tmp_path.iterdir()) == []
-    monkeypatch.setattr(las_mod, "_las_intensity", original)
+    monkeypatch.setattr(las_mod, "las_intensity", original)
 
 
 def test_unwritable_formats(tmp_path, cloud, grid_capture):

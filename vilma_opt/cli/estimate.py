@@ -58,9 +58,8 @@ def estimate_command(
     """
     from ..config import InitialPhase
     from ..estimate import estimate_source
-    from ..io import write_theta
+    from ..io import open_source, write_theta
     from ..io.atomic import StagedOutputDir, atomic_path
-    from ..source import open_source
 
     cfg = resolve_config(config, set_)
     if start is not None:
@@ -144,11 +143,10 @@ def reconstruct_command(
     """
     from ..config import ReconstructMode
     from ..errors import ConfigError, InputFileError
-    from ..io import read_theta, write_trajectory
+    from ..io import open_source, read_theta, write_trajectory
     from ..io.atomic import StagedOutputDir, atomic_path
     from ..pipeline import open_cloud_writers, scratch_dir, stream_cloud
     from ..reconstruct import trajectory_from_theta
-    from ..source import open_source
 
     cfg = resolve_config(config, set_)
     if mode is not None:

@@ -24,8 +24,7 @@ def info_command(
     verbose: VerboseOpt = False,
 ) -> None:
     """Describe a capture (profiles, duration, rate, beams, field of view, invalid share) or a cloud."""
-    from ..io import FileKind, guess_kind, read_cloud
-    from ..source import open_source
+    from ..io import FileKind, guess_kind, open_source, read_cloud
     from ..summary import describe_capture, describe_cloud
 
     cfg = resolve_config(config, set_)

@@ -121,7 +121,7 @@ def _write_outputs(
     out: Path, sim: Any, cfg: Any, captures: list, clouds: list, timer: StageTimer
 ) -> list[str]:
     from ..io import write_capture, write_cloud, write_theta, write_trajectory
-    from ..io.atomic import StagedOutputDir, atomic_path
+    from ..io.atomic import StagedOutputDir, atomic_path, write_json
 
     names: list[str] = []
 
@@ -146,13 +146,14 @@ def _write_outputs(
         write_resolved_config(path("config.toml"), cfg)
         files = sorted([*names, "simulation.json"])
         report = _report(sim, cfg, timer, files)
-        with atomic_path(path("simulation.json")) as tmp:
-            tmp.write_text(json.dumps(report, indent=2) + "\n", encoding="utf-8")
+        write_json(path("simulation.json"), report)
     return files
 
 
 def _write_transform(txt: Path, js: Path, sim: Any, atomic_path: Any) -> None:
     import numpy as np
+
+    from ..io.atomic import write_json
 
     T = sim.T_tls_world
     with atomic_path(txt) as tmp:
@@ -164,8 +165,7 @@ def _write_transform(txt: Path, js: Path, sim: Any, atomic_path: Any) -> None:
         "meaning": "p_tls = T_tls_world @ [x, y, z, 1] of a world point; world = the capture's frame",
         "stations_world_xyz_m": sim.tls_stations_xyz.tolist(),
     }
-    with atomic_path(js) as tmp:
-        tmp.write_text(json.dumps(payload, indent=2) + "\n", encoding="utf-8")
+    write_json(js, payload)
 
 
 def _report(sim: Any, cfg: Any, timer: StageTimer, files: list[str]) -> dict:

@@ -5,6 +5,10 @@ Captures (2D profiles in the sensor frame): E57 (``.e57``), ROS1/ROS2 bags with
 format (``.npz``, see :mod:`vilma_opt.io.native`).
 Clouds (world frame): LAS/LAZ, PLY, E57, PCD, XYZ. Trajectories: TUM. theta series: CSV.
 
+The format of a file is chosen here, from one table of suffixes (:data:`FORMATS`), and nowhere
+else. :func:`open_source` opens a capture as a :class:`~vilma_opt.model.CaptureSource`: native
+files and large E57 captures chunk by chunk, others read whole.
+
 Every reader raises :class:`~vilma_opt.errors.InputFileError` naming the file and the problem;
 every writer writes atomically (see :mod:`vilma_opt.io.atomic`).
 """
@@ -15,11 +19,8 @@ from enum import Enum
 from pathlib import Path
 
 from ..config import InputConfig, OutputConfig, VilmaConfig
-from ..errors import InputFileError, OutputError
-from ..model import Capture, Cloud, ThetaSeries, Trajectory
-
-CAPTURE_SUFFIXES = {".e57", ".npz", ".bag", ".db3", ".mcap"}
-CLOUD_SUFFIXES = {".las", ".laz", ".ply", ".e57", ".pcd", ".xyz", ".txt", ".pts"}
+from ..errors import InputFileError, OutputError, VilmaError
+from ..model import Capture, CaptureSource, Cloud, MemorySource, ThetaSeries, Trajectory
 
 
 class FileKind(str, Enum):
@@ -27,7 +28,52 @@ class FileKind(str, Enum):
     CLOUD = "cloud"
 
 
-def _is_rosbag2_dir(path: Path) -> bool:
+class Format(str, Enum):
+    """A file format; the modules that read and write it are named beside each member."""
+
+    NATIVE = "native"  # captures: native.py
+    E57 = "e57"  # captures or clouds: e57.py, e57_writer.py, e57_stream.py
+    BAG = "bag"  # captures, ROS1/ROS2 bags: bag.py
+    LAS = "las"  # clouds: las.py, cloud_stream.py
+    PLY = "ply"  # clouds: ply.py, cloud_stream.py
+    PCD = "pcd"  # clouds: ply.py (through Open3D)
+    XYZ = "xyz"  # clouds, read only: ply.py (whitespace columns)
+    PTS = "pts"  # clouds, read only: ply.py (Leica/FARO text, through Open3D)
+
+
+# The one suffix table: every reader, writer and sniffer below picks the format from it.
+FORMATS: dict[str, Format] = {
+    ".npz": Format.NATIVE,
+    ".e57": Format.E57,
+    ".bag": Format.BAG,
+    ".db3": Format.BAG,
+    ".mcap": Format.BAG,
+    ".las": Format.LAS,
+    ".laz": Format.LAS,
+    ".ply": Format.PLY,
+    ".pcd": Format.PCD,
+    ".xyz": Format.XYZ,
+    ".txt": Format.XYZ,
+    ".pts": Format.PTS,
+}
+CAPTURE_FORMATS = frozenset({Format.NATIVE, Format.E57, Format.BAG})
+CLOUD_FORMATS = frozenset(
+    {Format.LAS, Format.PLY, Format.E57, Format.PCD, Format.XYZ, Format.PTS}
+)
+CAPTURE_SUFFIXES = frozenset(s for s, f in FORMATS.items() if f in CAPTURE_FORMATS)
+CLOUD_SUFFIXES = frozenset(s for s, f in FORMATS.items() if f in CLOUD_FORMATS)
+
+# E57 captures with more points than this are read chunk by chunk (vilma_opt.io.e57_stream);
+# smaller ones are read whole, which decodes the file once instead of two or three times.
+E57_STREAM_MIN_POINTS = 20_000_000
+
+
+def file_format(path: str | Path) -> Format | None:
+    """The format its suffix names (None for an unknown suffix or none)."""
+    return FORMATS.get(Path(path).suffix.lower())
+
+
+def is_rosbag2_dir(path: Path) -> bool:
     return path.is_dir() and (path / "metadata.yaml").exists()
 
 
@@ -35,15 +81,30 @@ def guess_kind(path: str | Path) -> FileKind:
     """Capture or cloud, from the name (and, for E57, from what the file says it holds)."""
     path = Path(path)
     suffix = path.suffix.lower()
-    if _is_rosbag2_dir(path) or suffix in {".npz", ".bag", ".db3", ".mcap"}:
+    fmt = file_format(path)
+    if is_rosbag2_dir(path) or fmt in (Format.NATIVE, Format.BAG):
         return FileKind.CAPTURE
-    if suffix == ".e57":
+    if fmt is Format.E57:
         from .e57 import e57_holds_cloud
 
         return FileKind.CLOUD if e57_holds_cloud(path) else FileKind.CAPTURE
-    if suffix in CLOUD_SUFFIXES:
+    if fmt in CLOUD_FORMATS:
         return FileKind.CLOUD
     raise InputFileError(path, f"unknown file type {suffix or '(no suffix)'}")
+
+
+def is_capture_file(path: Path) -> bool:
+    """A file with a capture suffix that is not an E57 holding a cloud (a TLS reference beside
+    the captures); an unreadable E57 counts as a capture, so its run reports the problem."""
+    fmt = file_format(path)
+    if fmt not in CAPTURE_FORMATS or not path.is_file():
+        return False
+    if fmt is Format.E57:
+        try:
+            return guess_kind(path) is FileKind.CAPTURE
+        except VilmaError:
+            return True  # unreadable: let its run report the problem
+    return True
 
 
 def _must_exist(path: Path) -> None:
@@ -57,15 +118,16 @@ def read_capture(path: str | Path, config: VilmaConfig | None = None) -> Capture
     path = Path(path)
     _must_exist(path)
     suffix = path.suffix.lower()
-    if suffix == ".npz":
+    fmt = file_format(path)
+    if fmt is Format.NATIVE:
         from .native import read_native_capture
 
         return read_native_capture(path)
-    if suffix == ".e57":
+    if fmt is Format.E57:
         from .e57 import read_e57_capture
 
         return read_e57_capture(path, config.device, config.input)
-    if suffix in {".bag", ".db3", ".mcap"} or _is_rosbag2_dir(path):
+    if fmt is Format.BAG or is_rosbag2_dir(path):
         from .bag import read_bag_capture
 
         return read_bag_capture(path, config.device, config.input)
@@ -77,15 +139,16 @@ def read_capture(path: str | Path, config: VilmaConfig | None = None) -> Capture
 def write_capture(path: str | Path, capture: Capture) -> None:
     path = Path(path)
     suffix = path.suffix.lower()
-    if suffix == ".npz":
+    fmt = file_format(path)
+    if fmt is Format.NATIVE:
         from .native import write_native_capture
 
         write_native_capture(path, capture)
-    elif suffix == ".e57":
-        from .e57 import write_e57_capture
+    elif fmt is Format.E57:
+        from .e57_writer import write_e57_capture
 
         write_e57_capture(path, capture)
-    elif suffix in {".bag", ".db3", ".mcap"} or (suffix == "" and not path.exists()):
+    elif fmt is Format.BAG or (suffix == "" and not path.exists()):
         from .bag import write_bag_capture
 
         write_bag_capture(path, capture)
@@ -98,15 +161,16 @@ def read_cloud(path: str | Path) -> Cloud:
     path = Path(path)
     _must_exist(path)
     suffix = path.suffix.lower()
-    if suffix in {".las", ".laz"}:
+    fmt = file_format(path)
+    if fmt is Format.LAS:
         from .las import read_las_cloud
 
         return read_las_cloud(path)
-    if suffix == ".e57":
+    if fmt is Format.E57:
         from .e57 import read_e57_cloud
 
         return read_e57_cloud(path)
-    if suffix in {".ply", ".pcd", ".xyz", ".txt", ".pts"}:
+    if fmt in (Format.PLY, Format.PCD, Format.XYZ, Format.PTS):
         from .ply import read_o3d_cloud
 
         return read_o3d_cloud(path)
@@ -117,20 +181,40 @@ def write_cloud(path: str | Path, cloud: Cloud, options: OutputConfig | None = N
     options = options or OutputConfig()
     path = Path(path)
     suffix = path.suffix.lower()
-    if suffix in {".las", ".laz"}:
+    fmt = file_format(path)
+    if fmt is Format.LAS:
         from .las import write_las_cloud
 
         write_las_cloud(path, cloud, scale_m=options.las_scale_m)
-    elif suffix == ".e57":
-        from .e57 import write_e57_cloud
+    elif fmt is Format.E57:
+        from .e57_writer import write_e57_cloud
 
         write_e57_cloud(path, cloud)
-    elif suffix in {".ply", ".pcd"}:
+    elif fmt in (Format.PLY, Format.PCD):
         from .ply import write_o3d_cloud
 
         write_o3d_cloud(path, cloud)
     else:
         raise OutputError(f"{path}: cannot write a cloud as {suffix}; use .las .laz .ply .pcd .e57")
+
+
+def open_source(path: str | Path, config: VilmaConfig | None = None) -> CaptureSource:
+    """The capture at ``path`` as a source: native files and large E57 captures chunk by chunk,
+    others read whole."""
+    path = Path(path)
+    fmt = file_format(path)
+    if fmt is Format.NATIVE and path.is_file():
+        from .native import open_native_source
+
+        return open_native_source(path)
+    if fmt is Format.E57 and path.is_file():
+        from .e57_stream import e57_point_count, open_e57_source
+
+        cfg = config or VilmaConfig()
+        count = e57_point_count(path, cfg.input)
+        if count is not None and count > E57_STREAM_MIN_POINTS:
+            return open_e57_source(path, cfg.device, cfg.input)
+    return MemorySource(read_capture(path, config))
 
 
 def read_trajectory(path: str | Path) -> Trajectory:
@@ -158,8 +242,16 @@ def write_theta(path: str | Path, theta: ThetaSeries) -> None:
 
 
 __all__ = [
+    "CAPTURE_SUFFIXES",
+    "CLOUD_SUFFIXES",
+    "FORMATS",
     "FileKind",
+    "Format",
+    "file_format",
     "guess_kind",
+    "is_capture_file",
+    "is_rosbag2_dir",
+    "open_source",
     "read_capture",
     "write_capture",
     "read_cloud",

@@ -3,7 +3,8 @@
 Single files
     Every writer writes to a hidden temporary file beside its target,
     ``.NAME.<pid>-<machine>-<random>.partial.EXT``, and renames it into place only after the
-    last byte is flushed (``os.replace`` is atomic on one file system).
+    last byte is flushed (``os.replace`` is atomic on one file system). JSON outputs go through
+    :func:`write_json`.
 
 A run's set of files (:class:`StagedOutputDir`)
     The files are written into a hidden ``.staging-*`` folder inside the output folder and
@@ -119,6 +120,18 @@ def atomic_path(target: str | Path) -> Iterator[Path]:
         raise
 
 
+def write_json(
+    target: str | Path, data: Any, *, default: Callable[[Any], Any] | None = None
+) -> None:
+    """``data`` as JSON (indented by 2, a final newline, UTF-8) at ``target``, atomically.
+
+    ``default`` is :func:`json.dumps`'s: it turns values JSON does not know into ones it does.
+    """
+    text = json.dumps(data, indent=2, default=default) + "\n"
+    with atomic_path(target) as tmp:
+        tmp.write_text(text, encoding="utf-8")
+
+
 # --------------------------------------------------------------------------- sets of files
 
 
@@ -224,7 +237,6 @@ class StagedOutputDir:
                         (self.out_dir / marker).unlink()
                     _fsync_dir(self.out_dir)
                 for name in order:
-                    _test_pause()
                     os.replace(self._stage / name, self.out_dir / name)
                     done += 1
                 _fsync_dir(self.out_dir)
@@ -453,11 +465,3 @@ def _fsync_dir(path: Path) -> None:
         finally:
             os.close(fd)
 
-
-def _test_pause() -> None:
-    # Internal test hook (tests/test_interrupt.py): sleep before each rename while publishing so
-    # a test can kill the process between two renames. Not a user setting.
-    value = os.environ.get("VILMA_OPT_TEST_PAUSE_PUBLISH")
-    if value:
-        with contextlib.suppress(ValueError):
-            time.sleep(max(0.0, min(float(value), 60.0)))

@@ -25,6 +25,7 @@ import numpy as np
 
 from ..errors import OutputError
 from ..model import Cloud
+from . import Format, file_format
 
 _PLY_PROPERTIES = (
     ("x", "double", "<f8"),
@@ -55,9 +56,12 @@ class CloudStreamWriter:
         self.label = Path(label) if label is not None else self.path
         self.points = 0
         suffix = self.path.suffix.lower()
-        self._kind = {".las": "las", ".laz": "las", ".ply": "ply", ".e57": "memory", ".pcd": "memory"}.get(suffix)
+        kinds = {Format.LAS: "las", Format.PLY: "ply", Format.E57: "memory", Format.PCD: "memory"}
+        self._kind = kinds.get(file_format(self.path))
         if self._kind is None:
-            raise OutputError(f"{self.label}: cannot write a cloud as {suffix}; use .las .laz .ply .pcd .e57")
+            raise OutputError(
+                f"{self.label}: cannot write a cloud as {suffix}; use .las .laz .ply .pcd .e57"
+            )
         self._parts: list[Cloud] = []
         self._fh = None
         self._las = None
@@ -73,13 +77,15 @@ class CloudStreamWriter:
     def _open_las(self, origin_xyz: np.ndarray | None, scale_m: float) -> None:
         import laspy
 
-        from .las import _EXTRA
+        from .las import EXTRA_DIMENSIONS
 
         header = laspy.LasHeader(point_format=6, version="1.4")
         origin = np.zeros(3) if origin_xyz is None else np.asarray(origin_xyz, float)
         header.offsets = np.floor(origin)
         header.scales = np.full(3, scale_m)
-        header.add_extra_dims([laspy.ExtraBytesParams(name=n, type=t, description=d) for n, t, d in _EXTRA])
+        header.add_extra_dims(
+            [laspy.ExtraBytesParams(name=n, type=t, description=d) for n, t, d in EXTRA_DIMENSIONS]
+        )
         header.generating_software = "vilma-opt"
         compress = self.path.suffix.lower() == ".laz"
         kwargs = {}
@@ -93,7 +99,7 @@ class CloudStreamWriter:
     def _write_las(self, cloud: Cloud) -> None:
         import laspy
 
-        from .las import _las_intensity
+        from .las import las_intensity
 
         rel = np.abs(cloud.points_xyz - self._header.offsets)
         if rel.size and rel.max() >= self._limit:
@@ -106,7 +112,7 @@ class CloudStreamWriter:
         record.y = cloud.points_xyz[:, 1]
         record.z = cloud.points_xyz[:, 2]
         record.gps_time = cloud.t_s
-        record.intensity = _las_intensity(cloud.intensity)
+        record.intensity = las_intensity(cloud.intensity)
         record.vilma_intensity = cloud.intensity
         record.profile_index = cloud.profile_index
         record.beam_index = cloud.beam_index

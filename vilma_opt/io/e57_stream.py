@@ -1,22 +1,22 @@
-"""An E57 capture read chunk by chunk of profiles (see :mod:`vilma_opt.source`).
+"""An E57 capture read chunk by chunk of profiles (see :class:`~vilma_opt.model.CaptureSource`).
 
 :func:`open_e57_source` gives a source whose ``chunk(start, stop)`` equals
 ``read_e57_capture(...).select_profiles(slice(start, stop))`` value for value, but holds only
 the requested profiles' beams (plus one libE57 read buffer) in memory.
 
 Opening makes one sequential pass over the scan's point records. It reads the indices, the
-timestamps and the fields :func:`~vilma_opt.io.e57._check_beams` needs (coordinates, invalid
-states), and keeps only per-profile values: the grid (indexBounds or the indices themselves,
+timestamps and the fields :func:`~vilma_opt.io.e57_format.check_beams` needs (coordinates,
+invalid states), and keeps only per-profile values: the grid (indexBounds or the indices themselves,
 chosen exactly as the whole read chooses), the profile start times (the same time model and
 checks), and the validation summary (points marked valid with NaN coordinates, no valid point,
 points off the scan plane), so a file the whole read refuses is refused here, with the same
 message, when it is opened. It also checks that ``columnIndex`` never decreases in file order:
 a file that is not in profile order, and an unstructured scan, are read whole instead
-(:class:`~vilma_opt.source.MemorySource`).
+(:class:`~vilma_opt.model.MemorySource`).
 
 Chunks are then read with an open libE57 reader: a chunk starting where the previous one ended
 continues it; any other request (the pipeline's head chunk, its second pass) reopens the file
-and skips forward. Every per-point value goes through :mod:`vilma_opt.io.e57`'s own helpers,
+and skips forward. Every per-point value goes through :mod:`vilma_opt.io.e57_format`'s helpers,
 so the values are bit-identical to the whole read.
 """
 
@@ -30,26 +30,26 @@ from pye57 import libe57
 
 from ..config import DeviceConfig, InputConfig
 from ..errors import DataError, InputFileError
-from ..model import Capture
-from .e57 import (
-    _beams,
-    _BeamSink,
-    _check_beams,
-    _check_increasing,
-    _chunk_iter,
-    _declared_grid,
-    _fill_beam_offsets,
-    _fill_profile_times,
-    _first_returns,
-    _Grid,
-    _local_points,
-    _nominal_times,
-    _open_scan,
-    _plausible,
-    _point_fields,
-    _scan_nodes,
-    _short,
-    read_e57_capture,
+from ..model import Capture, MemorySource
+from .e57 import read_e57_capture
+from .e57_format import (
+    BeamSink,
+    Grid,
+    check_beams,
+    check_increasing,
+    chunk_iter,
+    declared_grid,
+    fill_beam_offsets,
+    fill_profile_times,
+    first_returns,
+    local_points,
+    nominal_times,
+    open_scan,
+    plausible_grid,
+    point_fields,
+    scan_nodes,
+    short_error,
+    to_beams,
 )
 
 # |Y| samples the opening pass keeps whole (32 MB); beyond, see _Survey._median_abs_y
@@ -59,7 +59,9 @@ _LIBE57_ERRORS = (libe57.E57Exception, RuntimeError, IndexError)
 
 
 def _unreadable(path: Path, exc: BaseException) -> InputFileError:
-    return InputFileError(path, f"not a readable E57 file (truncated or corrupt?): {_short(exc)}")
+    return InputFileError(
+        path, f"not a readable E57 file (truncated or corrupt?): {short_error(exc)}"
+    )
 
 
 def e57_point_count(path: str | Path, options: InputConfig) -> int | None:
@@ -88,10 +90,10 @@ class _Reader:
         self._iter = None
         try:
             self.imf = libe57.ImageFile(str(path), "r")
-            nodes = _scan_nodes(path, self.imf)
-            self.scan = _open_scan(path, nodes[scan_index], scan_index)
-            self.names = ["columnIndex", "rowIndex", *_point_fields(self.scan, "returnIndex")]
-            self._iter = _chunk_iter(path, self.imf, self.scan, self.names)
+            nodes = scan_nodes(path, self.imf)
+            self.scan = open_scan(path, nodes[scan_index], scan_index)
+            self.names = ["columnIndex", "rowIndex", *point_fields(self.scan, "returnIndex")]
+            self._iter = chunk_iter(path, self.imf, self.scan, self.names)
         except _LIBE57_ERRORS as exc:
             self.close()
             raise _unreadable(path, exc) from None
@@ -109,7 +111,7 @@ class _Reader:
         except _LIBE57_ERRORS as exc:
             self.close()
             raise _unreadable(self.path, exc) from None
-        return {name: np.array(values) for name, values in _first_returns(chunk).items()}
+        return {name: np.array(values) for name, values in first_returns(chunk).items()}
 
     def close(self) -> None:
         if self._iter is not None:
@@ -164,7 +166,7 @@ class _Survey:
         for k, values in enumerate((col, row)):
             self.first_lo[k] = min(self.first_lo[k], int(values.min()))
             self.first_hi[k] = max(self.first_hi[k], int(values.max()))
-        beams = _beams(_local_points(chunk, scan))
+        beams = to_beams(local_points(chunk, scan))
         self.any_valid |= bool(beams.valid.any())
         self._add_abs_y(beams.abs_y_sample)
         if beams.bad.any():
@@ -227,7 +229,7 @@ class _Survey:
             self.t0_cols.append(c[starts])
             self.t0_vals.append(np.fmin.reduceat(tt, starts))
 
-    def t0(self, grid: _Grid) -> np.ndarray:
+    def t0(self, grid: Grid) -> np.ndarray:
         if self._pending is not None:
             pc, _, pt = self._pending
             self.t0_cols.append(pc[:1])
@@ -238,18 +240,18 @@ class _Survey:
             t0[np.concatenate(self.t0_cols) - grid.col_min] = np.concatenate(self.t0_vals)
         return t0
 
-    def grid(self, path: Path, scan) -> _Grid:
+    def grid(self, path: Path, scan) -> Grid:
         """The grid read_e57_capture's _read_structured would choose (same errors)."""
-        grid = _declared_grid(scan)
-        if grid is not None and _plausible(grid, scan.n_points):
+        grid = declared_grid(scan)
+        if grid is not None and plausible_grid(grid, scan.n_points):
             c_lo, r_lo = self.first_lo
             c_hi, r_hi = self.first_hi
             if (c_lo >= grid.col_min and c_hi < grid.col_min + grid.n_profiles
                     and r_lo >= grid.row_min and r_hi < grid.row_min + grid.n_beams):
                 return grid
         lo, hi = self.all_lo, self.all_hi
-        grid = _Grid(lo[0], hi[0] - lo[0] + 1, lo[1], hi[1] - lo[1] + 1)
-        if not _plausible(grid, scan.n_points):
+        grid = Grid(lo[0], hi[0] - lo[0] + 1, lo[1], hi[1] - lo[1] + 1)
+        if not plausible_grid(grid, scan.n_points):
             raise InputFileError(
                 path,
                 f"rowIndex/columnIndex span {grid.n_profiles} profiles x {grid.n_beams} beams, far "
@@ -257,20 +259,20 @@ class _Survey:
             )
         return grid
 
-    def check(self, path: Path, grid: _Grid, options: InputConfig, scan) -> None:
-        summary = _BeamSink(0, False)
+    def check(self, path: Path, grid: Grid, options: InputConfig, scan) -> None:
+        summary = BeamSink(0, False)
         summary.valid = np.array([self.any_valid])
         summary.median_abs_y = self._median_abs_y
         summary.n_bad = self.n_bad
         if self.n_bad:
             summary.first_bad = (self.first_bad_col - grid.col_min) * grid.n_beams
-        _check_beams(path, summary, grid, options, scan)
+        check_beams(path, summary, grid, options, scan)
 
 
 class E57Source:
     """A structured, profile-ordered E57 scan read chunk by chunk (see the module docstring)."""
 
-    def __init__(self, path: Path, scan_index: int, grid: _Grid, profile_t_s: np.ndarray,
+    def __init__(self, path: Path, scan_index: int, grid: Grid, profile_t_s: np.ndarray,
                  t0: np.ndarray | None, device: DeviceConfig, meta: dict):
         self.path = path
         self.source = str(path)
@@ -281,7 +283,7 @@ class E57Source:
         self.profile_t_s = profile_t_s
         self._scan_index = scan_index
         self._t0 = t0  # profile start times from stamps (None: the nominal time model)
-        self._nominal_row = _nominal_times(_Grid(0, 1, 0, grid.n_beams), device)[1][0]
+        self._nominal_row = nominal_times(Grid(0, 1, 0, grid.n_beams), device)[1][0]
         self._reader: _Reader | None = None
         self._next = 0  # the profile the open reader is positioned at
         self._carry: dict | None = None  # records read but not yet returned (profiles >= _next)
@@ -334,13 +336,13 @@ class E57Source:
         stop = min(max(stop, start), self.n_profiles)
         n, B = stop - start, self.n_beams
         with_time = self._t0 is not None
-        sink = _BeamSink(n * B, with_time)
+        sink = BeamSink(n * B, with_time)
         records = self._records(start, stop)
         if records is not None and records["columnIndex"].size:
             with np.errstate(all="ignore"):
                 profile = records["columnIndex"] - self.grid.col_min - start
                 beam = records["rowIndex"] - self.grid.row_min
-                sink.put(profile * B + beam, _beams(_local_points(records, self._reader.scan)))
+                sink.put(profile * B + beam, to_beams(local_points(records, self._reader.scan)))
         shape = (n, B)
         with np.errstate(all="ignore"):
             if with_time:
@@ -348,7 +350,7 @@ class E57Source:
                 np.subtract(t_s, self._t0[start:stop, None], out=t_s)
                 dt = t_s.astype(np.float32)
                 if np.isnan(dt).any():
-                    _fill_beam_offsets(dt, self._nominal_row)
+                    fill_beam_offsets(dt, self._nominal_row)
             else:
                 dt = np.tile(self._nominal_row, (n, 1))
         try:
@@ -370,10 +372,8 @@ def open_e57_source(path: str | Path, device: DeviceConfig, options: InputConfig
     """Scan ``options.e57_scan_index`` of an E57 capture as a chunked source.
 
     An :class:`E57Source` for a structured scan in profile order, else the whole read as a
-    :class:`~vilma_opt.source.MemorySource`. Raises what read_e57_capture raises.
+    :class:`~vilma_opt.model.MemorySource`. Raises what read_e57_capture raises.
     """
-    from ..source import MemorySource
-
     path = Path(path)
     whole = lambda: MemorySource(read_e57_capture(path, device, options))
     if not path.is_file():
@@ -384,23 +384,23 @@ def open_e57_source(path: str | Path, device: DeviceConfig, options: InputConfig
         raise _unreadable(path, exc) from None
     try:
         with np.errstate(all="ignore"):
-            nodes = _scan_nodes(path, imf)
+            nodes = scan_nodes(path, imf)
             index = options.e57_scan_index
             if index >= len(nodes):
                 return whole()
-            scan = _open_scan(path, nodes[index], index)
+            scan = open_scan(path, nodes[index], index)
             if scan.n_points == 0 or not scan.structured:
                 return whole()
             with_time = "timeStamp" in scan.fields
             survey = _Survey(with_time, options.e57_max_out_of_plane_m)
             # intensity plays no part in the checks: not decoded in this pass
-            names = [n for n in ["columnIndex", "rowIndex", *_point_fields(scan, "returnIndex")]
+            names = [n for n in ["columnIndex", "rowIndex", *point_fields(scan, "returnIndex")]
                      if n not in ("intensity", "isIntensityInvalid")]
-            iterator = _chunk_iter(path, imf, scan, names)
+            iterator = chunk_iter(path, imf, scan, names)
             try:
                 for chunk in iterator:
                     survey.add_indices(chunk)
-                    survey.add_first(_first_returns(chunk), scan)
+                    survey.add_first(first_returns(chunk), scan)
                     if not survey.ordered:
                         break
             finally:
@@ -428,14 +428,14 @@ def open_e57_source(path: str | Path, device: DeviceConfig, options: InputConfig
             known = np.isfinite(t0)
             if not known.any():
                 t0 = None
-                profile_t_s = _nominal_times(_Grid(0, grid.n_profiles, 0, 1), device)[0]
+                profile_t_s = nominal_times(Grid(0, grid.n_profiles, 0, 1), device)[0]
             else:
                 if not known.all():
-                    t0 = _fill_profile_times(t0, known, 1.0 / device.profile_rate_hz)
-                _check_increasing(path, t0, grid, True)
+                    t0 = fill_profile_times(t0, known, 1.0 / device.profile_rate_hz)
+                check_increasing(path, t0, grid, True)
                 profile_t_s = t0
         else:
-            profile_t_s = _nominal_times(_Grid(0, grid.n_profiles, 0, 1), device)[0]
+            profile_t_s = nominal_times(Grid(0, grid.n_profiles, 0, 1), device)[0]
     if profile_t_s.size == 0 or not np.all(np.isfinite(profile_t_s)) or np.any(np.diff(profile_t_s) <= 0):
         return whole()  # let the whole read report it
     return E57Source(path, index, grid, profile_t_s, t0, device, meta)

@@ -20,14 +20,14 @@ from ..model import Cloud
 from .atomic import atomic_path
 
 _CHUNK = 2_000_000
-_EXTRA = (
+EXTRA_DIMENSIONS = (
     ("vilma_intensity", np.float32, "recorded intensity (float)"),
     ("profile_index", np.int64, "source profile (-1 unknown)"),
     ("beam_index", np.int32, "beam in profile (-1 unknown)"),
 )
 
 
-def _las_intensity(intensity: np.ndarray) -> np.ndarray:
+def las_intensity(intensity: np.ndarray) -> np.ndarray:
     finite = np.isfinite(intensity)
     vals = np.where(finite, intensity, 0.0).astype(np.float64)
     if vals.size and vals.min() >= 0.0 and vals.max() <= 1.0:
@@ -50,7 +50,7 @@ def write_las_cloud(path: Path, cloud: Cloud, *, scale_m: float = 1e-4) -> None:
     header.offsets = lo
     header.scales = np.full(3, scale_m)
     header.add_extra_dims(
-        [laspy.ExtraBytesParams(name=n, type=t, description=d) for n, t, d in _EXTRA]
+        [laspy.ExtraBytesParams(name=n, type=t, description=d) for n, t, d in EXTRA_DIMENSIONS]
     )
     header.generating_software = "vilma-opt"
     compress = path.suffix.lower() == ".laz"
@@ -66,7 +66,7 @@ def write_las_cloud(path: Path, cloud: Cloud, *, scale_m: float = 1e-4) -> None:
                 record.y = cloud.points_xyz[part, 1]
                 record.z = cloud.points_xyz[part, 2]
                 record.gps_time = cloud.t_s[part]
-                record.intensity = _las_intensity(cloud.intensity[part])
+                record.intensity = las_intensity(cloud.intensity[part])
                 record.vilma_intensity = cloud.intensity[part]
                 record.profile_index = cloud.profile_index[part]
                 record.beam_index = cloud.beam_index[part]

@@ -23,7 +23,7 @@ import numpy as np
 
 from ..config import DataLoss, DeviceConfig, JerkLoss, RefineConfig, RefineSolver
 from ..errors import InputFileError
-from ..model import Capture, ThetaSeries
+from ..model import Capture, MemorySource, ThetaSeries, iter_chunks
 from ..estimate import true_runs
 from .observe import (
     CandidateStore,
@@ -215,8 +215,6 @@ def collect_candidates(
 ) -> CandidateStore:
     """The floor candidates of an in-memory capture, chunk by chunk (as the streaming pipeline
     collects them)."""
-    from ..source import MemorySource, iter_chunks
-
     options = observe_options(config)
     steps = beam_steps(capture)
     store = CandidateStore()

@@ -36,8 +36,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..config import DeviceConfig, SlopeConfig
-from ..model import Capture, ThetaSeries
-from ..source import CaptureSource, as_source, iter_chunks
+from ..model import Capture, CaptureSource, ThetaSeries, as_source, iter_chunks
 
 FLOOR, CEILING = 0, 1
 _TIGHT_GATE_M = 0.02
