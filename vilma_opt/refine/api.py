@@ -12,7 +12,7 @@ import numpy as np
 
 from ..config import DataLoss, DeviceConfig, JerkLoss, RefineConfig, RefineSolver
 from ..errors import InputFileError
-from ..model import Capture, ThetaSeries
+from ..model import Capture, MemorySource, ThetaSeries, iter_chunks
 from ..numerics import Loss, ProgressFn, banded_inverse_diagonal, irls_weight, true_runs
 from .observe import (
     CandidateStore,
@@ -206,8 +206,6 @@ def collect_candidates(
 ) -> CandidateStore:
     """The floor candidates of an in-memory capture, chunk by chunk (as the streaming pipeline
     collects them)."""
-    from ..source import MemorySource, iter_chunks
-
     options = observe_options(config)
     steps = beam_steps(capture)
     store = CandidateStore()

@@ -13,9 +13,8 @@ from ..config import VilmaConfig
 from ..filtering import SinThetaStream, outlier_stage
 from ..io.atomic import StagedOutputDir
 from ..io.cloud_stream import CloudStreamWriter
-from ..model import ThetaSeries
+from ..model import CaptureSource, ThetaSeries, iter_chunks
 from ..reconstruct import Placement, place, trajectory_from_theta
-from ..source import CaptureSource, iter_chunks
 
 CHUNK_PROFILES = 512  # profiles per chunk of the streaming passes (~4.4 M beams at full resolution)
 

@@ -4,14 +4,13 @@ report.md/.html, PNG pictures and config.toml, published only when every step su
 
 from __future__ import annotations
 
-import json
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from ..config import VilmaConfig
-from ..io.atomic import StagedOutputDir, atomic_path
+from ..io.atomic import StagedOutputDir, atomic_path, write_json
 from ..numerics import ProgressFn
 from .folder import StageTimer, write_resolved_config
 
@@ -52,7 +51,7 @@ def compare_cloud_files(cloud_path: Path, reference_path: Path, out_dir: Path, c
             }
         metrics = to_jsonable(result) | {"cloud": str(cloud_path), "reference": str(reference_path),
                                          "seconds": timer.seconds}
-        _write_json(stage.path("metrics.json"), metrics)
+        write_json(stage.path("metrics.json"), metrics, allow_nan=False, final_newline=False)
         _write_report(stage, cloud_report(result, cloud_name=cloud_path.name, reference_name=reference_path.name,
                                           images=images))
         _write_transform(stage.path("T_reference_cloud.txt"), result.registration.T_reference_cloud)
@@ -117,14 +116,9 @@ def _publish_series(out: Path, config: VilmaConfig, paths, truth_path: Path | No
     with StagedOutputDir(out) as stage:
         images = plot(stage)
         files = {"files": [str(p) for p in paths], "truth": str(truth_path) if truth_path else None}
-        _write_json(stage.path("metrics.json"), metrics | files)
+        write_json(stage.path("metrics.json"), metrics | files, allow_nan=False, final_newline=False)
         _write_report(stage, report(images))
         write_resolved_config(stage.path("config.toml"), config)
-
-
-def _write_json(path: Path, data) -> None:
-    with atomic_path(path) as tmp:
-        tmp.write_text(json.dumps(data, indent=2, allow_nan=False), encoding="utf-8")
 
 
 def _write_report(stage: StagedOutputDir, report) -> None:

@@ -2,17 +2,15 @@
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from ..config import VilmaConfig
 from ..estimate import ThetaEstimate, estimate_source
-from ..io import write_theta
-from ..io.atomic import StagedOutputDir, atomic_path
+from ..io import open_source, write_theta
+from ..io.atomic import StagedOutputDir, write_json
 from ..numerics import ProgressFn
-from ..source import open_source
 from .folder import StageTimer, write_resolved_config
 
 
@@ -34,7 +32,6 @@ def estimate_file(capture: str | Path, out_dir: str | Path, config: VilmaConfig,
     diagnostics = est.diagnostics() | {"capture": str(capture), "seconds": timer.seconds}
     with StagedOutputDir(out_dir) as stage:
         write_theta(stage.path("theta.csv"), est.theta)
-        with atomic_path(stage.path("estimate.json")) as tmp:
-            tmp.write_text(json.dumps(diagnostics, indent=2), encoding="utf-8")
+        write_json(stage.path("estimate.json"), diagnostics, final_newline=False)
         write_resolved_config(stage.path("config.toml"), config)
     return EstimateRun(est, diagnostics)

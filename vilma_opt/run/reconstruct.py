@@ -3,18 +3,16 @@ slope-heading states) to a cloud folder."""
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from ..config import ReconstructMode, VilmaConfig
 from ..errors import ConfigError, InputFileError
-from ..io import read_theta, write_trajectory
-from ..io.atomic import StagedOutputDir, atomic_path
+from ..io import open_source, read_theta, write_trajectory
+from ..io.atomic import StagedOutputDir, write_json
 from ..numerics import ProgressFn
 from ..reconstruct import Eq8Placement, Placement
-from ..source import open_source
 from .cloud import write_cloud_stream
 from .folder import StageTimer, write_resolved_config
 
@@ -81,6 +79,5 @@ def reconstruct_file(
         report["seconds"] = timer.seconds
         write_trajectory(stage.path("trajectory.tum"), placement.trajectory())
         write_resolved_config(stage.path("config.toml"), config)
-        with atomic_path(stage.path("reconstruct.json")) as tmp:
-            tmp.write_text(json.dumps(report, indent=2), encoding="utf-8")
+        write_json(stage.path("reconstruct.json"), report, final_newline=False)
     return ReconstructRun(config, report, [*names, "trajectory.tum"])

@@ -9,7 +9,6 @@ read in chunks of profiles in two passes only (:mod:`vilma_opt.run.scan`, then
 
 from __future__ import annotations
 
-import json
 import shutil
 import time
 from dataclasses import dataclass, field
@@ -22,12 +21,11 @@ from .. import __version__
 from ..config import ReconstructMode, VilmaConfig
 from ..estimate import ThetaEstimate
 from ..filtering import FilteredCloud, filter_cloud
-from ..io import write_theta, write_trajectory
-from ..io.atomic import StagedOutputDir
-from ..model import Capture, Cloud, ThetaSeries
+from ..io import open_source, write_theta, write_trajectory
+from ..io.atomic import StagedOutputDir, write_json
+from ..model import Capture, CaptureSource, Cloud, MemorySource, ThetaSeries, as_source, usable_beams
 from ..reconstruct import Placement, place
 from ..refine import RefineResult
-from ..source import CaptureSource, MemorySource, as_source, open_source, usable_beams
 from . import cloud as cloud_pass
 from .cloud import scratch_dir, write_cloud_stream
 from .folder import write_resolved_config
@@ -119,7 +117,7 @@ def refine_to_folder(
                                progress=(lambda d, t: progress("cloud", d, t)) if progress else None)
     seconds["cloud"] = time.perf_counter() - t0
     report = _report(run, config, cloud, seconds)
-    stage.path("report.json").write_text(json.dumps(report, indent=2, default=_json_default) + "\n")
+    write_json(stage.path("report.json"), report, default=_json_default)
     write_resolved_config(stage.path("config.toml"), config)
     shutil.rmtree(work, ignore_errors=True)
     if plots:

@@ -18,10 +18,9 @@ import numpy as np
 from ..config import VilmaConfig
 from ..errors import InputFileError
 from ..estimate import channel_distances, channel_percentile
-from ..model import Capture
+from ..model import Capture, CaptureSource, iter_chunks, usable_beams
 from ..refine import observe_options
 from ..refine.observe import CandidateStore, beam_steps, floor_candidates
-from ..source import CaptureSource, iter_chunks, usable_beams
 from ..start import StartData, StartScanner
 from .cloud import CHUNK_PROFILES
 

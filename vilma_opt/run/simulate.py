@@ -3,7 +3,6 @@ ground truth and a TLS reference, to a folder; the demo also refines it."""
 
 from __future__ import annotations
 
-import json
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -14,7 +13,7 @@ import numpy as np
 from .. import __version__
 from ..config import CloudFormat, VilmaConfig
 from ..io import write_capture, write_cloud, write_theta, write_trajectory
-from ..io.atomic import StagedOutputDir, atomic_path
+from ..io.atomic import StagedOutputDir, atomic_path, write_json
 from ..numerics import ProgressFn
 from .folder import StageTimer, write_resolved_config
 from .refine import refine_to_folder
@@ -97,8 +96,7 @@ def _write_outputs(
         write_resolved_config(path("config.toml"), cfg)
         files = sorted([*names, "simulation.json"])
         report = _report(sim, cfg, timer, files)
-        with atomic_path(path("simulation.json")) as tmp:
-            tmp.write_text(json.dumps(report, indent=2) + "\n", encoding="utf-8")
+        write_json(path("simulation.json"), report)
     return files
 
 
@@ -113,8 +111,7 @@ def _write_transform(txt: Path, js: Path, sim: Any) -> None:
         "meaning": "p_tls = T_tls_world @ [x, y, z, 1] of a world point; world = the capture's frame",
         "stations_world_xyz_m": sim.tls_stations_xyz.tolist(),
     }
-    with atomic_path(js) as tmp:
-        tmp.write_text(json.dumps(payload, indent=2) + "\n", encoding="utf-8")
+    write_json(js, payload)
 
 
 def _report(sim: Any, cfg: Any, timer: StageTimer, files: list[str]) -> dict:
