@@ -9,7 +9,6 @@ import functools
 import signal
 import sys
 import threading
-import time
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
@@ -17,7 +16,7 @@ from typing import Annotated, Any, Optional
 
 import typer
 
-from ..config import VilmaConfig, config_to_toml, load_config
+from ..config import VilmaConfig, load_config
 from ..errors import ConfigError, InputFileError, VilmaError
 
 ConfigOpt = Annotated[
@@ -124,7 +123,7 @@ def guarded(fn: Callable[..., Any] | None = None, *, kernels: bool = False) -> A
 
     Ctrl-C exits 130 and SIGTERM 143, after the staged outputs are removed. ``kernels``: the
     command runs compiled kernels; they are loaded before the signal handlers are installed
-    (:func:`vilma_opt._kernels.warm_up`).
+    (:func:`vilma_opt.run.kernels.warm_up`).
     """
     if fn is None:
         return lambda f: guarded(f, kernels=kernels)
@@ -132,7 +131,7 @@ def guarded(fn: Callable[..., Any] | None = None, *, kernels: bool = False) -> A
     @functools.wraps(fn)
     def wrapper(*args: Any, **kwargs: Any) -> Any:
         if kernels:
-            from .._kernels import warm_up
+            from ..run.kernels import warm_up
 
             warm_up()
         from ..io.atomic import publish_count
@@ -195,14 +194,6 @@ def resolve_config(config: Optional[Path], sets: Optional[Sequence[str]]) -> Vil
     return load_config(config, tuple(sets or ()))
 
 
-def write_resolved_config(path: Path, config: VilmaConfig) -> None:
-    """The resolved configuration beside a run's outputs, so the run can be repeated."""
-    from ..io.atomic import atomic_path
-
-    with atomic_path(path) as tmp:
-        tmp.write_text(config_to_toml(config), encoding="utf-8")
-
-
 def print_summary(title: str, rows: Sequence[tuple[str, Any]]) -> None:
     from rich.table import Table
 
@@ -241,21 +232,6 @@ def progress(description: str, total: float | None = None) -> Iterator[Callable[
         yield update
 
 
-class StageTimer:
-    """Wall time per named stage, for reports."""
-
-    def __init__(self) -> None:
-        self.seconds: dict[str, float] = {}
-
-    @contextmanager
-    def __call__(self, name: str) -> Iterator[None]:
-        start = time.perf_counter()
-        try:
-            yield
-        finally:
-            self.seconds[name] = self.seconds.get(name, 0.0) + time.perf_counter() - start
-
-
 def fail(path: Path | str, problem: str) -> None:
     """Raise the one-line input error the CLI prints."""
     raise InputFileError(path, problem)
@@ -270,9 +246,7 @@ __all__ = [
     "guarded",
     "Terminated",
     "resolve_config",
-    "write_resolved_config",
     "print_summary",
     "progress",
-    "StageTimer",
     "fail",
 ]

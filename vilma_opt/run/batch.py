@@ -390,8 +390,8 @@ def run_capture(job: Job, *, progress: Callable[[str, float, float], None] | Non
     anything else propagates, so the scheduler's retries apply. ``progress`` is passed on to
     :func:`~vilma_opt.run.refine_file` (in the worker process).
     """
-    from .io.atomic import write_json
-    from .pipeline import refine_file
+    from ..io.atomic import write_json
+    from .refine import refine_file
 
     start = time.perf_counter()
     out = Path(job.out_dir)
@@ -599,7 +599,7 @@ def summary_markdown(rows: Sequence[dict[str, Any]]) -> str:
 
 def write_summary(rows: Sequence[dict[str, Any]], out: str | Path) -> tuple[Path, Path]:
     """``batch_summary.csv`` and ``batch_summary.md`` in ``out`` (each written atomically)."""
-    from .io.atomic import atomic_path
+    from ..io.atomic import atomic_path
 
     out = Path(out)
     paths = (out / SUMMARY_CSV, out / SUMMARY_MD)

@@ -12,6 +12,7 @@ import numpy as np
 
 from ..model import ThetaSeries, Trajectory
 from .kinematics import STATE_NAMES, SlopeHeadingModel, SlowStates
+from .states_csv import write_states_csv
 
 _STATE_UNITS = {"pitch": "rad", "roll": "rad", "heading": "rad", "lateral": "m", "elevation": "m"}
 
@@ -53,9 +54,7 @@ class SlopeHeadingResult:
         return self.model.trajectory()
 
     def extra_outputs(self) -> dict[str, Callable[[Path], None]]:
-        from .states_csv import write_states_csv
-
-        return {"slope_states.csv": lambda path: write_states_csv(path, self)}
+        return {"slope_states.csv": lambda path: write_states_csv(path, self.states)}
 
     def report_sections(self) -> dict[str, Any]:
         return {"slope_heading": self.report()}

@@ -4,7 +4,6 @@ distance rolled, the five states and their sigmas; read back with the theta they
 from __future__ import annotations
 
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -13,14 +12,12 @@ from ..errors import InputFileError
 from ..model import ThetaSeries
 from .kinematics import STATE_NAMES, SlopeHeadingModel, SlowStates
 
-if TYPE_CHECKING:
-    from .result import SlopeHeadingResult
 
-
-def write_states_csv(path, result: SlopeHeadingResult) -> None:
+def write_states_csv(path, states: SlowStates) -> None:
     """The slow states at the knots: ``s,pitch,roll,heading,lateral,elevation`` and their sigmas
-    (metres along the distance rolled, radians, metres), one row per knot."""
-    st = result.states
+    (metres along the distance rolled, radians, metres), one row per knot (a
+    :class:`~vilma_opt.slope.SlopeHeadingResult` writes its own ``states`` so)."""
+    st = states
     sig = st.sigma if st.sigma is not None else np.full_like(st.values, np.nan)
     names = ",".join([*STATE_NAMES, *(f"sigma_{n}" for n in STATE_NAMES)])
     np.savetxt(Path(path), np.column_stack([st.knots_m, st.values, sig]), fmt="%.9g", delimiter=",",

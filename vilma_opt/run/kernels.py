@@ -1,0 +1,43 @@
+"""Every compiled (numba) kernel of the package loaded before a command's signal handlers are set.
+
+The kernels live with their stages (:mod:`vilma_opt._kernels` for the sin(theta) score,
+:mod:`vilma_opt.start.floorline` and :mod:`vilma_opt.start.branch`); this is the one place that
+knows them all, so it sits above the stages.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .._kernels import sin_score_keep
+from ..config import DeviceConfig, StartConfig
+from ..model import Capture
+from ..start import StartScanner
+from ..start.branch import BranchObservations, solve_branch
+
+
+def warm_up() -> None:
+    """Load every compiled kernel of the package (from numba's disk cache, or compile it).
+
+    The CLI calls this before it installs its SIGTERM/SIGINT handlers: a signal that lands
+    while numba loads a kernel on its first call leaves the dispatcher half-built, and the call
+    then ends in a segmentation fault (found by tests/test_interrupt.py). Each kernel runs once
+    on a few values of the types the pipeline passes.
+    """
+
+    sin_score_keep(np.zeros(2), 1.0, clamped=False)
+    sin_score_keep(np.zeros(2), 1.0, clamped=True, total=0.0)
+    device = DeviceConfig()
+    n, b = 3, 16
+    angle = np.linspace(-2.5, 2.5, b)
+    chunk = Capture(
+        profile_t_s=np.arange(n) / 95.0, angle_rad=np.broadcast_to(angle, (n, b)), range_m=np.ones((n, b)),
+        intensity=np.zeros((n, b), np.float32), valid=np.ones((n, b), bool),
+        point_dt_s=np.zeros((n, b), np.float32),
+    )
+    scanner = StartScanner(b, device, StartConfig())
+    scanner.add(chunk)
+    t = np.array([0.0, 0.01])
+    obs = BranchObservations(t, np.array([[1.0], [0.5]]), np.full((2, 1), 0.1), np.zeros((2, 1)),
+                             np.array([0, 1], np.int8))
+    solve_branch(obs, 0.0, 0.05, 95.0, rest=np.array([True]), moving=np.array([False]), rest_t_s=np.array([0.005]))
