@@ -248,7 +248,7 @@ class StartMethod(str, Enum):
 
     AUTO = "auto"  # every candidate scored against the floor lines; the best one
     FLOOR_LINES = "floor-lines"  # the floor lines and the global branch resolution only
-    PAPER = "paper"  # the paper's estimate (faithful: channel minima), as before issue 14
+    PAPER = "paper"  # the paper's estimate (faithful: channel minima)
 
 
 class StartConfig(_Section):
@@ -706,7 +706,7 @@ class SlopeSource(str, Enum):
 
 
 class SlopeConfig(_Section):
-    """The slope-heading trajectory model (``refine.model = "slope-heading"``, issue 9): theta
+    """The slope-heading trajectory model (``refine.model = "slope-heading"``): theta
     plus the floor's pitch and roll, the heading, and the contact's lateral drift and elevation
     along the distance rolled (see :mod:`vilma_opt.slope`)."""
 

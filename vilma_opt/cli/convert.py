@@ -25,20 +25,11 @@ def convert_command(
     Captures stay captures and clouds stay clouds: turning a capture into a cloud needs theta
     (see ``reconstruct`` and ``refine``).
     """
-    from ..errors import OutputError
-    from ..io import FileKind, guess_kind, read_capture, read_cloud, write_capture, write_cloud
+    from ..io import FileKind, convert
+    from ..model import Capture
     from ..summary import describe_capture, describe_cloud
 
     cfg = resolve_config(config, set_)
-    if target.resolve() == source.resolve():
-        raise OutputError(f"{target}: refusing to overwrite the input")
-    kind = FileKind(as_) if as_ else guess_kind(source)
-    if kind is FileKind.CAPTURE:
-        capture = read_capture(source, cfg)
-        write_capture(target, capture)
-        rows = describe_capture(capture)
-    else:
-        cloud = read_cloud(source)
-        write_cloud(target, cloud, cfg.output)
-        rows = describe_cloud(cloud)
+    data = convert(source, target, cfg, FileKind(as_) if as_ else None)
+    rows = describe_capture(data) if isinstance(data, Capture) else describe_cloud(data)
     print_summary(f"{source} -> {target}", rows)

@@ -198,6 +198,22 @@ def write_cloud(path: str | Path, cloud: Cloud, options: OutputConfig | None = N
         raise OutputError(f"{path}: cannot write a cloud as {suffix}; use .las .laz .ply .pcd .e57")
 
 
+def convert(source: str | Path, target: str | Path, config: VilmaConfig,
+            kind: FileKind | None = None) -> Capture | Cloud:
+    """``source`` rewritten as ``target`` in the format its suffix names (``vilma-opt convert``):
+    captures stay captures and clouds stay clouds (``kind``: which one ``source`` is; default:
+    :func:`guess_kind`). Returns what was converted."""
+    if Path(target).resolve() == Path(source).resolve():
+        raise OutputError(f"{target}: refusing to overwrite the input")
+    if (kind or guess_kind(source)) is FileKind.CAPTURE:
+        capture = read_capture(source, config)
+        write_capture(target, capture)
+        return capture
+    cloud = read_cloud(source)
+    write_cloud(target, cloud, config.output)
+    return cloud
+
+
 def open_source(path: str | Path, config: VilmaConfig | None = None) -> CaptureSource:
     """The capture at ``path`` as a source: native files and large E57 captures chunk by chunk,
     others read whole."""
@@ -248,6 +264,7 @@ __all__ = [
     "FileKind",
     "Format",
     "file_format",
+    "convert",
     "guess_kind",
     "is_capture_file",
     "is_rosbag2_dir",
