@@ -12,7 +12,7 @@ A case is one simulated capture (scene, range noise, seed, length). On it run
   the wheel stands upright at rest (the paper's theta(0) = 0). The simulated device's true R2 is
   ~0.427 m, not the paper's 0.42 m, and Eq. 6's arccos is so steep at the vertical that those
   7 mm read as 0.25 rad at rest;
-* the peers of :mod:`vilma_opt.peers`, each on the calibrated heuristic's raw per-profile theta
+* the peers of :mod:`benchmarks.peers`, each on the calibrated heuristic's raw per-profile theta
   (Eq. 7 with phase tracking, before its noise treatment: on the development capture every peer
   did better on it than on the treated series, whose interpolated patches are not data, and on
   the calibrated than on the nominal R2);
@@ -249,7 +249,7 @@ def score_case(case: Case, folder: str, refined: dict, *, keep_series: bool = Fa
 
 
 def _run_peers(est) -> dict[str, tuple[Any, float, str]]:
-    from vilma_opt.peers import PEERS
+    from benchmarks.peers import PEERS
 
     out = {}
     t, raw = est.theta.t_s, est.raw_theta_rad
@@ -264,7 +264,7 @@ def _run_peers(est) -> dict[str, tuple[Any, float, str]]:
 
 
 def _oracle(est, truth) -> tuple[Any, float, str]:
-    from vilma_opt.peers import whittaker_monotone
+    from benchmarks.peers import whittaker_monotone
 
     best, best_rms, best_scale = None, np.inf, None
     for scale in ORACLE_JERK_SCALES:

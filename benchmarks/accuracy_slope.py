@@ -1,7 +1,7 @@
 """Accuracy of the slope-heading model (issue 9) beside the 1-DoF refine, on the accuracy suite's scenes.
 
-    python benchmarks/accuracy_slope.py            # 3 scenes x 3 seeds, 30 s captures (~30 min on 2 cores)
-    python benchmarks/accuracy_slope.py --quick    # 3 scenes x 1 seed (~10 min)
+    python -m benchmarks.accuracy_slope            # 3 scenes x 3 seeds, 30 s captures (~30 min on 2 cores)
+    python -m benchmarks.accuracy_slope --quick    # 3 scenes x 1 seed (~10 min)
 
 Every case: a simulated 30 s capture (1067 beams, 2 mm range noise, pushes and an off-centre
 mass, the heading drift of the paper's size, 0.1 m per 10 m) with a TLS survey of 4 stations;
@@ -37,7 +37,6 @@ from pathlib import Path
 import numpy as np
 
 HERE = Path(__file__).resolve().parent
-sys.path.insert(0, str(HERE))
 
 SCENES = {"hallway": ("hallway", 0.0), "car park, flat": ("carpark", 0.0), "car park, sloped": ("carpark", 1.0)}
 ONE_DOF = "refine (theta, 1-DoF: default)"
@@ -318,10 +317,10 @@ def main(argv=None) -> int:
         print(f"[{i + 1}/{len(grid)}] {case.scene_label}, seed {case.seed}", flush=True)
         rows.extend(run_case(case, log=lambda m: print(m, flush=True)))
     try:
-        import report
+        from benchmarks import report
 
         info = report.machine()
-        header = report.machine_lines(info, command="python benchmarks/accuracy_slope.py " + " ".join(argv if argv is not None else sys.argv[1:]),
+        header = report.machine_lines(info, command="python -m benchmarks.accuracy_slope " + " ".join(argv if argv is not None else sys.argv[1:]),
                                       seconds=time.perf_counter() - start)
     except Exception:  # noqa: BLE001 - the header is a courtesy
         info, header = {}, []

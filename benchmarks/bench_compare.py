@@ -1,30 +1,28 @@
 """Time ``compare_clouds`` on a 9 M-point cloud against a 10 M-point reference.
 
-The clouds are the synthetic car park of tests/compare_scene.py sampled densely (two seeds, the
-reference in a rotated and shifted frame), so the run needs no simulator and no files. Stages
+The clouds are the synthetic car park of vilma_opt/testing/compare_scene.py sampled densely
+(two seeds, the reference in a rotated and shifted frame), so the run needs no simulator and no files. Stages
 are timed by compare_clouds itself; reading such files is timed separately in bench_io_e57.py.
 
-    python benchmarks/bench_compare.py            # writes benchmarks/results/compare.md
+    python -m benchmarks.bench_compare            # writes benchmarks/results/compare.md
 """
 
 from __future__ import annotations
 
 import os
 import platform
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+from vilma_opt.compare import compare_clouds
+from vilma_opt.compare.geometry import apply_transform, rigid_difference
+from vilma_opt.config import CompareConfig
+from vilma_opt.model import Cloud
+from vilma_opt.testing import compare_scene as scene
 
-from tests import compare_scene as scene  # noqa: E402
-from vilma_opt.compare import compare_clouds  # noqa: E402
-from vilma_opt.compare.geometry import apply_transform, rigid_difference  # noqa: E402
-from vilma_opt.config import CompareConfig  # noqa: E402
-from vilma_opt.model import Cloud  # noqa: E402
+ROOT = Path(__file__).resolve().parents[1]
 
 N_CLOUD, N_REFERENCE = 9_000_000, 10_000_000
 BASE_POINTS = 165_000  # points of scene.carpark() at 150 per m^2
@@ -54,8 +52,8 @@ def main() -> None:
         "# compare: 9 M-point cloud against a 10 M-point reference",
         "",
         f"Machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores; "
-        f"synthetic car park (tests/compare_scene.py), {len(cloud):,} cloud and {len(reference):,} reference points "
-        f"(made in {made:.0f} s). `python benchmarks/bench_compare.py`.",
+        f"synthetic car park (vilma_opt/testing/compare_scene.py), {len(cloud):,} cloud and {len(reference):,} reference points "
+        f"(made in {made:.0f} s). `python -m benchmarks.bench_compare`.",
         "",
         "| backend | total | registration | C2C (all points) | M3C2 | pillars | drift | registration error | C2C median |",
         "|---|---|---|---|---|---|---|---|---|",

@@ -1,9 +1,9 @@
 """Sec. 3.3 filters on a 9 M-point cloud: the paper's outlier rule with scan-grid and k-d tree
 neighbours, against Open3D's remove_statistical_outlier; writes benchmarks/results/filter.md.
 
-The cloud: an analytic corridor capture (tests/analytic.py) at the paper's 8534 beams per
-profile and 95 Hz, a push-and-roll motion with an off-centre mass, 1 mm range noise, rebuilt
-per point with the true theta. Run: ``python benchmarks/bench_filter.py [n_profiles]``.
+The cloud: an analytic corridor capture (vilma_opt/testing/analytic.py) at the paper's 8534
+beams per profile and 95 Hz, a push-and-roll motion with an off-centre mass, 1 mm range noise, rebuilt
+per point with the true theta. Run: ``python -m benchmarks.bench_filter [n_profiles]``.
 """
 
 from __future__ import annotations
@@ -16,9 +16,7 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 
-from tests.analytic import Motion, analytic_capture, small_device
 from vilma_opt.config import OutlierMethod, ReconstructMode, SinScore
 from vilma_opt.filtering import (
     knn_distance_stats_kdtree,
@@ -27,6 +25,7 @@ from vilma_opt.filtering import (
     statistical_outlier_filter,
 )
 from vilma_opt.reconstruct import reconstruct
+from vilma_opt.testing.analytic import Motion, analytic_capture, small_device
 
 
 def main(n_profiles: int = 1061) -> None:

@@ -13,7 +13,7 @@ Three runs, each in a fresh subprocess so ``ru_maxrss`` is that run's own peak:
 
 Optionally (``--scipy``) the untiled filter with scipy's float64 tree too. The table goes into a
 section of ``benchmarks/results/filter.md`` (the rest of the file is kept). Run:
-``python benchmarks/bench_filter_tiled.py [--points 50e6] [--scipy]``.
+``python -m benchmarks.bench_filter_tiled [--points 50e6] [--scipy]``.
 """
 
 from __future__ import annotations
@@ -34,12 +34,11 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 
-from tests.analytic import Corridor, Motion, analytic_capture, small_device
 from vilma_opt.config import ReconstructMode
 from vilma_opt.model import Cloud, ThetaSeries
 from vilma_opt.reconstruct import reconstruct
+from vilma_opt.testing.analytic import Corridor, Motion, analytic_capture, small_device
 
 MOTION = Motion(
     knots=((0.0, 0.0), (0.3, 0.0), (0.6, 6.5), (5.5, 3.5), (5.8, 6.5), (11.5, 3.0)),
@@ -225,7 +224,9 @@ def run_streamed(work: Path, points: float) -> dict:
 
 def _child(mode: str, work: Path, arg: str) -> dict:
     out = subprocess.run(
-        [sys.executable, __file__, "--child", mode, "--work", str(work), "--arg", arg],
+        [sys.executable, "-m", "benchmarks.bench_filter_tiled", "--child", mode,
+         "--work", str(work.resolve()), "--arg", arg],
+        cwd=ROOT,
         check=True,
         capture_output=True,
         text=True,

@@ -6,7 +6,7 @@ process is started before the capture is built: Linux keeps ``ru_maxrss`` across
 so a reader forked from the big benchmark process would report the parent's memory. Prints a
 table and writes it to ``benchmarks/results/io_e57.md``.
 
-    python benchmarks/bench_io_e57.py [--profiles 2850] [--beams 8534]
+    python -m benchmarks.bench_io_e57 [--profiles 2850] [--beams 8534]
 """
 
 from __future__ import annotations
@@ -110,7 +110,7 @@ def run(n_profiles: int, n_beams: int) -> str:
     return "\n".join([
         "# E57 capture I/O benchmark",
         "",
-        f"`python benchmarks/bench_io_e57.py`, {time.strftime('%Y-%m-%d')}, Python "
+        f"`python -m benchmarks.bench_io_e57`, {time.strftime('%Y-%m-%d')}, Python "
         f"{platform.python_version()}, {platform.machine()}; read in a fresh process.",
         "",
         *table,

@@ -5,7 +5,7 @@ in a child process and records its wall time, its peak resident memory and the p
 it reports; then renders the truth cloud (roof removed, grey by intensity) to
 ``benchmarks/results/carpark_cloud.png`` and writes ``benchmarks/results/simulate.md``.
 
-    python benchmarks/bench_simulate.py [--out DIR] [--duration 30] [--beams 8534]
+    python -m benchmarks.bench_simulate [--out DIR] [--duration 30] [--beams 8534]
 """
 
 from __future__ import annotations

@@ -1,7 +1,7 @@
 """The slope-heading model on a long capture: windows, time and memory as the path grows.
 
-    python benchmarks/bench_slope_long.py                     # 2 min, ~110 m in an 8 m wide corridor, 267 beams
-    python benchmarks/bench_slope_long.py --duration 60 --beams 1067
+    python -m benchmarks.bench_slope_long                     # 2 min, ~110 m in an 8 m wide corridor, 267 beams
+    python -m benchmarks.bench_slope_long --duration 60 --beams 1067
 
 A capture of ``--duration`` seconds is simulated in the stretched hallway
 (``benchmarks/scenes.py``: doors every 6.5 m, a light every 3 m, a push every 6 s), widened to
@@ -35,7 +35,6 @@ from pathlib import Path
 import numpy as np
 
 HERE = Path(__file__).resolve().parent
-sys.path.insert(0, str(HERE))
 
 
 def _max_change_10m(s: np.ndarray, e: np.ndarray) -> float:
@@ -48,8 +47,7 @@ def _rms(e) -> float:
 
 
 def run(duration_s: float, beams: int, seed: int, half_width_m: float = 4.0, sets=(), log=print) -> dict:
-    from scenes import long_hallway_toml, steady_pushes
-
+    from benchmarks.scenes import long_hallway_toml, steady_pushes
     from vilma_opt.config import load_config
     from vilma_opt.pipeline import refine_source
     from vilma_opt.simulate import simulate
@@ -157,10 +155,10 @@ def main(argv=None) -> int:
     start = time.perf_counter()
     r = run(args.duration, args.beams, args.seed, args.half_width, args.sets)
     r["sets"] = args.sets
-    import report
+    from benchmarks import report
 
     info = report.machine()
-    header = report.machine_lines(info, command="python benchmarks/bench_slope_long.py "
+    header = report.machine_lines(info, command="python -m benchmarks.bench_slope_long "
                                   + " ".join(argv if argv is not None else sys.argv[1:]),
                                   seconds=time.perf_counter() - start)
     stem = args.name or f"slope_long_{args.duration:g}s_{args.beams}"

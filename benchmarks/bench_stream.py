@@ -1,8 +1,8 @@
 """Streaming benchmark: an hour at full Faro resolution through ``refine`` in bounded memory.
 
 The capture (342,000 profiles x 8534 beams = 2.9 billion beams at 95 Hz for 60 min) is
-generated chunk by chunk by the analytic corridor of ``tests/analytic.py`` (an endless box
-corridor, a pushed roll with an off-centre mass, 1 mm range noise) and never exists whole, in
+generated chunk by chunk by the analytic corridor of ``vilma_opt/testing/analytic.py`` (an
+endless box corridor, a pushed roll with an off-centre mass, 1 mm range noise) and never exists whole, in
 memory or on disk: the pipeline asks the source for profiles [a, b) and the source traces them.
 It runs the real pipeline (:func:`vilma_opt.pipeline.refine_to_folder`: one scan pass, the
 paper's estimate, the windowed refinement from spilled floor candidates, one streaming pass of
@@ -13,8 +13,8 @@ throughput in beams per second, and theta's error against the generator's truth.
 The statistical outlier filter is off here: at ~0.15 M points/s on 2 cores it would add hours
 for 1.2 billion points (its tiled, bounded-memory form is measured in bench_filter.py).
 
-    python benchmarks/bench_stream.py                 # 60 min at 8534 beams (~1 h wall here)
-    python benchmarks/bench_stream.py --minutes 1     # a quick look
+    python -m benchmarks.bench_stream                 # 60 min at 8534 beams (~1 h wall here)
+    python -m benchmarks.bench_stream --minutes 1     # a quick look
 """
 
 from __future__ import annotations
@@ -22,20 +22,16 @@ from __future__ import annotations
 import argparse
 import json
 import resource
-import sys
 import threading
 import time
 from pathlib import Path
 
 import numpy as np
 
+from benchmarks.cost import synthetic_motion
+from vilma_opt.testing.analytic import Corridor, analytic_capture, small_device
+
 HERE = Path(__file__).resolve().parent
-sys.path.insert(0, str(HERE.parent))
-
-from tests.analytic import Corridor, analytic_capture, small_device  # noqa: E402
-
-sys.path.insert(0, str(HERE))
-from cost import synthetic_motion  # noqa: E402
 
 
 class GeneratedSource:
@@ -164,7 +160,7 @@ def _markdown(path: Path, r: dict) -> None:
     lines = [
         f"# Streaming refine: {r['capture']}",
         "",
-        "`python benchmarks/bench_stream.py --minutes M --beams B` (2 cores; other jobs may have been running).",
+        "`python -m benchmarks.bench_stream --minutes M --beams B` (2 cores; other jobs may have been running).",
         "",
         "| quantity | value |",
         "|---|---|",

@@ -61,10 +61,10 @@ def run_stages(length: Length, work: Path, *, seed: int, log) -> dict[str, Any]:
     work.mkdir(parents=True, exist_ok=True)
     records: dict[str, Any] = {}
     for stage in ("simulate", *PIPELINE):
-        cmd = [sys.executable, str(HERE / "stage.py"), stage, str(work),
+        cmd = [sys.executable, "-m", "benchmarks.stage", stage, str(work.resolve()),
                "--duration", str(length.duration_s), "--beams", str(length.beams), "--seed", str(seed)]
         start = time.perf_counter()
-        proc = subprocess.run(cmd, capture_output=True, text=True, check=False)
+        proc = subprocess.run(cmd, capture_output=True, text=True, check=False, cwd=HERE.parent)
         wall = time.perf_counter() - start
         if proc.returncode != 0:
             tail = proc.stderr.strip().splitlines()[-1:] or ["(no message)"]
@@ -89,9 +89,9 @@ def run_stages(length: Length, work: Path, *, seed: int, log) -> dict[str, Any]:
 
 
 def synthetic_motion(duration_s: float, seed: int):
-    """An analytic pushed roll (tests/analytic.py): a push every 6 s, slowing between, wobble 0.25."""
-    sys.path.insert(0, str(HERE.parent))
-    from tests.analytic import Motion
+    """An analytic pushed roll (vilma_opt/testing/analytic.py): a push every 6 s, slowing between,
+    wobble 0.25."""
+    from vilma_opt.testing.analytic import Motion
 
     rng = np.random.default_rng(seed)
     knots, t, w = [(0.0, 2.0)], 0.0, 2.0
@@ -133,8 +133,8 @@ def synthetic_problem(n_profiles: int, seed: int, device):
 
 def solver_methods():
     """label -> fn(tau, obs, guess, raw, device) -> theta (P,)."""
+    from benchmarks.peers import PEERS
     from vilma_opt.config import RefineConfig
-    from vilma_opt.peers import PEERS
     from vilma_opt.refine import _solve_windowed
 
     def refine(changes):

@@ -13,8 +13,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from accuracy import ORACLE, PAPER, PAPER_CAL, REFINE_VARIANTS, SCENES, TRUTH
-from cost import FULL_BEAMS, PIPELINE, SCALED_BEAMS, growth_exponent
+
+from benchmarks.accuracy import ORACLE, PAPER, PAPER_CAL, REFINE_VARIANTS, SCENES, TRUTH
+from benchmarks.cost import FULL_BEAMS, PIPELINE, SCALED_BEAMS, growth_exponent
 
 DEFAULT_REFINE = next(iter(REFINE_VARIANTS))
 PACKAGES = ("vilma-opt", "numpy", "scipy", "casadi", "open3d", "cvxpy", "clarabel", "trendfilter", "pydantic")
@@ -172,7 +173,7 @@ def accuracy_markdown(rows, summary, header: list[str], *, quick: bool) -> str:
         "peers smooth the calibrated heuristic's raw per-profile theta (Eq. 7 with phase tracking, before its noise "
         "treatment; on the development capture each did better on it than on the treated series or the nominal "
         "R2) and end with the monotone clamp; their smoothness is "
-        "fixed by a rule (`vilma_opt/peers.py`), never tuned on the truth, except the oracle row, which picks "
+        "fixed by a rule (`benchmarks/peers.py`), never tuned on the truth, except the oracle row, which picks "
         "the Whittaker smoother's best jerk scale on the truth of each capture: the best any setting reaches.",
         "",
         "## theta error, RMS / p95 (mrad)",

@@ -1,7 +1,7 @@
 """The benchmark suite: heuristic versus optimised theta against the peers, and what every stage costs.
 
-    python benchmarks/run.py            # full: about 30-40 min on a 2-core machine
-    python benchmarks/run.py --quick    # a few minutes: one seed, short captures, small sizes
+    python -m benchmarks.run            # full: about 30-40 min on a 2-core machine
+    python -m benchmarks.run --quick    # a few minutes: one seed, short captures, small sizes
     vilma-opt bench [--quick]           # the same, from the CLI
 
 Writes ``benchmarks/results/accuracy.md`` and ``cost.md`` (tables), ``accuracy.json`` and
@@ -27,13 +27,9 @@ import tempfile
 import time
 from pathlib import Path
 
-HERE = Path(__file__).resolve().parent
-sys.path.insert(0, str(HERE))
+from benchmarks import accuracy, cost, report, stress
 
-import accuracy
-import cost
-import report
-import stress
+HERE = Path(__file__).resolve().parent
 
 SUITES = ("accuracy", "stress", "stages", "solver")
 
@@ -103,7 +99,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.report_only:
         return rebuild_reports(args.out, quick=args.quick)
     info = report.machine()
-    command = "python benchmarks/run.py" + (" --quick" if args.quick else "") + (f" --seed {args.seed}" if args.seed else "")
+    command = "python -m benchmarks.run" + (" --quick" if args.quick else "") + (f" --seed {args.seed}" if args.seed else "")
     start = time.perf_counter()
     acc_summary = None
     if "accuracy" in suites:

@@ -1,6 +1,6 @@
 """One pipeline stage in a process of its own, for the cost suite (``benchmarks/cost.py``).
 
-    python benchmarks/stage.py STAGE WORKDIR [--duration S --beams B --seed N]
+    python -m benchmarks.stage STAGE WORKDIR [--duration S --beams B --seed N]
 
 Loads the stage's input from WORKDIR (written by the stage before it; loading is not timed),
 runs the stage, saves its output for the next one and writes WORKDIR/STAGE.json: the stage's
@@ -18,15 +18,12 @@ from __future__ import annotations
 import argparse
 import json
 import resource
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
-from scenes import long_hallway_toml, steady_pushes
+from benchmarks.scenes import long_hallway_toml, steady_pushes
 
 CLOUD_FIELDS = ("points_xyz", "t_s", "intensity", "profile_index", "beam_index")
 

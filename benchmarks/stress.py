@@ -1,7 +1,7 @@
 """Stress benchmark: theta on hundreds of random captures, reported as distributions.
 
-    python benchmarks/stress.py [--captures 200] [--seed 0] [--jobs 2] [--slope]
-    python benchmarks/stress.py --only 17 42        # rerun chosen scenario seeds
+    python -m benchmarks.stress [--captures 200] [--seed 0] [--jobs 2] [--slope]
+    python -m benchmarks.stress --only 17 42        # rerun chosen scenario seeds
 
 Each capture is one :func:`vilma_opt.simulate.scenarios.random_scenario` (scene, floor, length,
 resolution, noise and the imperfections real scanners make, start phase, imbalance, friction,

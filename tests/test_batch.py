@@ -24,14 +24,13 @@ from vilma_opt.cli.main import app
 from vilma_opt.config import load_config
 from vilma_opt.io import write_capture
 from vilma_opt.pipeline import refine_file
-
-from .analytic import Motion, analytic_capture, small_device
+from vilma_opt.testing.analytic import Motion, analytic_capture, small_device
 
 distributed = pytest.importorskip("distributed")
 
 runner = CliRunner()
 DEVICE = small_device(601)
-# tests/test_cli_refine.py's SETS, and no Sec. 3.3 filter (3/4 of a refine here; refine's own tests
+# tests/cli/test_refine.py's SETS, and no Sec. 3.3 filter (3/4 of a refine here; refine's own tests
 # cover it, and the batch's outputs are compared with refine_file's, whatever the config).
 OVERRIDES = [f"device.upright_down_channel_distance_m={DEVICE.upright_down_channel_distance_m}",
              "device.beams_per_profile=601", "filter.enabled=false"]

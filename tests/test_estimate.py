@@ -1,7 +1,7 @@
 """The paper's theta estimate (Sec. 3.2) against analytic ground truth.
 
-The analytic captures (tests/analytic.py) trace every beam exactly, so each error below is the
-method's own: Eq. 6 is exact on the up channel's zenith beam, the down channel's Eq. 6 is an
+The analytic captures (vilma_opt/testing/analytic.py) trace every beam exactly, so each error
+below is the method's own: Eq. 6 is exact on the up channel's zenith beam, the down channel's Eq. 6 is an
 approximation whose size we compute, and range noise enters through arccos's steepness at the
 vertical. Bounds were measured (seeds 0-2) and are stated with their margin where asserted.
 """
@@ -14,14 +14,6 @@ import math
 import numpy as np
 import pytest
 
-from tests.analytic import (
-    Corridor,
-    Motion,
-    analytic_capture,
-    constant_speed,
-    pushed_motion,
-    small_device,
-)
 from vilma_opt.config import DeviceConfig, EstimateConfig, InitialPhase
 from vilma_opt.errors import InputFileError
 from vilma_opt.estimate import (
@@ -34,6 +26,15 @@ from vilma_opt.estimate import (
     tilt_from_distance,
 )
 from vilma_opt.model import Capture
+from vilma_opt.testing.analytic import (
+    Corridor,
+    Motion,
+    analytic_capture,
+    constant_speed,
+    pushed_motion,
+    small_device,
+)
+from vilma_opt.testing.simulated import simulate_scene, with_geometric_r2
 
 HALLWAY = Corridor()
 CAR_PARK = Corridor(
@@ -273,36 +274,6 @@ def test_floor_never_seen_is_an_input_error():
         estimate_theta(cap, DeviceConfig())
 
 
-# The real scanner's imperfections off (vilma_opt.simulate.sensor): the paper's estimate on the
-# data it was designed for. The tests below with them on show what they do to it.
-from .simulate._helpers import CLEAN  # noqa: E402
-
-
-def _simulated(scene: str, duration_s: float, beams: int, seed: int = 0, *, clean: bool = True, sets=()):
-    pytest.importorskip("vilma_opt.simulate")
-    from vilma_opt.config import load_config
-    from vilma_opt.simulate import simulate
-
-    cfg = load_config(
-        None,
-        [
-            f'simulate.scene="{scene}"',
-            f"simulate.duration_s={duration_s}",
-            f"simulate.seed={seed}",
-            f"device.beams_per_profile={beams}",
-            *(CLEAN if clean else ()),
-            *sets,
-        ],
-    )
-    return simulate(cfg.simulate, cfg.device), cfg.device
-
-
-def _geometric_r2(device: DeviceConfig) -> DeviceConfig:
-    edge = math.radians(device.field_of_view_deg / 2 * (1 - 1 / device.beams_per_profile))
-    r2 = (2 * device.rolling_radius_m - device.ptf_floor_distance_m) / abs(math.cos(edge))
-    return device.model_copy(update={"upright_down_channel_distance_m": r2})
-
-
 def test_simulated_hallway_short():
     """The simulator's hallway (2 mm noise, dropouts, mixed pixels; no short or rim returns),
     5 s at 601 beams.
@@ -310,8 +281,8 @@ def test_simulated_hallway_short():
     Measured: RMS 0.046 rad, p95 0.101, max 0.183 with R2 matched to the geometry (0.111, 0.27,
     0.28 with the paper's R2 = 0.42 m); asserted with about 40 % margin.
     """
-    sim, device = _simulated("hallway", 5.0, 601)
-    est = estimate_theta(sim.capture, _geometric_r2(device))
+    sim, device = simulate_scene("hallway", 5.0, 601)
+    est = estimate_theta(sim.capture, with_geometric_r2(device))
     err = est.theta.theta_rad - sim.theta_floor_truth.interpolate(est.theta.t_s)
     rms, p95, worst = _stats(err)
     assert rms < 0.065 and p95 < 0.14 and worst < 0.26
@@ -329,8 +300,8 @@ def test_simulated_hallway_short():
 )
 def test_simulated_scenes_baseline_error(scene, bounds_matched, bounds_paper):
     """RMS, p95 and max theta error against the simulator's floor-relative truth, 30-40 % margin."""
-    sim, device = _simulated(scene, 12.0, 2001)
-    for dev, bounds in ((_geometric_r2(device), bounds_matched), (device, bounds_paper)):
+    sim, device = simulate_scene(scene, 12.0, 2001)
+    for dev, bounds in ((with_geometric_r2(device), bounds_matched), (device, bounds_paper)):
         est = estimate_theta(sim.capture, dev)
         err = est.theta.theta_rad - sim.theta_floor_truth.interpolate(est.theta.t_s)
         rms, p95, worst = _stats(err)
@@ -347,8 +318,8 @@ def test_short_returns_break_the_channel_minima_and_percentiles_hold():
     up channel's 90 beams, still 0.175 rad; clean data: 0.039 and 0.055)."""
     from vilma_opt.config import ChannelStatistic, EstimateConfig
 
-    sim, device = _simulated("hallway", 8.0, 1201, sets=("simulate.sensor.short_return_probability=0.002",))
-    device = _geometric_r2(device)
+    sim, device = simulate_scene("hallway", 8.0, 1201, sets=("simulate.sensor.short_return_probability=0.002",))
+    device = with_geometric_r2(device)
     errors = {}
     for stat in ChannelStatistic:
         est = estimate_theta(sim.capture, device, EstimateConfig(channel_statistic=stat))

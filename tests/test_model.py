@@ -7,8 +7,7 @@ import pytest
 
 from vilma_opt.errors import DataError
 from vilma_opt.model import Capture, Cloud, ThetaSeries, Trajectory
-
-from .conftest import make_grid_capture
+from vilma_opt.testing.random_data import make_grid_capture
 
 
 def _arrays(cap: Capture) -> dict:

@@ -7,11 +7,17 @@ import math
 import numpy as np
 import pytest
 
-from tests.analytic import Corridor, analytic_capture, constant_speed, pushed_motion, small_device
 from vilma_opt.config import ReconstructMode
 from vilma_opt.estimate import estimate_theta
 from vilma_opt.model import ThetaSeries
 from vilma_opt.reconstruct import reconstruct, sensor_to_world, trajectory_from_theta
+from vilma_opt.testing.analytic import (
+    Corridor,
+    analytic_capture,
+    constant_speed,
+    pushed_motion,
+    small_device,
+)
 
 CORRIDOR = Corridor()
 

@@ -20,16 +20,13 @@ from numpy.testing import assert_allclose, assert_array_equal
 from rosbags.highlevel import AnyReader
 from rosbags.rosbag1 import Writer as Writer1
 from rosbags.rosbag2 import Writer as Writer2
-from rosbags.typesys import Stores, get_typestore
 
 from vilma_opt.config import DeviceConfig, InputConfig
 from vilma_opt.errors import InputFileError, OutputError
 from vilma_opt.io.bag import read_bag_capture, write_bag_capture
 from vilma_opt.model import Capture
+from vilma_opt.testing.bag_messages import ROS1, ROS2, SCAN, scan
 
-ROS1 = get_typestore(Stores.ROS1_NOETIC)
-ROS2 = get_typestore(Stores.ROS2_HUMBLE)
-SCAN = "sensor_msgs/msg/LaserScan"
 DEVICE = DeviceConfig()
 OPTIONS = InputConfig()
 
@@ -57,25 +54,6 @@ def make_capture(n_profiles=6, n_beams=40, *, t0_s=100.0, seed=0) -> Capture:
         valid=valid,
         point_dt_s=np.broadcast_to(np.arange(n_beams) * 2.3e-5, (n_profiles, n_beams)),
         source="test",
-    )
-
-
-def scan(store, stamp_ns, ranges, *, angle_min=-1.0, angle_increment=0.01, time_increment=1e-5,
-         scan_time=0.0, range_min=0.05, range_max=50.0, intensities=(), seq=0):
-    """A LaserScan message object of ``store``."""
-    t = store.types
-    sec, nsec = divmod(int(stamp_ns), 1_000_000_000)
-    stamp = t["builtin_interfaces/msg/Time"](sec=sec, nanosec=nsec)
-    header_type = t["std_msgs/msg/Header"]
-    header = (header_type(seq=seq, stamp=stamp, frame_id="laser") if store is ROS1
-              else header_type(stamp=stamp, frame_id="laser"))
-    ranges = np.asarray(ranges, dtype=np.float32)
-    return t[SCAN](
-        header=header, angle_min=angle_min,
-        angle_max=angle_min + (len(ranges) - 1) * angle_increment,
-        angle_increment=angle_increment, time_increment=time_increment, scan_time=scan_time,
-        range_min=range_min, range_max=range_max, ranges=ranges,
-        intensities=np.asarray(intensities, dtype=np.float32),
     )
 
 

@@ -17,10 +17,9 @@ from vilma_opt.io.e57_stream import E57Source, open_e57_source
 from vilma_opt.model import Capture
 from vilma_opt.pipeline import refine_file
 from vilma_opt.source import MemorySource, NativeSource, open_source
-
-from ..analytic import Motion, analytic_capture, small_device
-from ..conftest import make_grid_capture
-from .test_e57 import grid_indices, planar_xyz, write_raw_e57
+from vilma_opt.testing.analytic import Motion, analytic_capture, small_device
+from vilma_opt.testing.e57_raw import grid_indices, planar_xyz, write_raw_e57
+from vilma_opt.testing.random_data import make_grid_capture
 
 DEVICE = small_device(301)
 CONFIG = load_config(None, [

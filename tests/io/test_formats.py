@@ -19,8 +19,7 @@ from vilma_opt.io import (
     write_trajectory,
 )
 from vilma_opt.model import Capture, ThetaSeries, Trajectory
-
-from ..conftest import make_cloud, make_grid_capture
+from vilma_opt.testing.random_data import make_cloud, make_grid_capture
 
 
 def _same_capture(a: Capture, b: Capture) -> None:

@@ -21,9 +21,9 @@ from vilma_opt.config import VilmaConfig
 from vilma_opt.errors import DataError, InputFileError
 from vilma_opt.io import read_capture
 from vilma_opt.model import Capture
+from vilma_opt.testing.bag_messages import ROS1, ROS2, scan
+from vilma_opt.testing.e57_raw import grid_indices, planar_xyz, write_raw_e57
 
-from ..io.test_bag import ROS1, ROS2, scan
-from ..io.test_e57 import grid_indices, planar_xyz, write_raw_e57
 from .conftest import assert_one_line_error, invoke
 from .corpus import sample_capture
 
@@ -72,7 +72,8 @@ def laser_bag(path: Path, ranges: list, stamps_s=None, **fields) -> Path:
     """LaserScan messages written by rosbags: ROS1 for ``.bag``, else a rosbag2 folder (sqlite3,
     or MCAP when the name ends in ``.mcap``); returns what to read."""
     from rosbags.rosbag1 import Writer as Writer1
-    from rosbags.rosbag2 import StoragePlugin, Writer as Writer2
+    from rosbags.rosbag2 import StoragePlugin
+    from rosbags.rosbag2 import Writer as Writer2
 
     ros1 = path.suffix == ".bag"
     store = ROS1 if ros1 else ROS2

@@ -15,8 +15,8 @@ import pytest
 
 from vilma_opt.io import read_theta, write_capture
 from vilma_opt.model import Capture
+from vilma_opt.testing.analytic import Motion, analytic_capture, small_device
 
-from ..analytic import Motion, analytic_capture, small_device
 from .conftest import assert_nothing_published, assert_one_line_error, invoke
 
 BEAMS = 301

@@ -11,7 +11,7 @@ import math
 import numpy as np
 import pytest
 
-from ._helpers import CLEAN, QUIET, STRAIGHT, carpark, config, hallway, run
+from vilma_opt.testing.simulated import CLEAN, QUIET, STRAIGHT, carpark, config, hallway, run
 
 SMALL = ("simulate.duration_s=1.0", "device.beams_per_profile=600", "simulate.seed=4")
 

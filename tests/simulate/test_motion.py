@@ -9,8 +9,7 @@ import pytest
 
 from vilma_opt.simulate.motion import brake_time_for_phase
 from vilma_opt.simulate.scene import AnalyticFloor, HeightField, load_scene
-
-from ._helpers import STRAIGHT, config, flat_floor, motion_on
+from vilma_opt.testing.simulated import STRAIGHT, config, flat_floor, motion_on
 
 
 def test_flat_floor_follows_eq5():
@@ -285,8 +284,7 @@ def test_brake_time_for_phase_rests_the_wheel_with_the_floor_out_of_view():
     (mod pi) on the sloped car park; while it rests neither of the paper's channels sees the
     floor within no_floor_distance_m (the scan plane lies parallel to it)."""
     from vilma_opt.simulate import simulate
-
-    from ._helpers import CLEAN, SMALL_TLS, carpark
+    from vilma_opt.testing.simulated import CLEAN, SMALL_TLS, carpark
 
     cfg = config()
     scene = carpark()

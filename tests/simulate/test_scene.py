@@ -10,8 +10,7 @@ from vilma_opt.errors import ConfigError, InputFileError
 from vilma_opt.simulate import builtin_scenes, load_scene
 from vilma_opt.simulate.scene import load_floor
 from vilma_opt.simulate.sensor import cast
-
-from ._helpers import QUIET, SMALL_TLS, carpark, config, hallway, run
+from vilma_opt.testing.simulated import QUIET, SMALL_TLS, carpark, config, hallway, run
 
 
 def _first_hits(scene, origin, direction, n=12):

@@ -8,8 +8,7 @@ import numpy as np
 import pytest
 
 from vilma_opt.simulate import beam_layout
-
-from ._helpers import CLEAN, QUIET, STILL, STRAIGHT, carpark, config, run
+from vilma_opt.testing.simulated import CLEAN, QUIET, STILL, STRAIGHT, carpark, config, run
 
 
 def _channel_min(sim, half_width_deg: float, around_rad: float) -> float:

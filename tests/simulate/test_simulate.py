@@ -11,8 +11,7 @@ from typer.testing import CliRunner
 from vilma_opt.cli.main import app
 from vilma_opt.config import load_config
 from vilma_opt.io import read_capture, read_cloud, read_theta, read_trajectory
-
-from ._helpers import carpark, config, run
+from vilma_opt.testing.simulated import carpark, config, run
 
 TINY = ("simulate.duration_s=1.0", "device.beams_per_profile=300")
 

@@ -1,8 +1,10 @@
-"""``vilma-opt bench [--quick]``: run the benchmark suite (``benchmarks/run.py``) of a source checkout.
+"""``vilma-opt bench [--quick]``: run the benchmark suite (``python -m benchmarks.run``) of a source
+checkout.
 
-The suite is not part of the package (it needs the simulator's scenes, the test suite's analytic
-captures and the ``bench`` extra), so this command finds ``benchmarks/run.py`` beside the
-installed package (an editable install of the repository) and runs it in a child process.
+The suite is not part of the installed package (it needs the ``bench`` extra and writes into the
+checkout's ``benchmarks/results``), so this command finds the repository that holds the imported
+``vilma_opt`` (an editable install, or ``PYTHONPATH`` set to the repository) and runs the
+``benchmarks`` package there in a child process.
 """
 
 from __future__ import annotations
@@ -17,29 +19,43 @@ import typer
 from .common import VerboseOpt, fail, guarded
 
 
-def _runner() -> Path:
+def _checkout() -> Path:
+    """The repository beside the imported ``vilma_opt``, holding the ``benchmarks`` package."""
     from .. import __file__ as package_init
 
-    path = Path(package_init).resolve().parents[1] / "benchmarks" / "run.py"
-    if not path.is_file():
-        fail(path, "vilma-opt bench needs a source checkout of vilma-opt (pip install -e '.[bench]')")
-    return path
+    root = Path(package_init).resolve().parents[1]
+    for needed in (root / "benchmarks" / "__init__.py", root / "benchmarks" / "run.py"):
+        if not needed.is_file():
+            fail(needed, "not found: vilma-opt bench needs a source checkout of vilma-opt "
+                 "(clone the repository, then pip install -e '.[bench]')")
+    return root
 
 
 @guarded
 def bench_command(
-    quick: Annotated[bool, typer.Option("--quick", help="One seed, short captures, small sizes (minutes).")] = False,
+    quick: Annotated[
+        bool, typer.Option("--quick", help="One seed, short captures, small sizes (minutes).")
+    ] = False,
     seed: Annotated[int, typer.Option("--seed", help="Seed of every capture and problem.")] = 0,
-    jobs: Annotated[int, typer.Option("--jobs", help="Worker processes for the accuracy suite.")] = 2,
+    jobs: Annotated[
+        int, typer.Option("--jobs", help="Worker processes for the accuracy suite.")
+    ] = 2,
     only: Annotated[
         Optional[list[str]], typer.Option("--only", help="accuracy, stages or solver (repeatable).")
     ] = None,
-    out: Annotated[Optional[Path], typer.Option("--out", "-o", help="Results folder (default: benchmarks/results).")] = None,
+    out: Annotated[
+        Optional[Path],
+        typer.Option("--out", "-o", help="Results folder (default: benchmarks/results)."),
+    ] = None,
     verbose: VerboseOpt = False,
 ) -> None:
-    """Accuracy of the paper's heuristic, the refinement and the peers, and the cost of every stage."""
-    cmd = [sys.executable, str(_runner()), "--seed", str(seed), "--jobs", str(jobs)]
+    """Accuracy of the paper's heuristic, the refinement and the peers, and the cost of every
+    stage."""
+    root = _checkout()
+    cmd = [sys.executable, "-m", "benchmarks.run", "--seed", str(seed), "--jobs", str(jobs)]
     cmd += ["--quick"] if quick else []
     cmd += [arg for suite in only or () for arg in ("--only", suite)]
-    cmd += ["--out", str(out)] if out else []
-    raise typer.Exit(subprocess.run(cmd, check=False).returncode)
+    # The runner starts in the checkout (so ``-m benchmarks.run`` imports it), so a relative
+    # --out is resolved here, against the caller's folder.
+    cmd += ["--out", str(out.resolve())] if out else []
+    raise typer.Exit(subprocess.run(cmd, check=False, cwd=root).returncode)

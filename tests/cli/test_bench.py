@@ -2,7 +2,7 @@
 
 The suite itself takes minutes (``vilma-opt bench --quick``), so it is not run here; these tests
 check the command's wiring: its help, that a bad option reaches the runner's own check, and the
-one-line error when no source checkout holds ``benchmarks/run.py``.
+one-line error when no source checkout holds the ``benchmarks`` package.
 """
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ def test_bench_is_a_command_with_its_options():
 
 
 def test_bench_passes_its_options_to_the_runner(tmp_path):
-    # An unknown suite is refused by benchmarks/run.py's own argument check (exit 2), before
+    # An unknown suite is refused by benchmarks.run's own argument check (exit 2), before
     # anything is simulated: the command ran the checkout's runner with --only.
     result = runner.invoke(app, ["bench", "--only", "nonsense", "--out", str(tmp_path)])
     assert result.exit_code == 2
@@ -38,5 +38,5 @@ def test_bench_without_a_checkout_says_so(monkeypatch, tmp_path):
     assert "needs a source checkout" in result.output
 
 
-def test_runner_is_found_in_this_checkout():
-    assert bench._runner() == Path(__file__).resolve().parents[1] / "benchmarks" / "run.py"
+def test_the_checkout_is_found_beside_the_package():
+    assert bench._checkout() == Path(__file__).resolve().parents[2]

@@ -18,8 +18,7 @@ from vilma_opt.io.cloud_stream import CloudStreamWriter
 from vilma_opt.model import Cloud, ThetaSeries
 from vilma_opt.pipeline import refine_file, run_refine, scan_capture
 from vilma_opt.source import MemorySource, open_native_source, open_source
-
-from .analytic import Motion, analytic_capture, small_device
+from vilma_opt.testing.analytic import Motion, analytic_capture, small_device
 
 DEVICE = small_device(601)
 SETS = [f"device.upright_down_channel_distance_m={DEVICE.upright_down_channel_distance_m}",

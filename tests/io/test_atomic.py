@@ -27,8 +27,7 @@ from typer.testing import CliRunner
 import vilma_opt
 from vilma_opt.io import atomic, write_capture
 from vilma_opt.io.atomic import StagedOutputDir, atomic_path, read_owner, remove_stale
-
-from .analytic import Motion, analytic_capture, small_device
+from vilma_opt.testing.analytic import Motion, analytic_capture, small_device
 
 pytestmark = pytest.mark.skipif(sys.platform == "win32", reason="POSIX signals and fork")
 

@@ -8,11 +8,11 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from tests import compare_scene as scene
 from vilma_opt.cli.main import app
 from vilma_opt.compare.geometry import apply_transform
 from vilma_opt.io import write_cloud, write_theta, write_trajectory
 from vilma_opt.model import Cloud, ThetaSeries, Trajectory
+from vilma_opt.testing import compare_scene as scene
 
 runner = CliRunner()
 

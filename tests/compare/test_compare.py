@@ -9,7 +9,6 @@ import numpy as np
 import pytest
 from numpy.testing import assert_allclose
 
-from tests import compare_scene as scene
 from vilma_opt.compare import compare_clouds, to_jsonable
 from vilma_opt.compare.drift import drift_along_path
 from vilma_opt.compare.geometry import apply_transform, invert, rigid_difference, rotation_angle_deg
@@ -19,6 +18,7 @@ from vilma_opt.compare.registration import agreement_between, read_transform, re
 from vilma_opt.config import CompareConfig, load_config
 from vilma_opt.errors import ConfigError, DataError, InputFileError
 from vilma_opt.model import Cloud
+from vilma_opt.testing import compare_scene as scene
 
 T_TRUE = scene.rigid(35.0, 0.2, (12.0, -5.0, 1.5))  # like the simulator's T_tls_world
 
@@ -253,7 +253,7 @@ def test_coarse_alignment_is_not_fooled_by_a_repeating_pillar_grid():
     exhaustive yaw search by occupancy correlation finds the true pose; ICP then settles it."""
     from pathlib import Path
 
-    data = np.load(Path(__file__).parent / "data" / "carpark_repeating_grid.npz")
+    data = np.load(Path(__file__).parents[1] / "data" / "carpark_repeating_grid.npz")
     cloud, reference = data["cloud_cm"] / 100.0, data["reference_cm"] / 100.0
     truth = data["T_reference_cloud"]
     reg = register(cloud, reference, CompareConfig())

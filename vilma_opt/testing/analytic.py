@@ -11,7 +11,7 @@ that are vertical in the *world*. A floor tilted by ``slope_rad`` about x is mod
 the world into the floor frame, so the end walls lean by the slope there; the theta the wheel
 rolls through is the floor frame's. Each beam is traced at its own time with the true theta of that
 instant (beams ``i = 0..n-1`` at ``i * (fov/360) / (rate * n)`` after the profile's start, angles
-at bin centres over ``[-fov/2, fov/2]``, as in ``tests/conftest.py``).
+at bin centres over ``[-fov/2, fov/2]``, as in :mod:`vilma_opt.testing.random_data`).
 """
 
 from __future__ import annotations
@@ -141,7 +141,8 @@ class AnalyticCapture:
 
 
 def small_device(beams: int = 1201, **changes) -> DeviceConfig:
-    """The paper's wheel with fewer beams, and R2 equal to this geometry's upright down-channel minimum.
+    """The paper's wheel with fewer beams, and R2 equal to this geometry's upright down-channel
+    minimum.
 
     R2 is a measured property of a device; for the paper's R0, R1 and a 300 deg field of view the
     geometry gives (2 R0 - R1) / cos(30 deg) = 0.4277 m, not the paper's rounded 0.42 m.

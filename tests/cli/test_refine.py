@@ -14,8 +14,7 @@ from typer.testing import CliRunner
 from vilma_opt.cli.main import app
 from vilma_opt.io import read_cloud, read_theta, read_trajectory, write_capture
 from vilma_opt.model import Capture
-
-from .analytic import Motion, analytic_capture, small_device
+from vilma_opt.testing.analytic import Motion, analytic_capture, small_device
 
 runner = CliRunner()
 DEVICE = small_device(601)

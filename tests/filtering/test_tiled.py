@@ -13,7 +13,6 @@ from fractions import Fraction
 import numpy as np
 import pytest
 
-from tests.analytic import analytic_capture, constant_speed, small_device
 from vilma_opt import filtering
 from vilma_opt.config import FilterConfig, OutlierMethod, ReconstructMode
 from vilma_opt.errors import ConfigError, DataError
@@ -26,6 +25,7 @@ from vilma_opt.filtering import (
 )
 from vilma_opt.model import Cloud
 from vilma_opt.reconstruct import reconstruct
+from vilma_opt.testing.analytic import analytic_capture, constant_speed, small_device
 
 
 @pytest.fixture(scope="module")

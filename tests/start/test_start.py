@@ -1,8 +1,8 @@
 """The start with no guess of theta (vilma_opt.start): floor lines, rests, the global branch
 resolution, and the recovery after a solve.
 
-Captures come from tests/analytic.py (exact ray-plane geometry, independent of the simulator)
-with imperfections added here by hand, so every expected value is known exactly.
+Captures come from vilma_opt/testing/analytic.py (exact ray-plane geometry, independent of the
+simulator) with imperfections added here by hand, so every expected value is known exactly.
 """
 
 from __future__ import annotations
@@ -25,8 +25,7 @@ from vilma_opt.start.branch import BranchObservations, BranchOptions, solve_bran
 from vilma_opt.start.floorline import COUNT, T_MEAN, detect_floor_lines
 from vilma_opt.start.recover import mirrored, splice, vertical_rests
 from vilma_opt.start.rest import RestScanner, classify
-
-from .analytic import Motion, analytic_capture, pushed_motion, small_device
+from vilma_opt.testing.analytic import Motion, analytic_capture, pushed_motion, small_device
 
 DEVICE = small_device(1201)
 

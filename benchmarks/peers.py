@@ -36,16 +36,18 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.linalg import solveh_banded
 
-from .errors import DataError
-from .model import ThetaSeries
-from .refine.problem import third_difference_matrix
+from vilma_opt.errors import DataError
+from vilma_opt.model import ThetaSeries
+from vilma_opt.refine.problem import third_difference_matrix
 
 JERK_SCALE_RAD_S3 = 100.0
 ACCEL_SCALE_RAD_S2 = 2.0
 _MIN_NOISE_RAD = 1e-4
 
 
-def _samples(t_s: np.ndarray, theta_rad: np.ndarray, need: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _samples(
+    t_s: np.ndarray, theta_rad: np.ndarray, need: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(t, theta, seen): checked float arrays and the mask of observed (finite) samples."""
     t = np.asarray(t_s, dtype=np.float64)
     y = np.asarray(theta_rad, dtype=np.float64)
@@ -60,7 +62,8 @@ def _samples(t_s: np.ndarray, theta_rad: np.ndarray, need: int) -> tuple[np.ndar
 
 
 def monotone_clamp(theta_rad: np.ndarray) -> np.ndarray:
-    """The running maximum: the smallest change that makes a series non-decreasing from its start."""
+    """The running maximum: the smallest change that makes a series non-decreasing from its
+    start."""
     return np.maximum.accumulate(np.asarray(theta_rad, dtype=np.float64))
 
 
@@ -78,7 +81,9 @@ def robust_noise_rad(theta_rad: np.ndarray) -> float:
     return max(float(1.4826 * np.median(np.abs(d3)) / np.sqrt(20.0)), _MIN_NOISE_RAD)
 
 
-def isotonic_spline(t_s: np.ndarray, theta_rad: np.ndarray, *, lam: float | None = None) -> ThetaSeries:
+def isotonic_spline(
+    t_s: np.ndarray, theta_rad: np.ndarray, *, lam: float | None = None
+) -> ThetaSeries:
     """Isotonic regression of the observed samples, then a cubic smoothing spline.
 
     The least-squares monotone fit (``scipy.optimize.isotonic_regression``, pool adjacent
@@ -165,7 +170,9 @@ def _transition(dt: float, q: float) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _rts(t: np.ndarray, y: np.ndarray, q: float, r: float) -> tuple[np.ndarray, np.ndarray]:
-    """Forward Kalman filter, backward RTS pass; y NaN = no measurement. Returns (P, 3), (P, 3, 3)."""
+    """Forward Kalman filter, backward RTS pass; y NaN = no measurement.
+
+    Returns (P, 3), (P, 3, 3)."""
     n = t.size
     first = int(np.argmax(np.isfinite(y)))
     m_f = np.zeros((n, 3))

@@ -1,12 +1,14 @@
-"""Small configurations and scenes shared by the simulator tests."""
+"""Simulated captures for tests: small configurations and scenes, and the simulator's scenes with
+the real scanner's imperfections off (the paper's estimate on the data it was designed for)."""
 
 from __future__ import annotations
 
 import functools
+import math
 
 import numpy as np
 
-from vilma_opt.config import VilmaConfig, load_config
+from vilma_opt.config import DeviceConfig, VilmaConfig, load_config
 from vilma_opt.simulate import Simulation, simulate
 from vilma_opt.simulate.motion import Motion, simulate_motion
 from vilma_opt.simulate.scene import AnalyticFloor, HeightField, Scene, load_scene
@@ -69,3 +71,32 @@ def motion_on(
         rng=np.random.default_rng([seed, 0]),
     )
     return m, cfg
+
+
+def simulate_scene(
+    scene: str, duration_s: float, beams: int, seed: int = 0, *, clean: bool = True, sets=()
+) -> tuple[Simulation, DeviceConfig]:
+    """A simulated capture of a packaged scene and the device that made it.
+
+    ``clean`` turns the real scanner's imperfections off (:mod:`vilma_opt.simulate.sensor`): the
+    paper's estimate on the data it was designed for; tests with them on show what they do to it.
+    """
+    cfg = load_config(
+        None,
+        [
+            f'simulate.scene="{scene}"',
+            f"simulate.duration_s={duration_s}",
+            f"simulate.seed={seed}",
+            f"device.beams_per_profile={beams}",
+            *(CLEAN if clean else ()),
+            *sets,
+        ],
+    )
+    return simulate(cfg.simulate, cfg.device), cfg.device
+
+
+def with_geometric_r2(device: DeviceConfig) -> DeviceConfig:
+    """``device`` with R2 (the upright down-channel distance) matched to its beam geometry."""
+    edge = math.radians(device.field_of_view_deg / 2 * (1 - 1 / device.beams_per_profile))
+    r2 = (2 * device.rolling_radius_m - device.ptf_floor_distance_m) / abs(math.cos(edge))
+    return device.model_copy(update={"upright_down_channel_distance_m": r2})

@@ -1,7 +1,7 @@
 """The CasADi refinement recovers the true theta(t) of analytic captures, and its optimum is real.
 
-Captures come from tests/analytic.py (exact ray-plane geometry, independent of the simulator),
-with 2 mm range noise. Targets (issue 5): on flat floors theta RMS <= 2 mrad and 95th
+Captures come from vilma_opt/testing/analytic.py (exact ray-plane geometry, independent of the
+simulator), with 2 mm range noise. Targets (issue 5): on flat floors theta RMS <= 2 mrad and 95th
 percentile <= 5 mrad, at least 10x better than the paper's heuristic on the same capture.
 """
 
@@ -19,8 +19,7 @@ from vilma_opt.model import Capture, ThetaSeries
 from vilma_opt.refine import build_problem, refine_theta
 from vilma_opt.refine.problem import Loss
 from vilma_opt.refine.solvers import solve_gauss_newton, solve_reference
-
-from .analytic import Motion, analytic_capture, pushed_motion, small_device
+from vilma_opt.testing.analytic import Motion, analytic_capture, pushed_motion, small_device
 
 CFG = VilmaConfig()
 DEVICE = small_device(601)

@@ -7,7 +7,6 @@ import math
 import numpy as np
 import pytest
 
-from tests.analytic import analytic_capture, constant_speed, pushed_motion, small_device
 from vilma_opt.config import FilterConfig, OutlierMethod, ReconstructMode, SinScore
 from vilma_opt.filtering import (
     filter_cloud,
@@ -18,6 +17,7 @@ from vilma_opt.filtering import (
 )
 from vilma_opt.model import Cloud, ThetaSeries
 from vilma_opt.reconstruct import reconstruct
+from vilma_opt.testing.analytic import analytic_capture, constant_speed, pushed_motion, small_device
 
 
 @pytest.fixture(scope="module")
@@ -177,11 +177,11 @@ def test_sin_score_fractions_on_simulated_scenes(scene):
     half of abs (18.1 %, 19.5 %). Asserted: abs within 33-43 %, signed under 5 %, clamped
     40-60 % of abs.
     """
-    from tests.test_estimate import _geometric_r2, _simulated
     from vilma_opt.estimate import estimate_theta
+    from vilma_opt.testing.simulated import simulate_scene, with_geometric_r2
 
-    sim, device = _simulated(scene, 12.0, 2001)
-    theta = estimate_theta(sim.capture, _geometric_r2(device)).theta
+    sim, device = simulate_scene(scene, 12.0, 2001)
+    theta = estimate_theta(sim.capture, with_geometric_r2(device)).theta
     cloud = reconstruct(sim.capture, theta, device, ReconstructMode.PER_POINT)
     kept = {s: sin_theta_filter(cloud, theta, score=s).mean() for s in SinScore}
     assert 0.33 < kept[SinScore.ABS] < 0.43

@@ -1,4 +1,4 @@
-"""The benchmark peers (vilma_opt/peers.py) recover known smooth truths and stay monotone.
+"""The benchmark peers (benchmarks/peers.py) recover known smooth truths and stay monotone.
 
 Truth: a wheel turning at 0.8 turn/s with an off-centre mass (theta = phi + 0.3 sin phi), 95
 samples per second for 8 s, 5 mrad white noise and the no-floor gaps of a real capture (every
@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 from numpy.testing import assert_allclose
 
-from vilma_opt import peers
+from benchmarks import peers
 from vilma_opt.errors import DataError
 
 NOISE_RAD = 0.005

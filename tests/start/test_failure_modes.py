@@ -175,7 +175,8 @@ def _regressions() -> list[dict]:
     import json
     from pathlib import Path
 
-    return json.loads((Path(__file__).parent / "data" / "stress_regressions.json").read_text())["cases"]
+    path = Path(__file__).parents[1] / "data" / "stress_regressions.json"
+    return json.loads(path.read_text())["cases"]
 
 
 @pytest.mark.slow

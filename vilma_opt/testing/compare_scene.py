@@ -39,8 +39,10 @@ def _box(rng, density, lo, hi, *, bottom=True):
     (x0, y0, z0), (x1, y1, z1) = lo, hi
     dx, dy, dz = np.array([x1 - x0, 0, 0]), np.array([0, y1 - y0, 0]), np.array([0, 0, z1 - z0])
     faces = [
-        _rect(rng, density, np.array([x0, y0, z0]), dy, dz), _rect(rng, density, np.array([x1, y0, z0]), dy, dz),
-        _rect(rng, density, np.array([x0, y0, z0]), dx, dz), _rect(rng, density, np.array([x0, y1, z0]), dx, dz),
+        _rect(rng, density, np.array([x0, y0, z0]), dy, dz),
+        _rect(rng, density, np.array([x1, y0, z0]), dy, dz),
+        _rect(rng, density, np.array([x0, y0, z0]), dx, dz),
+        _rect(rng, density, np.array([x0, y1, z0]), dx, dz),
         _rect(rng, density, np.array([x0, y0, z1]), dx, dy),
     ]
     if bottom:
@@ -53,20 +55,25 @@ def pillar_centres() -> list[tuple[float, float]]:
 
 
 def carpark(
-    seed: int, *, density_per_m2: float = 150.0, noise_m: float = 0.002, pillar_tilt_deg: float = 0.0
+    seed: int,
+    *,
+    density_per_m2: float = 150.0,
+    noise_m: float = 0.002,
+    pillar_tilt_deg: float = 0.0,
 ) -> np.ndarray:
     """(N, 3) points of the scene; pillars sheared by ``pillar_tilt_deg`` (top moves +y)."""
     rng = np.random.default_rng(seed)
     d = density_per_m2
     y0, y1 = Y_RANGE_M
     w = 2 * X_HALF_M
+    across, along, up = np.array([w, 0, 0]), np.array([0, y1 - y0, 0]), np.array([0, 0, CEILING_M])
     parts = [
-        _rect(rng, d, np.array([-X_HALF_M, y0, 0.0]), np.array([w, 0, 0]), np.array([0, y1 - y0, 0])),
-        _rect(rng, d, np.array([-X_HALF_M, y0, CEILING_M]), np.array([w, 0, 0]), np.array([0, y1 - y0, 0])),
-        _rect(rng, d, np.array([-X_HALF_M, y0, 0.0]), np.array([0, y1 - y0, 0]), np.array([0, 0, CEILING_M])),
-        _rect(rng, d, np.array([X_HALF_M, y0, 0.0]), np.array([0, y1 - y0, 0]), np.array([0, 0, CEILING_M])),
-        _rect(rng, d, np.array([-X_HALF_M, y0, 0.0]), np.array([w, 0, 0]), np.array([0, 0, CEILING_M])),
-        _rect(rng, d, np.array([-X_HALF_M, y1, 0.0]), np.array([w, 0, 0]), np.array([0, 0, CEILING_M])),
+        _rect(rng, d, np.array([-X_HALF_M, y0, 0.0]), across, along),
+        _rect(rng, d, np.array([-X_HALF_M, y0, CEILING_M]), across, along),
+        _rect(rng, d, np.array([-X_HALF_M, y0, 0.0]), along, up),
+        _rect(rng, d, np.array([X_HALF_M, y0, 0.0]), along, up),
+        _rect(rng, d, np.array([-X_HALF_M, y0, 0.0]), across, up),
+        _rect(rng, d, np.array([-X_HALF_M, y1, 0.0]), across, up),
     ]
     h = PILLAR_SIZE_M / 2
     shear = math.tan(math.radians(pillar_tilt_deg))
@@ -76,7 +83,8 @@ def carpark(
         p[:, 1] += shear * p[:, 2]
         parts.append(p)
     for x, y, lx, ly, hz in BOXES:
-        parts.append(_box(rng, d, (x - lx / 2, y - ly / 2, 0.0), (x + lx / 2, y + ly / 2, hz), bottom=False))
+        lo, hi = (x - lx / 2, y - ly / 2, 0.0), (x + lx / 2, y + ly / 2, hz)
+        parts.append(_box(rng, d, lo, hi, bottom=False))
     pts = np.concatenate(parts)
     return pts + noise_m * rng.standard_normal(pts.shape)
 
@@ -107,7 +115,9 @@ def heading_drift(points: np.ndarray, *, start_y_m: float, rate_rad_per_m: float
     return np.column_stack([px + c * rel_x, py + s * rel_x, rel_z])
 
 
-def expected_path(y: np.ndarray, *, start_y_m: float, rate_rad_per_m: float) -> tuple[np.ndarray, np.ndarray]:
+def expected_path(
+    y: np.ndarray, *, start_y_m: float, rate_rad_per_m: float
+) -> tuple[np.ndarray, np.ndarray]:
     """(x, y) of the real path point that the cloud placed at (0, y)."""
     t = np.clip(y - start_y_m, 0.0, None)
     k = rate_rad_per_m

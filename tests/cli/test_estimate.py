@@ -8,11 +8,11 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from tests.analytic import analytic_capture, pushed_motion, small_device
 from vilma_opt.cli.main import app
 from vilma_opt.config import load_config
 from vilma_opt.io import read_cloud, read_theta, read_trajectory, write_capture
 from vilma_opt.model import Capture
+from vilma_opt.testing.analytic import analytic_capture, pushed_motion, small_device
 
 runner = CliRunner()
 BEAMS = 301

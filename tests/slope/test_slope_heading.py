@@ -18,7 +18,6 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 
-from tests.analytic import Corridor, analytic_capture, pushed_motion, small_device
 from vilma_opt.config import SlopeConfig, VilmaConfig, load_config
 from vilma_opt.reconstruct import sensor_to_world
 from vilma_opt.slope import (
@@ -32,6 +31,7 @@ from vilma_opt.slope import (
 )
 from vilma_opt.slope.kinematics import world_points
 from vilma_opt.slope.problem import Layout, _MonotoneQP, _StepSolver
+from vilma_opt.testing.analytic import Corridor, analytic_capture, pushed_motion, small_device
 
 # ----------------------------------------------------------------------------- kinematics
 
@@ -181,10 +181,10 @@ def test_active_set_step_equals_the_casadi_qp():
 
 @functools.cache
 def _ramp(slope_rad: float, tilt_sigma: float):
-    """The analytic corridor (tests/analytic.py, independent of the simulator) tilted by
+    """The analytic corridor (vilma_opt/testing/analytic.py, independent of the simulator) tilted by
     ``slope_rad``: its ceiling is parallel to the floor, only the end walls stand vertical."""
-    from tests.analytic import Motion
     from vilma_opt.pipeline import refine_source
+    from vilma_opt.testing.analytic import Motion
 
     dev = small_device(beams=1067)
     motion = Motion(knots=((0.0, 0.0), (0.3, 0.0), (0.8, 5.0), (6.0, 3.0), (6.5, 5.0), (11.0, 2.0)), mass_wobble=0.2)
