@@ -18,10 +18,9 @@ from vilma_opt.io.e57_writer import PointField, add_scan, create_e57, write_poin
 from vilma_opt.io.native import NativeSource
 from vilma_opt.model import Capture, MemorySource
 from vilma_opt.run import refine_file
-
-from ..analytic import Motion, analytic_capture, small_device
-from ..conftest import make_grid_capture
-from .test_e57 import grid_indices, planar_xyz, write_raw_e57
+from vilma_opt.testing.analytic import Motion, analytic_capture, small_device
+from vilma_opt.testing.e57_raw import grid_indices, planar_xyz, write_raw_e57
+from vilma_opt.testing.random_data import make_grid_capture
 
 DEVICE = small_device(301)
 CONFIG = load_config(None, [
