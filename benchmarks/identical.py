@@ -1,14 +1,16 @@
 """Outputs before and after a refactor, byte for byte.
 
-    python benchmarks/identical.py run DIR        # run the fixed commands into DIR, write DIR/manifest.json
-    python benchmarks/identical.py diff A B       # compare two manifests: exit 1 on any difference
+    git worktree add /tmp/before COMMIT                       # the code before
+    python -m benchmarks.identical run /tmp/a --checkout /tmp/before
+    python -m benchmarks.identical run /tmp/b                 # this checkout
+    python -m benchmarks.identical diff /tmp/a /tmp/b         # exit 1 on any difference
 
 The fixed set: ``vilma-opt simulate`` (a flat car park and a sloped one, 8 s, 1067 beams, every
 capture and cloud format), ``refine`` on both (the 1-DoF model and ``--model slope-heading``),
 ``estimate``, ``reconstruct`` from refine's theta.csv and from the slope-heading states,
 ``compare`` of refine's cloud against the simulated TLS reference, and ``batch`` over both
 captures. Every command runs as a subprocess of ``python -m vilma_opt.cli.main`` with the
-``PYTHONPATH`` given, so the same script measures any checkout. Each output file is hashed
+checkout given first on the path (run from it), so the same script measures any checkout. Each output file is hashed
 (SHA-256); JSON and TOML are hashed after dropping what legitimately changes between runs (wall
 times, dates, versions, absolute paths); PNG plots are listed but not compared (matplotlib
 embeds no data that the run computes, only its drawing). Everything else must be identical.
@@ -81,7 +83,32 @@ def _scrub(obj, root: str):
     return obj
 
 
+def _arrays_digest(arrays: dict) -> str:
+    h = hashlib.sha256()
+    for key in sorted(arrays):
+        a = arrays[key]
+        h.update(key.encode())
+        h.update(str(a.dtype).encode() + str(a.shape).encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
 def _digest(path: Path, root: Path) -> str:
+    if path.suffix == ".e57":  # E57 files carry a random GUID: compare what they hold
+        import dataclasses
+
+        import numpy as np
+
+        from vilma_opt.io import FileKind, guess_kind, read_capture, read_cloud
+
+        data = read_capture(path) if guess_kind(path) is FileKind.CAPTURE else read_cloud(path)
+        return _arrays_digest({f.name: np.asarray(getattr(data, f.name)) for f in dataclasses.fields(data)
+                               if isinstance(getattr(data, f.name), np.ndarray)})
+    if path.suffix == ".npz":  # the zip's own headers may carry dates: compare the arrays
+        import numpy as np
+
+        with np.load(path, allow_pickle=False) as z:
+            return _arrays_digest({k: z[k] for k in z.files})
     data = path.read_bytes()
     if path.suffix == ".json":
         data = json.dumps(_scrub(json.loads(data), str(root)), sort_keys=True).encode()
@@ -106,7 +133,7 @@ def run(root: Path, pythonpath: str | None, rehash_only: bool = False) -> None:
     manifest: dict[str, dict] = {"commands": {}, "files": {}}
     for name, args in [] if rehash_only else _commands(root):
         proc = subprocess.run([sys.executable, "-m", "vilma_opt.cli.main", *args], env=env, capture_output=True,
-                              text=True)
+                              text=True, cwd=pythonpath or None)
         manifest["commands"][name] = proc.returncode
         print(f"{name}: exit {proc.returncode}", flush=True)
         if proc.returncode:
@@ -142,7 +169,8 @@ def main() -> int:
     sub = parser.add_subparsers(dest="cmd", required=True)
     r = sub.add_parser("run")
     r.add_argument("dir", type=Path)
-    r.add_argument("--pythonpath", help="the checkout to measure (default: the installed vilma_opt)")
+    r.add_argument("--checkout", dest="pythonpath",
+                   help="the source checkout to measure (default: the vilma_opt this Python imports)")
     r.add_argument("--rehash", action="store_true", help="only hash the files already in DIR again")
     d = sub.add_parser("diff")
     d.add_argument("a", type=Path)

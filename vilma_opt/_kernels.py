@@ -7,7 +7,7 @@ numba compiles the loop once (cached on disk) and runs it at ~300 M points/s.
 
 No kernel of the package releases the GIL (``nogil``): with it released, the CLI's SIGTERM and
 SIGINT handlers ran inside the compiled call and ended it in a SystemError or a segmentation
-fault (found by tests/test_interrupt.py); nothing here runs in threads.
+fault (found by tests/io/test_atomic.py); nothing here runs in threads.
 """
 
 from __future__ import annotations

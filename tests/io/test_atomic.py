@@ -2,7 +2,7 @@
 
 The CLI runs in a subprocess on an analytic capture that takes a few seconds and is killed at
 several moments: SIGKILL early, mid-run and between two renames of the publishing (started
-through tests/_slow_publish.py, which sleeps before each rename); SIGTERM and SIGINT mid-run and
+through tests/io/_slow_publish.py, which sleeps before each rename); SIGTERM and SIGINT mid-run and
 while publishing. The rule under test (vilma_opt/io/atomic.py): report.json present = the set is
 complete and from one run; a dead run leaves only hidden ``.staging-*`` folders, which the next
 run removes (never a live run's).

@@ -6,14 +6,14 @@ cloud is to keep "about 40 % of its original points, so that most filtered point
 PTF position". Read literally (``SinScore.SIGNED``), S falls by about 2/pi per point through every
 half turn with sin(theta) < 0 and then climbs back only to about zero in the next: nearly all it
 keeps lies in the first half turn (5.1 % of a four-turn capture, less the longer it runs;
-measured in ``tests/test_filtering.py``). Clamped at zero (``CLAMPED``) it keeps 20.2 %, all in
+measured in ``tests/filtering/test_filtering.py``). Clamped at zero (``CLAMPED``) it keeps 20.2 %, all in
 the first half of each turn. With ``|sin(theta)|`` (``ABS``, the default; this is also the sine of
 Eq. 7's theta, which lies in [0, pi]) it keeps 40.5 % (the mean of ``1 / ceil(1 / |sin theta|)``
 over a turn is 0.4047): one point in two where the scan plane is within 60 deg of horizontal and
 progressively fewer towards the vertical, the PTF position (and, symmetrically, zenith up).
 "Filtered points" are read as the *removed* ones: they concentrate around the vertical scan
 planes. Points are scored in time order with theta at each point's time. On the simulator's
-captures, which start at rest, abs keeps 37 % (``tests/test_filtering.py``).
+captures, which start at rest, abs keeps 37 % (``tests/filtering/test_filtering.py``).
 """
 
 from __future__ import annotations

@@ -21,7 +21,7 @@ def warm_up() -> None:
 
     The CLI calls this before it installs its SIGTERM/SIGINT handlers: a signal that lands
     while numba loads a kernel on its first call leaves the dispatcher half-built, and the call
-    then ends in a segmentation fault (found by tests/test_interrupt.py). Each kernel runs once
+    then ends in a segmentation fault (found by tests/io/test_atomic.py). Each kernel runs once
     on a few values of the types the pipeline passes.
     """
 

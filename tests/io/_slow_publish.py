@@ -1,6 +1,6 @@
-"""The CLI with each rename of a set's publishing delayed, for tests/test_interrupt.py.
+"""The CLI with each rename of a set's publishing delayed, for tests/io/test_atomic.py.
 
-    python tests/_slow_publish.py SECONDS vilma-opt-arguments...
+    python tests/io/_slow_publish.py SECONDS vilma-opt-arguments...
 
 Sleeps ``SECONDS`` before every rename that moves a file out of a staging folder into its
 output folder (the renames of :meth:`vilma_opt.io.atomic.StagedOutputDir._publish`), so a test
