@@ -20,6 +20,7 @@ import pytest
 from typer.testing import CliRunner
 
 from vilma_opt.run import batch
+from vilma_opt.run.cluster import DEFAULT_ALLOWED_FAILURES
 from vilma_opt.cli.main import app
 from vilma_opt.config import load_config
 from vilma_opt.io import write_capture
@@ -68,7 +69,7 @@ def cluster():
     cluster = distributed.LocalCluster(
         n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None,
         silence_logs=logging.CRITICAL,
-        scheduler_kwargs={"allowed_failures": batch.DEFAULT_ALLOWED_FAILURES, "dashboard_address": ":0"},
+        scheduler_kwargs={"allowed_failures": DEFAULT_ALLOWED_FAILURES, "dashboard_address": ":0"},
     )
     yield cluster
     cluster.close()
@@ -283,7 +284,7 @@ def test_capture_that_kills_every_worker_is_an_error_row(captures, config, clien
         result = batch.run_batch([folder / "c1.npz"], out, config, client=client, task=always_dying_task)
     finally:
         client.run_on_scheduler(
-            lambda dask_scheduler: setattr(dask_scheduler, "allowed_failures", batch.DEFAULT_ALLOWED_FAILURES))
+            lambda dask_scheduler: setattr(dask_scheduler, "allowed_failures", DEFAULT_ALLOWED_FAILURES))
     (row,) = result.rows
     assert row["status"] == batch.STATUS_ERROR and "worker process refining it died, 1 of 1" in row["message"]
     assert not (out / "c1" / batch.MARKER).exists()
