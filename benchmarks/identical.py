@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import hashlib
+import math
 import json
 import os
 import re
@@ -28,7 +29,11 @@ import sys
 from pathlib import Path
 
 VOLATILE = re.compile(r"(^|_)(time|times|seconds|elapsed|wall|date|created|version|versions|host|platform|"
-                      r"python|started|finished|duration_wall|timing|timings|stages|sha256|rss|worker|reruns|unix)($|_)|_s_wall$")
+                      r"python|started|finished|duration_wall|timing|timings|stages|sha256|rss|worker|reruns|unix|mtime)($|_)|_s_wall$")
+# Open3D's registration and k-d queries run on threads of their own: the cloud comparison's
+# metrics differ from run to run in the last digits even on one code base, so they are compared
+# as numbers (relative 1e-9), everything else byte for byte.
+NEAR = ("compare/metrics.json",)
 
 
 def _scrub_table(lines: list[str], sep: str) -> list[str]:
@@ -73,13 +78,14 @@ def _commands(root: Path) -> list[tuple[str, list[str]]]:
     ]
 
 
-def _scrub(obj, root: str):
+def _scrub(obj, root: str, checkout: str):
     if isinstance(obj, dict):
-        return {k: _scrub(v, root) for k, v in obj.items() if not VOLATILE.search(str(k).lower())}
+        return {k: _scrub(v, root, checkout) for k, v in obj.items()
+                if not VOLATILE.search(str(k).lower()) and k != "report.json"}  # its size: it holds times
     if isinstance(obj, list):
-        return [_scrub(v, root) for v in obj]
+        return [_scrub(v, root, checkout) for v in obj]
     if isinstance(obj, str):
-        return obj.replace(root, "<root>")
+        return obj.replace(root, "<root>").replace(checkout, "<checkout>")
     return obj
 
 
@@ -93,7 +99,7 @@ def _arrays_digest(arrays: dict) -> str:
     return h.hexdigest()
 
 
-def _digest(path: Path, root: Path) -> str:
+def _digest(path: Path, root: Path, checkout: str) -> str | dict:
     if path.suffix == ".e57":  # E57 files carry a random GUID: compare what they hold
         import dataclasses
 
@@ -111,9 +117,12 @@ def _digest(path: Path, root: Path) -> str:
             return _arrays_digest({k: z[k] for k in z.files})
     data = path.read_bytes()
     if path.suffix == ".json":
-        data = json.dumps(_scrub(json.loads(data), str(root)), sort_keys=True).encode()
+        scrubbed = _scrub(json.loads(data), str(root), checkout)
+        if str(path.relative_to(root)) in NEAR:
+            return scrubbed
+        data = json.dumps(scrubbed, sort_keys=True).encode()
     elif path.suffix in (".toml", ".md", ".html", ".txt", ".csv", ".tum"):
-        data = data.replace(str(root).encode(), b"<root>")
+        data = data.replace(str(root).encode(), b"<root>").replace(checkout.encode(), b"<checkout>")
         if path.name.startswith("batch_summary"):
             text = data.decode().splitlines()
             data = "\n".join(_scrub_table(text, "," if path.suffix == ".csv" else "|")).encode()
@@ -138,14 +147,30 @@ def run(root: Path, pythonpath: str | None, rehash_only: bool = False) -> None:
         print(f"{name}: exit {proc.returncode}", flush=True)
         if proc.returncode:
             print(proc.stderr[-2000:], file=sys.stderr)
+    checkout = str(Path(pythonpath or Path.cwd()).resolve())
     if rehash_only:
         manifest["commands"] = json.loads((root / "manifest.json").read_text())["commands"]
     for path in sorted(root.rglob("*")):
         if path.is_file() and path.name != "manifest.json":
             rel = str(path.relative_to(root))
-            manifest["files"][rel] = "png" if path.suffix == ".png" else _digest(path, root)
+            manifest["files"][rel] = "png" if path.suffix == ".png" else _digest(path, root, checkout)
     (root / "manifest.json").write_text(json.dumps(manifest, indent=1, sort_keys=True))
     print(f"{len(manifest['files'])} files in {root / 'manifest.json'}")
+
+
+def _far(x, y, where: str = "") -> list[str]:
+    """The places where two scrubbed JSON values differ beyond a relative 1e-9."""
+    if isinstance(x, dict) and isinstance(y, dict):
+        if set(x) != set(y):
+            return [f"{where}: keys {sorted(set(x) ^ set(y))}"]
+        return [d for k in x for d in _far(x[k], y[k], f"{where}/{k}")]
+    if isinstance(x, list) and isinstance(y, list):
+        if len(x) != len(y):
+            return [f"{where}: {len(x)} vs {len(y)} items"]
+        return [d for i, (u, v) in enumerate(zip(x, y)) for d in _far(u, v, f"{where}[{i}]")]
+    if isinstance(x, (int, float)) and isinstance(y, (int, float)) and not isinstance(x, bool):
+        return [] if math.isclose(x, y, rel_tol=1e-9, abs_tol=1e-12) or x == y else [where]
+    return [] if x == y else [where]
 
 
 def diff(a: Path, b: Path) -> int:
@@ -157,8 +182,13 @@ def diff(a: Path, b: Path) -> int:
             bad += 1
     for rel in sorted(set(ma["files"]) | set(mb["files"])):
         x, y = ma["files"].get(rel), mb["files"].get(rel)
-        if x != y:
-            print(f"{rel}: {'missing' if x is None else x[:12]} vs {'missing' if y is None else y[:12]}")
+        if isinstance(x, dict) and isinstance(y, dict):
+            far = _far(x, y)
+            if far:
+                print(f"{rel}: {len(far)} values differ beyond 1e-9, e.g. {far[:3]}")
+                bad += 1
+        elif x != y:
+            print(f"{rel}: {'missing' if x is None else str(x)[:12]} vs {'missing' if y is None else str(y)[:12]}")
             bad += 1
     print(f"{len(ma['files'])} vs {len(mb['files'])} files, {bad} differences")
     return 1 if bad else 0
