@@ -72,10 +72,9 @@ def cases(*, quick: bool, seed: int = 0, scenes=None, duration_s: float = 30.0, 
 
 def run_case(case: Case, log=print) -> list[dict]:
     from vilma_opt.config import ReconstructMode, load_config
+    from vilma_opt.reconstruct import place, reconstruct
     from vilma_opt.run import refine_source
-    from vilma_opt.reconstruct import reconstruct
     from vilma_opt.simulate import simulate
-    from vilma_opt.reconstruct import place
     from vilma_opt.slope import refine_slope_heading
 
     cfg = load_config(None, case.overrides())

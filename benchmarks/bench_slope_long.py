@@ -49,9 +49,9 @@ def _rms(e) -> float:
 def run(duration_s: float, beams: int, seed: int, half_width_m: float = 4.0, sets=(), log=print) -> dict:
     from benchmarks.scenes import long_hallway_toml, steady_pushes
     from vilma_opt.config import load_config
+    from vilma_opt.reconstruct import place
     from vilma_opt.run import refine_source
     from vilma_opt.simulate import simulate
-    from vilma_opt.reconstruct import place
 
     work = Path(tempfile.mkdtemp(prefix="slope-long-"))
     scene = long_hallway_toml(work / "hallway.toml", 1.0 * duration_s + 10.0, half_width_m=half_width_m)

@@ -19,12 +19,11 @@ from pathlib import Path
 import pytest
 from typer.testing import CliRunner
 
-from vilma_opt.run import batch
-from vilma_opt.run.cluster import DEFAULT_ALLOWED_FAILURES
 from vilma_opt.cli.main import app
 from vilma_opt.config import load_config
 from vilma_opt.io import write_capture
-from vilma_opt.run import refine_file
+from vilma_opt.run import batch, refine_file
+from vilma_opt.run.cluster import DEFAULT_ALLOWED_FAILURES
 from vilma_opt.testing.analytic import Motion, analytic_capture, small_device
 
 distributed = pytest.importorskip("distributed")

@@ -9,7 +9,6 @@ import zipfile
 import numpy as np
 import pytest
 
-from vilma_opt.run import cloud as pipeline_cloud
 from vilma_opt.config import SinScore, load_config
 from vilma_opt.errors import InputFileError
 from vilma_opt.filtering import SinThetaStream, sin_theta_filter
@@ -17,6 +16,7 @@ from vilma_opt.io import open_source, read_capture, read_cloud, read_theta, writ
 from vilma_opt.io.cloud_stream import CloudStreamWriter
 from vilma_opt.io.native import open_native_source
 from vilma_opt.model import Cloud, MemorySource, ThetaSeries
+from vilma_opt.run import cloud as pipeline_cloud
 from vilma_opt.run import refine_file, run_refine, scan_capture
 from vilma_opt.testing.analytic import Motion, analytic_capture, small_device
 

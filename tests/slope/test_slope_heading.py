@@ -520,10 +520,10 @@ def test_reconstruct_with_bad_states_is_one_line(tmp_path, damage):
 def test_streamed_slope_heading_equals_the_in_memory_pipeline(tmp_path, monkeypatch):
     """refine_file (native capture read chunk by chunk, cloud streamed in 50-profile chunks,
     both filters) gives run_refine's in-memory slope-heading theta and cloud."""
-    from vilma_opt.run import cloud as pipeline_cloud
-    from vilma_opt.slope import SlopeHeadingResult
     from vilma_opt.io import read_cloud, read_theta, write_capture
+    from vilma_opt.run import cloud as pipeline_cloud
     from vilma_opt.run import refine_file, run_refine
+    from vilma_opt.slope import SlopeHeadingResult
 
     dev = small_device(beams=601)
     corridor = Corridor(slope_rad=0.02, start_wall_y_m=-3.0, end_wall_y_m=12.0, half_width_m=1.5)

@@ -211,7 +211,13 @@ def progress(description: str, total: float | None = None) -> Iterator[Callable[
 
     Silent when stderr is not a terminal (CI logs stay readable).
     """
-    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+    from rich.progress import (
+        BarColumn,
+        Progress,
+        TextColumn,
+        TimeElapsedColumn,
+        TimeRemainingColumn,
+    )
 
     disable = not sys.stderr.isatty()
     with Progress(

@@ -12,7 +12,16 @@ from typing import Annotated
 
 import typer
 
-from .common import ConfigOpt, OutOpt, SetOpt, VerboseOpt, guarded, print_summary, progress, resolve_config
+from .common import (
+    ConfigOpt,
+    OutOpt,
+    SetOpt,
+    VerboseOpt,
+    guarded,
+    print_summary,
+    progress,
+    resolve_config,
+)
 
 
 @guarded(kernels=True)

@@ -23,13 +23,22 @@ from ..estimate import ThetaEstimate
 from ..filtering import FilteredCloud, filter_cloud
 from ..io import open_source, write_theta, write_trajectory
 from ..io.atomic import StagedOutputDir, write_json
-from ..model import Capture, CaptureSource, Cloud, MemorySource, ThetaSeries, as_source, usable_beams
+from ..model import (
+    Capture,
+    CaptureSource,
+    Cloud,
+    MemorySource,
+    ThetaSeries,
+    as_source,
+    usable_beams,
+)
 from ..reconstruct import Placement, place
 from ..refine import RefineResult
 from . import cloud as cloud_pass
 from .cloud import scratch_dir, write_cloud_stream
 from .folder import write_resolved_config
 from .theta import StageProgress, ThetaRun, refine_source
+
 
 @dataclass(frozen=True, eq=False)
 class RefineRun:

@@ -24,6 +24,7 @@ from ..refine.observe import CandidateStore, beam_steps, floor_candidates
 from ..start import StartData, StartScanner
 from .cloud import CHUNK_PROFILES
 
+
 @dataclass(frozen=True, eq=False)
 class CaptureScan:
     """What one pass over a capture's beams gives: per-profile values and the floor candidates.

@@ -15,7 +15,14 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
-from ..config import InitialPhase, ReconstructMode, RefineModel, RollingDirection, StartMethod, VilmaConfig
+from ..config import (
+    InitialPhase,
+    ReconstructMode,
+    RefineModel,
+    RollingDirection,
+    StartMethod,
+    VilmaConfig,
+)
 from ..errors import ConfigError, InputFileError
 from ..estimate import ThetaEstimate, estimate_from_channels, paper_candidates
 from ..model import Capture, CaptureSource, ThetaSeries, as_source
@@ -23,7 +30,12 @@ from ..reconstruct import Eq8Placement, Placement
 from ..refine import RefineResult, Rests, backwards_error, refine_from_candidates
 from ..refine.observe import FloorObservations
 from ..start import NoStart, Start, choose_start, lost_stretches
-from ..start.recover import blind_rest_ambiguities, refine_with_recovery, upright_start_ambiguity, widen_sigma
+from ..start.recover import (
+    blind_rest_ambiguities,
+    refine_with_recovery,
+    upright_start_ambiguity,
+    widen_sigma,
+)
 from .scan import CaptureScan, scan_capture
 
 StageProgress = Callable[[str, float, float], None]

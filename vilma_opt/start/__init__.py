@@ -38,8 +38,25 @@ from ..model import ThetaSeries
 from ..numerics import true_runs
 from ..refine import Blind
 from ..refine.observe import FloorObservations
-from .branch import BLIND, BLIND_REST, BranchObservations, BranchOptions, BranchSolution, solve_branch
-from .floorline import COUNT, N_FIELDS, SIGMA, T_MEAN, U0, X_SPAN, FloorLineOptions, FloorLines, detect_floor_lines
+from .branch import (
+    BLIND,
+    BLIND_REST,
+    BranchObservations,
+    BranchOptions,
+    BranchSolution,
+    solve_branch,
+)
+from .floorline import (
+    COUNT,
+    N_FIELDS,
+    SIGMA,
+    T_MEAN,
+    U0,
+    X_SPAN,
+    FloorLineOptions,
+    FloorLines,
+    detect_floor_lines,
+)
 from .rest import RestScanner, classify
 
 __all__ = [

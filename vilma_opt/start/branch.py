@@ -29,7 +29,6 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
-
 LINES, BLIND, BLIND_REST = 0, 1, 2  # BranchObservations.kind
 
 

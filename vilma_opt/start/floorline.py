@@ -29,9 +29,8 @@ is left to the global branch resolution, which knows the motion.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import math
+from dataclasses import dataclass
 
 import numpy as np
 from numba import njit

@@ -1,0 +1,74 @@
+"""Reading a TOML config with ``--set`` overrides into :class:`VilmaConfig`, and writing the resolved one."""
+
+from __future__ import annotations
+
+import tomllib
+from pathlib import Path
+from typing import Any
+
+from pydantic import ValidationError
+
+from ..errors import ConfigError
+from .vilma import VilmaConfig
+
+
+def parse_override(text: str) -> tuple[list[str], Any]:
+    """``section.key=value`` -> (["section", "key"], value); value parsed as a TOML literal."""
+    key, sep, raw = text.partition("=")
+    key = key.strip()
+    if not sep or not key:
+        raise ConfigError(f"--set {text!r}: expected section.key=value")
+    try:
+        value = tomllib.loads(f"v = {raw.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw.strip()
+    return key.split("."), value
+
+
+def _apply(data: dict[str, Any], path: list[str], value: Any) -> None:
+    node = data
+    for part in path[:-1]:
+        node = node.setdefault(part, {})
+        if not isinstance(node, dict):
+            raise ConfigError(f"--set {'.'.join(path)}: {part} is not a section")
+    node[path[-1]] = value
+
+
+def _one_line(err: ValidationError) -> str:
+    first = err.errors()[0]
+    loc = ".".join(str(p) for p in first["loc"]) or "config"
+    msg = first["msg"].removeprefix("Value error, ")
+    if first["type"] == "extra_forbidden":
+        msg = "unknown key (check its spelling and section)"
+    more = f" (and {err.error_count() - 1} more problems)" if err.error_count() > 1 else ""
+    return f"{loc}: {msg}{more}"
+
+
+def load_config(path: str | Path | None = None, overrides: list[str] | tuple[str, ...] = ()) -> VilmaConfig:
+    """Read a TOML config (or the defaults when ``path`` is None) and apply ``--set`` overrides."""
+    data: dict[str, Any] = {}
+    where = "defaults"
+    if path is not None:
+        where = str(path)
+        try:
+            data = tomllib.loads(Path(path).read_text(encoding="utf-8"))
+        except FileNotFoundError:
+            raise ConfigError(f"{path}: config file not found") from None
+        except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+            raise ConfigError(f"{path}: not valid TOML ({exc})") from None
+        except OSError as exc:  # a folder, no permission, ...
+            raise ConfigError(f"{path}: cannot read the config file ({exc.strerror or exc})") from None
+    for text in overrides:
+        keys, value = parse_override(text)
+        _apply(data, keys, value)
+    try:
+        return VilmaConfig.model_validate(data)
+    except ValidationError as exc:
+        raise ConfigError(f"{where}: {_one_line(exc)}") from None
+
+
+def config_to_toml(config: VilmaConfig) -> str:
+    """The resolved configuration as TOML, as written beside every run's outputs."""
+    import tomli_w
+
+    return tomli_w.dumps(config.model_dump(mode="json"))
