@@ -134,6 +134,20 @@ def branch_cost(theta: ThetaSeries, start, t0_s: float, t1_s: float, jerk_scale:
     return data + float(np.sum(rho(Loss.HUBER, e, jerk_delta)))
 
 
+def _significant(start, t0_s: float, t1_s: float, cost: float) -> float:
+    """The cost difference that decides between two branches over [t0, t1]. Where the floor
+    lines fit within their own scatter (cost per line <= 1), ``_DECISIVE``; where they fit
+    worse (a floor that is not flat, e.g. sloped, outside the 1-DoF model), every branch fits
+    badly and a difference must exceed three standard deviations of a chi-square over the
+    window's lines, scaled by that misfit."""
+    obs = start.observations
+    n = int(np.count_nonzero((obs.t_s >= t0_s) & (obs.t_s <= t1_s) & (obs.kinds() == 0)))
+    if n == 0:
+        return math.inf
+    misfit = cost / n
+    return _DECISIVE if misfit <= 1.0 else 3.0 * math.sqrt(2.0 * n) * misfit
+
+
 def refine_with_recovery(
     solve: Callable[..., RefineResult],
     start,
@@ -200,12 +214,18 @@ def refine_with_recovery(
         history.append(entry)
         if abs(other - level) < 2 * _VERTICAL_REST_MIN:
             continue  # the solve slid back to this branch: the data hold it there
-        if theirs < mine:
+        if mine - theirs > _significant(start, t0, t1, mine):
             full = np.array(refined.theta.theta_rad)
             full[lo:hi] = alt.theta.theta_rad
             try:
                 again = solve(splice(refined.theta, full, [(t0, t1)], blend_s=0.05))
             except InputFileError:
+                continue
+            # The local solves had free ends; the whole capture's solve must still prefer it.
+            before = branch_cost(refined.theta, start, t0, t1, jerk_scale, jerk_delta)
+            after = branch_cost(again.theta, start, t0, t1, jerk_scale, jerk_delta)
+            entry["global_cost"], entry["global_mirror_cost"] = round(before, 3), round(after, 3)
+            if after >= before:
                 continue
             entry["kept"] = True
             refined, other, (mine, theirs) = again, level, (theirs, mine)
