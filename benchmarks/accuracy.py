@@ -113,13 +113,25 @@ def cases(*, quick: bool, seed: int = 0) -> list[Case]:
             for s in seeds:
                 for length in lengths:
                     # pillars are 7.81 m apart: a pair needs a 30 s capture; they cost seconds per cloud
-                    pillars = label.startswith("car park") and s == seed and length >= 30 and noise == noises[0]
+                    pillars = (
+                        label.startswith("car park")
+                        and s == seed
+                        and length >= 30
+                        and noise == noises[0]
+                    )
                     out.append(Case(label, noise, s, length, 1067, pillars))
     return out
 
 
-EXAMPLE_METHODS = (PAPER, PAPER_CAL, "refine: jerk huber, data cauchy (default)", "isotonic + spline (GCV)",
-                   "Whittaker-Eilers + clamp", "RTS const. accel. + clamp", "l1 trend filter (trendfilter)")
+EXAMPLE_METHODS = (
+    PAPER,
+    PAPER_CAL,
+    "refine: jerk huber, data cauchy (default)",
+    "isotonic + spline (GCV)",
+    "Whittaker-Eilers + clamp",
+    "RTS const. accel. + clamp",
+    "l1 trend filter (trendfilter)",
+)
 
 
 def prepare_case(case: Case, folder: str) -> str:
@@ -135,9 +147,14 @@ def prepare_case(case: Case, folder: str) -> str:
     write_capture(capture, sim.capture)
     truth = Path(folder) / "truth" / f"{case.name}.npz"
     truth.parent.mkdir(parents=True, exist_ok=True)
-    np.savez(truth, theta_t_s=sim.theta_truth.t_s, theta_rad=sim.theta_truth.theta_rad,
-             floor_t_s=sim.theta_floor_truth.t_s, floor_rad=sim.theta_floor_truth.theta_rad,
-             truth_xyz=sim.truth_cloud.points_xyz)
+    np.savez(
+        truth,
+        theta_t_s=sim.theta_truth.t_s,
+        theta_rad=sim.theta_truth.theta_rad,
+        floor_t_s=sim.theta_floor_truth.t_s,
+        floor_rad=sim.theta_floor_truth.theta_rad,
+        truth_xyz=sim.truth_cloud.points_xyz,
+    )
     return str(capture)
 
 
@@ -147,11 +164,19 @@ def refine_config(changes: dict, beams: int):
     unfiltered cloud from it, as for every other method)."""
     from vilma_opt.config import load_config
 
-    return load_config(None, [f"device.beams_per_profile={beams}", *BATCH_SETS,
-                              *(f"refine.{k}={json.dumps(v)}" for k, v in changes.items())])
+    return load_config(
+        None,
+        [
+            f"device.beams_per_profile={beams}",
+            *BATCH_SETS,
+            *(f"refine.{k}={json.dumps(v)}" for k, v in changes.items()),
+        ],
+    )
 
 
-def refine_all(cases: list[Case], captures: list[str], folder: str, client, *, log=None) -> list[dict]:
+def refine_all(
+    cases: list[Case], captures: list[str], folder: str, client, *, log=None
+) -> list[dict]:
     """Every refine variant on every capture, as one ``vilma_opt.run.batch`` run on ``client``
     (``REFINE/<variant>/<case>``, each through ``refine_file``). Returns per case
     ``{variant label: (theta.csv path or None, seconds, status)}``; seconds are the refine's
@@ -177,11 +202,21 @@ def refine_all(cases: list[Case], captures: list[str], folder: str, client, *, l
     results: list[dict] = [{} for _ in cases]
     for (label, i), job, row in zip(labels, jobs, rows):
         if row["status"] != batch.STATUS_OK:
-            results[i][label] = (None, row.get("seconds") or float("nan"), f"error: {row['message']}")
+            results[i][label] = (
+                None,
+                row.get("seconds") or float("nan"),
+                f"error: {row['message']}",
+            )
             continue
         report = json.loads((Path(job.out_dir) / "report.json").read_text())
-        seconds = report["seconds"].get("scan", 0.0) + report["seconds"]["refine"] + report["seconds"].get("slope", 0.0)
-        status = report.get("slope_heading", report["refine"])["status"]  # the slope model's own, if run
+        seconds = (
+            report["seconds"].get("scan", 0.0)
+            + report["seconds"]["refine"]
+            + report["seconds"].get("slope", 0.0)
+        )
+        status = report.get("slope_heading", report["refine"])[
+            "status"
+        ]  # the slope model's own, if run
         results[i][label] = (str(Path(job.out_dir) / "theta.csv"), seconds, status)
     return results
 
@@ -197,7 +232,9 @@ def refine_task(job):
     return row
 
 
-def score_case(case: Case, folder: str, refined: dict, *, keep_series: bool = False) -> dict[str, Any]:
+def score_case(
+    case: Case, folder: str, refined: dict, *, keep_series: bool = False
+) -> dict[str, Any]:
     """All methods on one simulated capture: the heuristic, its calibrated variant, the peers
     and the oracle run here, the refine variants come from the batch (``refined``, from
     :func:`refine_all`). Returns ``rows``, one of metrics per method, and with ``keep_series``
@@ -218,7 +255,9 @@ def score_case(case: Case, folder: str, refined: dict, *, keep_series: bool = Fa
         )
     start = time.perf_counter()
     est = estimate_theta(sim.capture, cfg.device, cfg.estimate)
-    results: dict[str, tuple[Any, float, str]] = {PAPER: (est.theta, time.perf_counter() - start, "ok")}
+    results: dict[str, tuple[Any, float, str]] = {
+        PAPER: (est.theta, time.perf_counter() - start, "ok")
+    }
     start = time.perf_counter()
     r2 = float(np.median(est.d_down_m[:CALIBRATION_PROFILES]))
     device_cal = cfg.device.model_copy(update={"upright_down_channel_distance_m": r2})
@@ -243,8 +282,11 @@ def score_case(case: Case, folder: str, refined: dict, *, keep_series: bool = Fa
     series = None
     if keep_series:
         truth = sim.theta_floor_truth
-        series = {m: (results[m][0].t_s, results[m][0].theta_rad - truth.interpolate(results[m][0].t_s))
-                  for m in EXAMPLE_METHODS if results.get(m, (None,))[0] is not None}
+        series = {
+            m: (results[m][0].t_s, results[m][0].theta_rad - truth.interpolate(results[m][0].t_s))
+            for m in EXAMPLE_METHODS
+            if results.get(m, (None,))[0] is not None
+        }
     return {"rows": rows, "series": series}
 
 
@@ -285,8 +327,12 @@ class _Scorer:
         truth_xyz = sim.truth_cloud.points_xyz
         self.tree = cKDTree(truth_xyz)
         rng = np.random.default_rng(case.seed)
-        self.subset = np.sort(rng.choice(sim.capture.n_valid, min(CLOUD_SUBSET, sim.capture.n_valid), replace=False))
-        self.truth_corridor = truth_xyz[np.abs(truth_xyz[:, 0]) < PILLAR_CORRIDOR_M] if case.pillars else None
+        self.subset = np.sort(
+            rng.choice(sim.capture.n_valid, min(CLOUD_SUBSET, sim.capture.n_valid), replace=False)
+        )
+        self.truth_corridor = (
+            truth_xyz[np.abs(truth_xyz[:, 0]) < PILLAR_CORRIDOR_M] if case.pillars else None
+        )
 
     def score(self, theta, *, with_theta: bool, states: Path | None = None) -> dict[str, float]:
         out: dict[str, float] = {}
@@ -319,7 +365,10 @@ class _Scorer:
         y_true = sensor_position_yz(floor, self.cfg.device)[0]
         along = y_est - y_true
         drift = theta_errors(
-            self.sim.theta_floor_truth, theta, rolling_radius_m=self.cfg.device.rolling_radius_m, delta_m=10.0
+            self.sim.theta_floor_truth,
+            theta,
+            rolling_radius_m=self.cfg.device.rolling_radius_m,
+            delta_m=10.0,
         ).drift_m
         return {
             "theta_rms_mrad": 1e3 * _rms(e),
@@ -342,7 +391,10 @@ class _Scorer:
         else:
             cloud = reconstruct(self.sim.capture, theta, self.cfg.device, ReconstructMode.PER_POINT)
         d, _ = self.tree.query(cloud.points_xyz[self.subset])
-        out = {"cloud_median_mm": 1e3 * float(np.median(d)), "cloud_p95_mm": 1e3 * float(np.percentile(d, 95))}
+        out = {
+            "cloud_median_mm": 1e3 * float(np.median(d)),
+            "cloud_p95_mm": 1e3 * float(np.percentile(d, 95)),
+        }
         if self.truth_corridor is not None:
             out.update(self._pillar_metrics(cloud.points_xyz))
         return out

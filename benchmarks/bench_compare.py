@@ -45,7 +45,9 @@ def main() -> None:
         t = time.perf_counter()
         result = compare_clouds(cloud, reference, cfg)
         total = time.perf_counter() - t
-        dt, dr = rigid_difference(result.registration.T_reference_cloud, T, cloud.points_xyz.mean(axis=0))
+        dt, dr = rigid_difference(
+            result.registration.T_reference_cloud, T, cloud.points_xyz.mean(axis=0)
+        )
         rows.append((backend, total, result, dt, dr))
         print(backend, f"{total:.1f} s", result.timing_s, flush=True)
     lines = [
@@ -64,7 +66,11 @@ def main() -> None:
             f"| {backend} | {total:.0f} s | {ts['registration']:.0f} s | {ts['distances']:.0f} s | {ts['m3c2']:.0f} s | "
             f"{ts['pillars']:.0f} s | {ts['drift']:.0f} s | {1e3 * dt:.2f} mm, {dr:.4f} deg | {1e3 * r.distances.overlap.median_m:.1f} mm |"
         )
-    lines += ["", "Defaults of `[compare]`; M3C2 with py4dgeo on core points one per 0.5 m voxel.", ""]
+    lines += [
+        "",
+        "Defaults of `[compare]`; M3C2 with py4dgeo on core points one per 0.5 m voxel.",
+        "",
+    ]
     out = ROOT / "benchmarks" / "results" / "compare.md"
     out.write_text("\n".join(lines), encoding="utf-8")
     print(out.read_text())

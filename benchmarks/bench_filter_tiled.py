@@ -189,8 +189,12 @@ def run_streamed(work: Path, points: float) -> dict:
         g = time.perf_counter()
         t0 = k * CHUNK_PROFILES / rate
         ac = analytic_capture(
-            _Shifted(motion, t0), CHUNK_PROFILES / rate, device=device, corridor=corridor,
-            noise_m=0.001, seed=k,
+            _Shifted(motion, t0),
+            CHUNK_PROFILES / rate,
+            device=device,
+            corridor=corridor,
+            noise_m=0.001,
+            seed=k,
         )
         part = reconstruct(ac.capture, ac.truth(), device, ReconstructMode.PER_POINT)
         del ac
@@ -224,8 +228,17 @@ def run_streamed(work: Path, points: float) -> dict:
 
 def _child(mode: str, work: Path, arg: str) -> dict:
     out = subprocess.run(
-        [sys.executable, "-m", "benchmarks.bench_filter_tiled", "--child", mode,
-         "--work", str(work.resolve()), "--arg", arg],
+        [
+            sys.executable,
+            "-m",
+            "benchmarks.bench_filter_tiled",
+            "--child",
+            mode,
+            "--work",
+            str(work.resolve()),
+            "--arg",
+            arg,
+        ],
         cwd=ROOT,
         check=True,
         capture_output=True,

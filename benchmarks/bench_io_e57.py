@@ -74,7 +74,10 @@ def synthetic_capture(n_profiles: int, n_beams: int, device: DeviceConfig) -> Ca
 def start_reader() -> subprocess.Popen:
     return subprocess.Popen(
         [sys.executable, "-c", _READ_IN_CHILD],
-        stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
     )
 
 
@@ -107,15 +110,17 @@ def run(n_profiles: int, n_beams: int) -> str:
         ("read peak RSS", f"{read['peak_mb']:.0f} MB (after imports: {read['base_mb']:.0f} MB)"),
     ]
     table = ["| measure | value |", "| --- | --- |", *(f"| {k} | {v} |" for k, v in rows)]
-    return "\n".join([
-        "# E57 capture I/O benchmark",
-        "",
-        f"`python -m benchmarks.bench_io_e57`, {time.strftime('%Y-%m-%d')}, Python "
-        f"{platform.python_version()}, {platform.machine()}; read in a fresh process.",
-        "",
-        *table,
-        "",
-    ])
+    return "\n".join(
+        [
+            "# E57 capture I/O benchmark",
+            "",
+            f"`python -m benchmarks.bench_io_e57`, {time.strftime('%Y-%m-%d')}, Python "
+            f"{platform.python_version()}, {platform.machine()}; read in a fresh process.",
+            "",
+            *table,
+            "",
+        ]
+    )
 
 
 def main(argv: list[str] | None = None) -> None:

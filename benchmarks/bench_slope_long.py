@@ -46,7 +46,9 @@ def _rms(e) -> float:
     return float(np.sqrt(np.mean(np.square(e))))
 
 
-def run(duration_s: float, beams: int, seed: int, half_width_m: float = 4.0, sets=(), log=print) -> dict:
+def run(
+    duration_s: float, beams: int, seed: int, half_width_m: float = 4.0, sets=(), log=print
+) -> dict:
     from benchmarks.scenes import long_hallway_toml, steady_pushes
     from vilma_opt.config import load_config
     from vilma_opt.reconstruct import place
@@ -54,11 +56,19 @@ def run(duration_s: float, beams: int, seed: int, half_width_m: float = 4.0, set
     from vilma_opt.simulate import simulate
 
     work = Path(tempfile.mkdtemp(prefix="slope-long-"))
-    scene = long_hallway_toml(work / "hallway.toml", 1.0 * duration_s + 10.0, half_width_m=half_width_m)
+    scene = long_hallway_toml(
+        work / "hallway.toml", 1.0 * duration_s + 10.0, half_width_m=half_width_m
+    )
     overrides = [
-        f"simulate.scene={str(scene)!r}", f"simulate.duration_s={duration_s}", f"simulate.seed={seed}",
-        f"device.beams_per_profile={beams}", "simulate.tls.stations=1", "simulate.tls.angular_step_deg=5.0",
-        *steady_pushes(duration_s), "simulate.motion.heading_drift_m_per_10m=0.1", *sets,
+        f"simulate.scene={str(scene)!r}",
+        f"simulate.duration_s={duration_s}",
+        f"simulate.seed={seed}",
+        f"device.beams_per_profile={beams}",
+        "simulate.tls.stations=1",
+        "simulate.tls.angular_step_deg=5.0",
+        *steady_pushes(duration_s),
+        "simulate.motion.heading_drift_m_per_10m=0.1",
+        *sets,
     ]
     cfg = load_config(None, overrides)
     cfg_slope = load_config(None, [*overrides, "refine.model='slope-heading'"])
@@ -83,10 +93,20 @@ def run(duration_s: float, beams: int, seed: int, half_width_m: float = 4.0, set
         return np.interp(s, s_true, v)
 
     out = {
-        "duration_s": duration_s, "beams": beams, "seed": seed, "half_width_m": half_width_m, "profiles": sim.capture.n_profiles,
-        "distance_rolled_m": hi - lo, "windows": res.counts.get("windows", 1), "status": res.status,
-        "seconds": {"simulate": t_sim, "refine_1dof": t_1dof, "refine_1dof_plus_slope": t_both,
-                    **{f"slope_{k}": v for k, v in res.seconds.items()}},
+        "duration_s": duration_s,
+        "beams": beams,
+        "seed": seed,
+        "half_width_m": half_width_m,
+        "profiles": sim.capture.n_profiles,
+        "distance_rolled_m": hi - lo,
+        "windows": res.counts.get("windows", 1),
+        "status": res.status,
+        "seconds": {
+            "simulate": t_sim,
+            "refine_1dof": t_1dof,
+            "refine_1dof_plus_slope": t_both,
+            **{f"slope_{k}": v for k, v in res.seconds.items()},
+        },
     }
     for name, th in (("1dof", run1.theta), ("slope", res.theta)):
         e = th.theta_rad - truth.interpolate(th.t_s)
@@ -100,11 +120,17 @@ def run(duration_s: float, beams: int, seed: int, half_width_m: float = 4.0, set
     out["lateral_true_change_10m_cm"] = 100 * _max_change_10m(s, lat_true - lat_true[0])
     head_err = res.state("heading", s) - along(path.heading_rad)
     out["heading_err_std_mrad"] = 1e3 * float(np.std(head_err))
-    for name, truth_v in (("pitch", path.tilt_rad), ("roll", path.roll_rad), ("elevation", path.contact_xyz[:, 2])):
+    for name, truth_v in (
+        ("pitch", path.tilt_rad),
+        ("roll", path.roll_rad),
+        ("elevation", path.contact_xyz[:, 2]),
+    ):
         e = res.state(name, s) - along(truth_v)
         scale = 1e3
         out[f"{name}_err_rms_{'mm' if name == 'elevation' else 'mrad'}"] = scale * _rms(e)
-        out[f"{name}_err_max_{'mm' if name == 'elevation' else 'mrad'}"] = scale * float(np.max(np.abs(e)))
+        out[f"{name}_err_max_{'mm' if name == 'elevation' else 'mrad'}"] = scale * float(
+            np.max(np.abs(e))
+        )
     from scipy.spatial import cKDTree
 
     tree = cKDTree(sim.truth_cloud.points_xyz)
@@ -120,26 +146,35 @@ def run(duration_s: float, beams: int, seed: int, half_width_m: float = 4.0, set
 def markdown(r: dict, header: list[str]) -> str:
     sec = r["seconds"]
     slope_s = sec["refine_1dof_plus_slope"] - sec["refine_1dof"]
-    return "\n".join([
-        f"# The slope-heading model on a long capture ({r['duration_s']:g} s, {r['beams']} beams)", "", *header, "",
-        f"Stretched hallway {2 * r['half_width_m']:g} m wide, a push every 6 s, heading drift 0.1 m per 10 m, seed {r['seed']}: {r['profiles']:,} profiles, "
-        f"{r['distance_rolled_m']:.0f} m rolled, solved in {r['windows']} windows ({r['status']}).", "",
-        "| quantity | value |", "|---|---|",
-        f"| theta RMS / p95, 1-DoF refine (mrad) | {r['theta_rms_mrad_1dof']:.2f} / {r['theta_p95_mrad_1dof']:.2f} |",
-        f"| theta RMS / p95, slope-heading (mrad) | {r['theta_rms_mrad_slope']:.2f} / {r['theta_p95_mrad_slope']:.2f} |",
-        f"| injected lateral drift, max change per 10 m (cm) | {r['lateral_true_change_10m_cm']:.1f} |",
-        f"| lateral error, max change per 10 m (cm; target 2) | {r['lateral_err_change_10m_cm']:.2f} |",
-        f"| heading error, std over the path (mrad) | {r['heading_err_std_mrad']:.2f} |",
-        f"| pitch error RMS / max (mrad) | {r['pitch_err_rms_mrad']:.2f} / {r['pitch_err_max_mrad']:.2f} |",
-        f"| roll error RMS / max (mrad) | {r['roll_err_rms_mrad']:.2f} / {r['roll_err_max_mrad']:.2f} |",
-        f"| elevation error RMS / max (mm) | {r['elevation_err_rms_mm']:.2f} / {r['elevation_err_max_mm']:.2f} |",
-        f"| cloud to truth median / p95 (mm) | {r['cloud_to_truth_median_mm']:.1f} / {r['cloud_to_truth_p95_mm']:.1f} |",
-        f"| seconds: simulate / 1-DoF refine / slope-heading | {sec['simulate']:.0f} / {sec['refine_1dof']:.0f} / {slope_s:.0f} |",
-        "| slope stages (s) | " + ", ".join(f"{k[6:]} {v:.0f}" for k, v in sec.items() if k.startswith("slope_")) + " |",
-        f"| slope-heading per metre rolled (s) | {slope_s / r['distance_rolled_m']:.2f} |",
-        f"| peak resident memory, whole run (MB) | {r['peak_rss_mb']:.0f} |",
-        "",
-    ])
+    return "\n".join(
+        [
+            f"# The slope-heading model on a long capture ({r['duration_s']:g} s, {r['beams']} beams)",
+            "",
+            *header,
+            "",
+            f"Stretched hallway {2 * r['half_width_m']:g} m wide, a push every 6 s, heading drift 0.1 m per 10 m, seed {r['seed']}: {r['profiles']:,} profiles, "
+            f"{r['distance_rolled_m']:.0f} m rolled, solved in {r['windows']} windows ({r['status']}).",
+            "",
+            "| quantity | value |",
+            "|---|---|",
+            f"| theta RMS / p95, 1-DoF refine (mrad) | {r['theta_rms_mrad_1dof']:.2f} / {r['theta_p95_mrad_1dof']:.2f} |",
+            f"| theta RMS / p95, slope-heading (mrad) | {r['theta_rms_mrad_slope']:.2f} / {r['theta_p95_mrad_slope']:.2f} |",
+            f"| injected lateral drift, max change per 10 m (cm) | {r['lateral_true_change_10m_cm']:.1f} |",
+            f"| lateral error, max change per 10 m (cm; target 2) | {r['lateral_err_change_10m_cm']:.2f} |",
+            f"| heading error, std over the path (mrad) | {r['heading_err_std_mrad']:.2f} |",
+            f"| pitch error RMS / max (mrad) | {r['pitch_err_rms_mrad']:.2f} / {r['pitch_err_max_mrad']:.2f} |",
+            f"| roll error RMS / max (mrad) | {r['roll_err_rms_mrad']:.2f} / {r['roll_err_max_mrad']:.2f} |",
+            f"| elevation error RMS / max (mm) | {r['elevation_err_rms_mm']:.2f} / {r['elevation_err_max_mm']:.2f} |",
+            f"| cloud to truth median / p95 (mm) | {r['cloud_to_truth_median_mm']:.1f} / {r['cloud_to_truth_p95_mm']:.1f} |",
+            f"| seconds: simulate / 1-DoF refine / slope-heading | {sec['simulate']:.0f} / {sec['refine_1dof']:.0f} / {slope_s:.0f} |",
+            "| slope stages (s) | "
+            + ", ".join(f"{k[6:]} {v:.0f}" for k, v in sec.items() if k.startswith("slope_"))
+            + " |",
+            f"| slope-heading per metre rolled (s) | {slope_s / r['distance_rolled_m']:.2f} |",
+            f"| peak resident memory, whole run (MB) | {r['peak_rss_mb']:.0f} |",
+            "",
+        ]
+    )
 
 
 def main(argv=None) -> int:
@@ -149,8 +184,16 @@ def main(argv=None) -> int:
     ap.add_argument("--beams", type=int, default=267)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", type=Path, default=HERE / "results")
-    ap.add_argument("--set", dest="sets", action="append", default=[], help="config override, e.g. slope.window_m=20")
-    ap.add_argument("--name", default=None, help="output file stem (default slope_long_<duration>s_<beams>)")
+    ap.add_argument(
+        "--set",
+        dest="sets",
+        action="append",
+        default=[],
+        help="config override, e.g. slope.window_m=20",
+    )
+    ap.add_argument(
+        "--name", default=None, help="output file stem (default slope_long_<duration>s_<beams>)"
+    )
     args = ap.parse_args(argv)
     start = time.perf_counter()
     r = run(args.duration, args.beams, args.seed, args.half_width, args.sets)
@@ -158,12 +201,17 @@ def main(argv=None) -> int:
     from benchmarks import report
 
     info = report.machine()
-    header = report.machine_lines(info, command="python -m benchmarks.bench_slope_long "
-                                  + " ".join(argv if argv is not None else sys.argv[1:]),
-                                  seconds=time.perf_counter() - start)
+    header = report.machine_lines(
+        info,
+        command="python -m benchmarks.bench_slope_long "
+        + " ".join(argv if argv is not None else sys.argv[1:]),
+        seconds=time.perf_counter() - start,
+    )
     stem = args.name or f"slope_long_{args.duration:g}s_{args.beams}"
     args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / f"{stem}.json").write_text(json.dumps({"machine": info, **r}, indent=1, default=float) + "\n")
+    (args.out / f"{stem}.json").write_text(
+        json.dumps({"machine": info, **r}, indent=1, default=float) + "\n"
+    )
     (args.out / f"{stem}.md").write_text(markdown(r, header))
     print(markdown(r, header))
     return 0

@@ -52,8 +52,13 @@ class GeneratedSource:
 
     def chunk(self, start: int, stop: int):
         ac = analytic_capture(
-            self.motion, self.duration_s, device=self.device, corridor=self.corridor,
-            noise_m=0.001, seed=self.seed, profiles=slice(start, stop),
+            self.motion,
+            self.duration_s,
+            device=self.device,
+            corridor=self.corridor,
+            noise_m=0.001,
+            seed=self.seed,
+            profiles=slice(start, stop),
         )
         self.beams_traced += ac.capture.range_m.size
         return ac.capture
@@ -96,12 +101,15 @@ def main() -> None:
 
     src = GeneratedSource(args.minutes, args.beams)
     d = src.device
-    cfg = load_config(None, [
-        f"device.upright_down_channel_distance_m={d.upright_down_channel_distance_m}",
-        f"device.beams_per_profile={args.beams}",
-        "filter.outlier=false",
-        "output.cloud_formats=['laz']",
-    ])
+    cfg = load_config(
+        None,
+        [
+            f"device.upright_down_channel_distance_m={d.upright_down_channel_distance_m}",
+            f"device.beams_per_profile={args.beams}",
+            "filter.outlier=false",
+            "output.cloud_formats=['laz']",
+        ],
+    )
     sampler = RssSampler()
     sampler.start()
     marks: list[tuple[str, float]] = []
@@ -111,7 +119,10 @@ def main() -> None:
         if stage != sampler.stage:
             sampler.stage = stage
             marks.append((stage, time.perf_counter() - t_start))
-            print(f"[{time.perf_counter() - t_start:8.1f} s] {stage} (RSS {_rss_mb():.0f} MB)", flush=True)
+            print(
+                f"[{time.perf_counter() - t_start:8.1f} s] {stage} (RSS {_rss_mb():.0f} MB)",
+                flush=True,
+            )
 
     with StagedOutputDir(args.out) as stage:
         run, report = refine_to_folder(src, stage, cfg, progress=progress)
@@ -144,7 +155,8 @@ def main() -> None:
             "p95": 1e3 * float(np.percentile(np.abs(err), 95)),
             "max": 1e3 * float(np.abs(err).max()),
         },
-        "paper_error_mrad_rms": 1e3 * float(np.sqrt(np.mean((run.estimate.theta.theta_rad - truth) ** 2))),
+        "paper_error_mrad_rms": 1e3
+        * float(np.sqrt(np.mean((run.estimate.theta.theta_rad - truth) ** 2))),
         "turns": report["refine"]["turns"],
         "distance_m": report["distance_rolled_m"],
     }
@@ -167,7 +179,9 @@ def _markdown(path: Path, r: dict) -> None:
         f"| profiles x beams | {r['profiles']:,} x {r['beams_per_profile']:,} = {r['beams'] / 1e9:.2f} G beams |",
         f"| valid points / written (after the sin filter) | {r['valid_points']:,} / {r['points_written']:,} |",
         f"| peak memory (ru_maxrss) | {r['peak_rss_mb']:.0f} MB |",
-        "| peak RSS by stage | " + ", ".join(f"{k} {v:.0f} MB" for k, v in r["peak_rss_mb_by_stage"].items()) + " |",
+        "| peak RSS by stage | "
+        + ", ".join(f"{k} {v:.0f} MB" for k, v in r["peak_rss_mb_by_stage"].items())
+        + " |",
         f"| wall time | {r['wall_s']:.0f} s ({r['wall_s'] / 60:.1f} min) |",
         "| stages | " + ", ".join(f"{k} {v:.0f} s" for k, v in s.items()) + " |",
         f"| throughput | {r['beams_per_s'] / 1e6:.2f} M beams/s in, {r['points_written_per_s'] / 1e6:.2f} M points/s written |",

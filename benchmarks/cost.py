@@ -47,7 +47,11 @@ class Length:
 
 def lengths(*, quick: bool) -> list[Length]:
     if quick:
-        return [Length("30 s", 30.0, 1067), Length("30 s", 30.0, SCALED_BEAMS), Length("2 min", 120.0, SCALED_BEAMS)]
+        return [
+            Length("30 s", 30.0, 1067),
+            Length("30 s", 30.0, SCALED_BEAMS),
+            Length("2 min", 120.0, SCALED_BEAMS),
+        ]
     return [
         Length("30 s", 30.0, FULL_BEAMS),
         Length("30 s", 30.0, SCALED_BEAMS),
@@ -61,8 +65,19 @@ def run_stages(length: Length, work: Path, *, seed: int, log) -> dict[str, Any]:
     work.mkdir(parents=True, exist_ok=True)
     records: dict[str, Any] = {}
     for stage in ("simulate", *PIPELINE):
-        cmd = [sys.executable, "-m", "benchmarks.stage", stage, str(work.resolve()),
-               "--duration", str(length.duration_s), "--beams", str(length.beams), "--seed", str(seed)]
+        cmd = [
+            sys.executable,
+            "-m",
+            "benchmarks.stage",
+            stage,
+            str(work.resolve()),
+            "--duration",
+            str(length.duration_s),
+            "--beams",
+            str(length.beams),
+            "--seed",
+            str(seed),
+        ]
         start = time.perf_counter()
         proc = subprocess.run(cmd, capture_output=True, text=True, check=False, cwd=HERE.parent)
         wall = time.perf_counter() - start
@@ -76,13 +91,20 @@ def run_stages(length: Length, work: Path, *, seed: int, log) -> dict[str, Any]:
         record = json.loads((work / f"{stage}.json").read_text())
         record["process_s"] = wall
         records[stage] = record
-        log(f"  {length.label} @{length.beams} beams: {stage} {record['seconds']:.1f} s, "
-            f"peak {record['peak_rss_gb']:.2f} GB")
+        log(
+            f"  {length.label} @{length.beams} beams: {stage} {record['seconds']:.1f} s, "
+            f"peak {record['peak_rss_gb']:.2f} GB"
+        )
     for name in ("capture.npz", "cloud.npz", "filtered.npz", "tls.npz"):
         (work / name).unlink(missing_ok=True)
     for sub in (work / "out").glob("*"):
         sub.unlink()
-    return {"label": length.label, "duration_s": length.duration_s, "beams": length.beams, "stages": records}
+    return {
+        "label": length.label,
+        "duration_s": length.duration_s,
+        "beams": length.beams,
+        "stages": records,
+    }
 
 
 # ------------------------------------------------------------------------------ solver alone
@@ -120,9 +142,13 @@ def synthetic_problem(n_profiles: int, seed: int, device):
     seen = np.abs(c) > math.sin(math.radians(9.0))
     noise = rng.normal(0.0, 3e-4, t_obs.size)
     obs = FloorObservations(
-        t_s=t_obs[seen], a_m=((noise - device.rolling_radius_m) / c)[seen], b_m=np.zeros(seen.sum()),
-        sigma_m=np.full(seen.sum(), 3e-4), n_points=np.full(seen.sum(), 100, np.int64),
-        profile=np.repeat(np.arange(n_profiles), 2)[seen], spread_m=np.full(seen.sum(), 2e-3),
+        t_s=t_obs[seen],
+        a_m=((noise - device.rolling_radius_m) / c)[seen],
+        b_m=np.zeros(seen.sum()),
+        sigma_m=np.full(seen.sum(), 3e-4),
+        n_points=np.full(seen.sum(), 100, np.int64),
+        profile=np.repeat(np.arange(n_profiles), 2)[seen],
+        spread_m=np.full(seen.sum(), 2e-3),
     )
     truth = motion.theta(tau)
     guess = ThetaSeries(t_s=tau, theta_rad=truth + 0.03 * np.sin(2 * np.pi * tau / 2.3))
@@ -139,7 +165,9 @@ def solver_methods():
 
     def refine(changes):
         config = RefineConfig(**changes)
-        return lambda tau, obs, guess, raw, dev: _solve_windowed(tau, obs, guess, dev, config, None).theta_rad
+        return lambda tau, obs, guess, raw, dev: (
+            _solve_windowed(tau, obs, guess, dev, config, None).theta_rad
+        )
 
     out = {
         "refine solver: gauss-newton + piqp (default losses)": refine({}),
@@ -172,7 +200,15 @@ def run_solver_scaling(sizes: list[int], *, cap_s: float, seed: int, log) -> lis
             seconds = time.perf_counter() - start
             history[label].append((n, seconds))
             rms = 1e3 * float(np.sqrt(np.mean((theta - truth) ** 2))) if theta is not None else None
-            rows.append({"method": label, "profiles": n, "seconds": seconds, "theta_rms_mrad": rms, "status": status})
+            rows.append(
+                {
+                    "method": label,
+                    "profiles": n,
+                    "seconds": seconds,
+                    "theta_rms_mrad": rms,
+                    "status": status,
+                }
+            )
             log(f"  solver {label} at {n:,} profiles: {seconds:.2f} s ({status})")
     return rows
 

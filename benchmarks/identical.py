@@ -28,8 +28,10 @@ import subprocess
 import sys
 from pathlib import Path
 
-VOLATILE = re.compile(r"(^|_)(time|times|seconds|elapsed|wall|date|created|version|versions|host|platform|"
-                      r"python|started|finished|duration_wall|timing|timings|stages|sha256|rss|worker|reruns|unix|mtime)($|_)|_s_wall$")
+VOLATILE = re.compile(
+    r"(^|_)(time|times|seconds|elapsed|wall|date|created|version|versions|host|platform|"
+    r"python|started|finished|duration_wall|timing|timings|stages|sha256|rss|worker|reruns|unix|mtime)($|_)|_s_wall$"
+)
 # Open3D's registration and k-d queries run on threads of their own: the cloud comparison's
 # metrics differ from run to run in the last digits even on one code base, so they are compared
 # as numbers (relative 1e-9), everything else byte for byte.
@@ -54,34 +56,141 @@ def _commands(root: Path) -> list[tuple[str, list[str]]]:
     flat, sloped = root / "sim_flat", root / "sim_sloped"
     beams = ["--set", "device.beams_per_profile=1067"]
     return [
-        ("simulate flat", ["simulate", "--scene", "carpark", "--duration", "8", "--seed", "3", "--beams", "1067",
-                           "--set", "simulate.floor_relief_scale=0", "--out", str(flat)]),
-        ("simulate sloped", ["simulate", "--scene", "carpark", "--duration", "8", "--seed", "4", "--beams", "1067",
-                             "--set", "simulate.floor_relief_scale=1.0", "--out", str(sloped)]),
+        (
+            "simulate flat",
+            [
+                "simulate",
+                "--scene",
+                "carpark",
+                "--duration",
+                "8",
+                "--seed",
+                "3",
+                "--beams",
+                "1067",
+                "--set",
+                "simulate.floor_relief_scale=0",
+                "--out",
+                str(flat),
+            ],
+        ),
+        (
+            "simulate sloped",
+            [
+                "simulate",
+                "--scene",
+                "carpark",
+                "--duration",
+                "8",
+                "--seed",
+                "4",
+                "--beams",
+                "1067",
+                "--set",
+                "simulate.floor_relief_scale=1.0",
+                "--out",
+                str(sloped),
+            ],
+        ),
         ("refine", ["refine", str(flat / "capture.e57"), "--out", str(root / "refine"), *beams]),
-        ("refine slope-heading", ["refine", str(sloped / "capture.npz"), "--out", str(root / "slope"),
-                                  "--model", "slope-heading", *beams]),
-        ("estimate", ["estimate", str(flat / "capture.npz"), "--out", str(root / "estimate"), *beams]),
-        ("reconstruct", ["reconstruct", str(flat / "capture.npz"), "--theta", str(root / "refine" / "theta.csv"),
-                         "--out", str(root / "reconstruct"), *beams]),
-        ("reconstruct states", ["reconstruct", str(sloped / "capture.npz"), "--theta",
-                                str(root / "slope" / "theta.csv"), "--states", str(root / "slope" / "slope_states.csv"),
-                                "--out", str(root / "reconstruct_states"), *beams]),
-        ("compare", ["compare", str(root / "refine" / "cloud.laz"), "--reference", str(flat / "tls_reference.ply"),
-                     "--out", str(root / "compare")]),
-        ("compare theta", ["compare", "--theta", str(root / "estimate" / "theta.csv"), str(root / "refine" / "theta.csv"),
-                           "--reference", str(flat / "truth_theta_floor.csv"), "--out", str(root / "compare_theta")]),
-        ("compare trajectory", ["compare", "--trajectory", str(root / "reconstruct" / "trajectory.tum"),
-                                str(root / "slope" / "trajectory.tum"), "--out", str(root / "compare_trajectory")]),
-        ("batch", ["batch", str(flat / "capture.npz"), str(sloped / "capture.npz"), "--out", str(root / "batch"),
-                   *beams]),
+        (
+            "refine slope-heading",
+            [
+                "refine",
+                str(sloped / "capture.npz"),
+                "--out",
+                str(root / "slope"),
+                "--model",
+                "slope-heading",
+                *beams,
+            ],
+        ),
+        (
+            "estimate",
+            ["estimate", str(flat / "capture.npz"), "--out", str(root / "estimate"), *beams],
+        ),
+        (
+            "reconstruct",
+            [
+                "reconstruct",
+                str(flat / "capture.npz"),
+                "--theta",
+                str(root / "refine" / "theta.csv"),
+                "--out",
+                str(root / "reconstruct"),
+                *beams,
+            ],
+        ),
+        (
+            "reconstruct states",
+            [
+                "reconstruct",
+                str(sloped / "capture.npz"),
+                "--theta",
+                str(root / "slope" / "theta.csv"),
+                "--states",
+                str(root / "slope" / "slope_states.csv"),
+                "--out",
+                str(root / "reconstruct_states"),
+                *beams,
+            ],
+        ),
+        (
+            "compare",
+            [
+                "compare",
+                str(root / "refine" / "cloud.laz"),
+                "--reference",
+                str(flat / "tls_reference.ply"),
+                "--out",
+                str(root / "compare"),
+            ],
+        ),
+        (
+            "compare theta",
+            [
+                "compare",
+                "--theta",
+                str(root / "estimate" / "theta.csv"),
+                str(root / "refine" / "theta.csv"),
+                "--reference",
+                str(flat / "truth_theta_floor.csv"),
+                "--out",
+                str(root / "compare_theta"),
+            ],
+        ),
+        (
+            "compare trajectory",
+            [
+                "compare",
+                "--trajectory",
+                str(root / "reconstruct" / "trajectory.tum"),
+                str(root / "slope" / "trajectory.tum"),
+                "--out",
+                str(root / "compare_trajectory"),
+            ],
+        ),
+        (
+            "batch",
+            [
+                "batch",
+                str(flat / "capture.npz"),
+                str(sloped / "capture.npz"),
+                "--out",
+                str(root / "batch"),
+                *beams,
+            ],
+        ),
     ]
 
 
 def _scrub(obj, root: str, checkout: str):
     if isinstance(obj, dict):
-        return {k: _scrub(v, root, checkout) for k, v in obj.items()
-                if not VOLATILE.search(str(k).lower()) and k != "report.json"}  # its size: it holds times
+        return {
+            k: _scrub(v, root, checkout)
+            for k, v in obj.items()
+            if not VOLATILE.search(str(k).lower()) and k != "report.json"
+        }  # its size: it holds times
     if isinstance(obj, list):
         return [_scrub(v, root, checkout) for v in obj]
     if isinstance(obj, str):
@@ -108,8 +217,13 @@ def _digest(path: Path, root: Path, checkout: str) -> str | dict:
         from vilma_opt.io import FileKind, guess_kind, read_capture, read_cloud
 
         data = read_capture(path) if guess_kind(path) is FileKind.CAPTURE else read_cloud(path)
-        return _arrays_digest({f.name: np.asarray(getattr(data, f.name)) for f in dataclasses.fields(data)
-                               if isinstance(getattr(data, f.name), np.ndarray)})
+        return _arrays_digest(
+            {
+                f.name: np.asarray(getattr(data, f.name))
+                for f in dataclasses.fields(data)
+                if isinstance(getattr(data, f.name), np.ndarray)
+            }
+        )
     if path.suffix == ".npz":  # the zip's own headers may carry dates: compare the arrays
         import numpy as np
 
@@ -135,14 +249,25 @@ def _digest(path: Path, root: Path, checkout: str) -> str | dict:
 def run(root: Path, pythonpath: str | None, rehash_only: bool = False) -> None:
     root = root.resolve()
     root.mkdir(parents=True, exist_ok=True)
-    env = dict(os.environ, PYTHONHASHSEED="0", OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1",
-               MKL_NUM_THREADS="1", NUMBA_NUM_THREADS="1")
+    env = dict(
+        os.environ,
+        PYTHONHASHSEED="0",
+        OMP_NUM_THREADS="1",
+        OPENBLAS_NUM_THREADS="1",
+        MKL_NUM_THREADS="1",
+        NUMBA_NUM_THREADS="1",
+    )
     if pythonpath:
         env["PYTHONPATH"] = pythonpath
     manifest: dict[str, dict] = {"commands": {}, "files": {}}
     for name, args in [] if rehash_only else _commands(root):
-        proc = subprocess.run([sys.executable, "-m", "vilma_opt.cli.main", *args], env=env, capture_output=True,
-                              text=True, cwd=pythonpath or None)
+        proc = subprocess.run(
+            [sys.executable, "-m", "vilma_opt.cli.main", *args],
+            env=env,
+            capture_output=True,
+            text=True,
+            cwd=pythonpath or None,
+        )
         manifest["commands"][name] = proc.returncode
         print(f"{name}: exit {proc.returncode}", flush=True)
         if proc.returncode:
@@ -153,7 +278,9 @@ def run(root: Path, pythonpath: str | None, rehash_only: bool = False) -> None:
     for path in sorted(root.rglob("*")):
         if path.is_file() and path.name != "manifest.json":
             rel = str(path.relative_to(root))
-            manifest["files"][rel] = "png" if path.suffix == ".png" else _digest(path, root, checkout)
+            manifest["files"][rel] = (
+                "png" if path.suffix == ".png" else _digest(path, root, checkout)
+            )
     (root / "manifest.json").write_text(json.dumps(manifest, indent=1, sort_keys=True))
     print(f"{len(manifest['files'])} files in {root / 'manifest.json'}")
 
@@ -188,19 +315,26 @@ def diff(a: Path, b: Path) -> int:
                 print(f"{rel}: {len(far)} values differ beyond 1e-9, e.g. {far[:3]}")
                 bad += 1
         elif x != y:
-            print(f"{rel}: {'missing' if x is None else str(x)[:12]} vs {'missing' if y is None else str(y)[:12]}")
+            print(
+                f"{rel}: {'missing' if x is None else str(x)[:12]} vs {'missing' if y is None else str(y)[:12]}"
+            )
             bad += 1
     print(f"{len(ma['files'])} vs {len(mb['files'])} files, {bad} differences")
     return 1 if bad else 0
 
 
 def main() -> int:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     sub = parser.add_subparsers(dest="cmd", required=True)
     r = sub.add_parser("run")
     r.add_argument("dir", type=Path)
-    r.add_argument("--checkout", dest="pythonpath",
-                   help="the source checkout to measure (default: the vilma_opt this Python imports)")
+    r.add_argument(
+        "--checkout",
+        dest="pythonpath",
+        help="the source checkout to measure (default: the vilma_opt this Python imports)",
+    )
     r.add_argument("--rehash", action="store_true", help="only hash the files already in DIR again")
     d = sub.add_parser("diff")
     d.add_argument("a", type=Path)

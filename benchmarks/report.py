@@ -18,8 +18,20 @@ from benchmarks.accuracy import ORACLE, PAPER, PAPER_CAL, REFINE_VARIANTS, SCENE
 from benchmarks.cost import FULL_BEAMS, PIPELINE, SCALED_BEAMS, growth_exponent
 
 DEFAULT_REFINE = next(iter(REFINE_VARIANTS))
-PACKAGES = ("vilma-opt", "numpy", "scipy", "casadi", "open3d", "cvxpy", "clarabel", "trendfilter", "pydantic")
-EQUAL_ACCURACY = 1.5  # a peer within this factor of the refine's theta RMS counts as equally accurate
+PACKAGES = (
+    "vilma-opt",
+    "numpy",
+    "scipy",
+    "casadi",
+    "open3d",
+    "cvxpy",
+    "clarabel",
+    "trendfilter",
+    "pydantic",
+)
+EQUAL_ACCURACY = (
+    1.5  # a peer within this factor of the refine's theta RMS counts as equally accurate
+)
 
 
 # ------------------------------------------------------------------------------ the machine
@@ -38,7 +50,11 @@ def machine() -> dict[str, Any]:
     }
     try:
         info["commit"] = subprocess.run(
-            ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=Path(__file__).parent, check=True
+            ["git", "rev-parse", "--short", "HEAD"],
+            capture_output=True,
+            text=True,
+            cwd=Path(__file__).parent,
+            check=True,
         ).stdout.strip()
     except (OSError, subprocess.CalledProcessError):
         info["commit"] = "unknown"
@@ -117,10 +133,15 @@ def methods_in(rows) -> list[str]:
 def accuracy_summary(rows) -> dict[str, Any]:
     """Medians per (method, scene) and the headline ratios."""
     groups = _by(rows, "method", "scene_label")
-    med = {key: {m: _median(r.get(m) for r in rs) for m in _metric_names()} for key, rs in groups.items()}
+    med = {
+        key: {m: _median(r.get(m) for r in rs) for m in _metric_names()}
+        for key, rs in groups.items()
+    }
     ratios: dict[str, dict[str, float]] = {}
     for scene in SCENES:
-        per_case = _by([r for r in rows if r["scene_label"] == scene], "noise_m", "seed", "duration_s")
+        per_case = _by(
+            [r for r in rows if r["scene_label"] == scene], "noise_m", "seed", "duration_s"
+        )
         gain_paper, gain_cal, gain_peer = [], [], []
         for rs in per_case.values():
             by_method = {r["method"]: r.get("theta_rms_mrad") for r in rs}
@@ -133,16 +154,30 @@ def accuracy_summary(rows) -> dict[str, Any]:
                     gain_cal.append(by_method[PAPER_CAL] / ours)
                 if peers:
                     gain_peer.append(min(peers) / ours)
-        ratios[scene] = {"over_paper": _median(gain_paper), "over_paper_calibrated": _median(gain_cal),
-                         "over_best_peer": _median(gain_peer)}
+        ratios[scene] = {
+            "over_paper": _median(gain_paper),
+            "over_paper_calibrated": _median(gain_cal),
+            "over_best_peer": _median(gain_peer),
+        }
     return {"median": med, "ratios": ratios}
 
 
 def _metric_names():
     return (
-        "theta_rms_mrad", "theta_p95_mrad", "theta_max_mrad", "world_theta_rms_mrad", "world_theta_p95_mrad",
-        "along_track_rms_mm", "along_track_max_mm", "drift_10m_rms_mm", "drift_10m_max_mm", "cloud_median_mm",
-        "cloud_p95_mm", "pillar_rms_mm", "pillar_pairs", "seconds",
+        "theta_rms_mrad",
+        "theta_p95_mrad",
+        "theta_max_mrad",
+        "world_theta_rms_mrad",
+        "world_theta_p95_mrad",
+        "along_track_rms_mm",
+        "along_track_max_mm",
+        "drift_10m_rms_mm",
+        "drift_10m_max_mm",
+        "cloud_median_mm",
+        "cloud_p95_mm",
+        "pillar_rms_mm",
+        "pillar_pairs",
+        "seconds",
     )
 
 
@@ -184,18 +219,32 @@ def accuracy_markdown(rows, summary, header: list[str], *, quick: bool) -> str:
     for m in methods:
         if m == TRUTH:
             continue
-        cells = [f"{_fmt(med.get((m, s), {}).get('theta_rms_mrad'))} / {_fmt(med.get((m, s), {}).get('theta_p95_mrad'))}"
-                 for s in SCENES]
+        cells = [
+            f"{_fmt(med.get((m, s), {}).get('theta_rms_mrad'))} / {_fmt(med.get((m, s), {}).get('theta_p95_mrad'))}"
+            for s in SCENES
+        ]
         lines.append(f"| {m} | " + " | ".join(cells) + " |")
-    lines += ["", "Headline ratios (median over captures of the per-capture ratio of theta RMS):", ""]
+    lines += [
+        "",
+        "Headline ratios (median over captures of the per-capture ratio of theta RMS):",
+        "",
+    ]
     for s, r in summary["ratios"].items():
-        lines.append(f"* {s}: the default refine is {_fmt(r['over_paper'])}x more accurate than the paper's "
-                     f"heuristic as published, {_fmt(r['over_paper_calibrated'])}x than the heuristic with R2 "
-                     f"calibrated, and {_fmt(r['over_best_peer'])}x than the best peer on that capture.")
+        lines.append(
+            f"* {s}: the default refine is {_fmt(r['over_paper'])}x more accurate than the paper's "
+            f"heuristic as published, {_fmt(r['over_paper_calibrated'])}x than the heuristic with R2 "
+            f"calibrated, and {_fmt(r['over_best_peer'])}x than the best peer on that capture."
+        )
     for scene in SCENES:
         lines += ["", *_scene_table(med, methods, scene)]
     lines += ["", *_by_condition(rows, noises, durations)]
-    lines += ["", "![theta RMS per method](accuracy_theta.png)", "", "![error over time](accuracy_example.png)", ""]
+    lines += [
+        "",
+        "![theta RMS per method](accuracy_theta.png)",
+        "",
+        "![error over time](accuracy_example.png)",
+        "",
+    ]
     return "\n".join(lines)
 
 
@@ -203,14 +252,27 @@ def _scene_table(med, methods, scene) -> list[str]:
     sloped = "sloped" in scene
     cols = [
         ("theta RMS / p95 / max (mrad)", ("theta_rms_mrad", "theta_p95_mrad", "theta_max_mrad")),
-        *([("world theta RMS / p95 (mrad)", ("world_theta_rms_mrad", "world_theta_p95_mrad"))] if sloped else []),
+        *(
+            [("world theta RMS / p95 (mrad)", ("world_theta_rms_mrad", "world_theta_p95_mrad"))]
+            if sloped
+            else []
+        ),
         ("along-track RMS / max (mm)", ("along_track_rms_mm", "along_track_max_mm")),
         ("drift per 10 m RMS / max (mm)", ("drift_10m_rms_mm", "drift_10m_max_mm")),
         ("cloud to truth median / p95 (mm)", ("cloud_median_mm", "cloud_p95_mm")),
-        *([("pillar distance RMS error (mm) [pairs]", ("pillar_rms_mm", "pillar_pairs"))] if scene.startswith("car") else []),
+        *(
+            [("pillar distance RMS error (mm) [pairs]", ("pillar_rms_mm", "pillar_pairs"))]
+            if scene.startswith("car")
+            else []
+        ),
         ("seconds", ("seconds",)),
     ]
-    out = [f"## {scene}", "", "| method | " + " | ".join(c[0] for c in cols) + " |", "|---|" + "---|" * len(cols)]
+    out = [
+        f"## {scene}",
+        "",
+        "| method | " + " | ".join(c[0] for c in cols) + " |",
+        "|---|" + "---|" * len(cols),
+    ]
     for m in methods:
         vals = med.get((m, scene))
         if vals is None:
@@ -222,10 +284,13 @@ def _scene_table(med, methods, scene) -> list[str]:
             else:
                 cells.append(" / ".join(_fmt(vals[k]) for k in keys))
         out.append(f"| {m} | " + " | ".join(cells) + " |")
-    out += ["", "Drift needs 10 m rolled (the 30 s captures); pillar pairs need two pillars of a row in the cloud "
-            "(30 s car-park captures, first seed, lowest noise; the truth cloud is the reference, both cropped to "
-            "|x| < 5 m). Seconds: the refine's own time (the estimate before it takes about 0.1 s), a peer's "
-            "smoothing time; the refine runs four solves (a stiff first pass and three floor re-extractions)."]
+    out += [
+        "",
+        "Drift needs 10 m rolled (the 30 s captures); pillar pairs need two pillars of a row in the cloud "
+        "(30 s car-park captures, first seed, lowest noise; the truth cloud is the reference, both cropped to "
+        "|x| < 5 m). Seconds: the refine's own time (the estimate before it takes about 0.1 s), a peer's "
+        "smoothing time; the refine runs four solves (a stiff first pass and three floor re-extractions).",
+    ]
     return out
 
 
@@ -233,16 +298,25 @@ def _by_condition(rows, noises, durations) -> list[str]:
     show = [PAPER, PAPER_CAL, DEFAULT_REFINE, *[m for m in methods_in(rows) if _is_peer(m)]]
     groups = _by(rows, "method", "noise_m", "duration_s")
     conds = [(n, d) for n in noises for d in durations]
-    out = ["## theta RMS (mrad) by range noise and length, all scenes", "",
-           "| method | " + " | ".join(f"{1e3 * n:g} mm, {d:g} s" for n, d in conds) + " |", "|---|" + "---|" * len(conds)]
+    out = [
+        "## theta RMS (mrad) by range noise and length, all scenes",
+        "",
+        "| method | " + " | ".join(f"{1e3 * n:g} mm, {d:g} s" for n, d in conds) + " |",
+        "|---|" + "---|" * len(conds),
+    ]
     for m in show:
-        cells = [_fmt(_median(r.get("theta_rms_mrad") for r in groups.get((m, n, d), []))) for n, d in conds]
+        cells = [
+            _fmt(_median(r.get("theta_rms_mrad") for r in groups.get((m, n, d), [])))
+            for n, d in conds
+        ]
         out.append(f"| {m} | " + " | ".join(cells) + " |")
     failures = [r for r in rows if not str(r.get("status", "ok")).startswith(("ok", "converged"))]
     out += ["", f"Runs not converged or failed: {len(failures)} of {len(rows)}."]
     for r in failures[:20]:
-        out.append(f"* {r['method']} on {r['scene_label']}, noise {1e3 * r['noise_m']:g} mm, seed {r['seed']}, "
-                   f"{r['duration_s']:g} s: {r['status']}")
+        out.append(
+            f"* {r['method']} on {r['scene_label']}, noise {1e3 * r['noise_m']:g} mm, seed {r['seed']}, "
+            f"{r['duration_s']:g} s: {r['status']}"
+        )
     return out
 
 
@@ -261,8 +335,13 @@ def plot_accuracy(rows, summary, examples, out_dir: Path) -> None:
         y = [med.get((m, scene), {}).get("theta_rms_mrad", np.nan) for m in methods]
         ax.bar(x + (k - 1) * width, y, width, label=scene)
     ax.set_yscale("log")
-    ax.set_xticks(x, [m.replace(": ", ":\n").replace(", smoothness", ",\nsmoothness") for m in methods],
-                  rotation=35, ha="right", fontsize=7)
+    ax.set_xticks(
+        x,
+        [m.replace(": ", ":\n").replace(", smoothness", ",\nsmoothness") for m in methods],
+        rotation=35,
+        ha="right",
+        fontsize=7,
+    )
     ax.set_ylabel("theta RMS error (mrad), median over captures")
     ax.set_title("theta error against the floor-relative truth")
     ax.grid(axis="y", which="both", alpha=0.3)
@@ -297,9 +376,16 @@ def cost_summary(records, solver_rows) -> dict[str, Any]:
     scaled = [r for r in records if r["beams"] == SCALED_BEAMS]
     full = next((r for r in records if r["beams"] != SCALED_BEAMS), None)
     base = next((r for r in scaled if r["duration_s"] == (full or {}).get("duration_s")), None)
-    exps = {st: growth_exponent([r["duration_s"] for r in scaled], [_stage(r, st) for r in scaled]) for st in PIPELINE}
-    last = {st: growth_exponent([r["duration_s"] for r in scaled[-2:]], [_stage(r, st) for r in scaled[-2:]])
-            for st in PIPELINE}
+    exps = {
+        st: growth_exponent([r["duration_s"] for r in scaled], [_stage(r, st) for r in scaled])
+        for st in PIPELINE
+    }
+    last = {
+        st: growth_exponent(
+            [r["duration_s"] for r in scaled[-2:]], [_stage(r, st) for r in scaled[-2:]]
+        )
+        for st in PIPELINE
+    }
     factor = {}
     if full and base:
         for st in PIPELINE:
@@ -312,9 +398,23 @@ def cost_summary(records, solver_rows) -> dict[str, Any]:
         observe_factor = None
     solver_exps = {}
     for m in methods_in(solver_rows):
-        pts = [(r["profiles"], r["seconds"]) for r in solver_rows if r["method"] == m and r.get("seconds")]
-        solver_exps[m] = growth_exponent([p[0] for p in pts if p[0] >= 3000], [p[1] for p in pts if p[0] >= 3000])
-    return {"exponents": exps, "last_exponents": last, "full_factor": factor, "observe_factor": observe_factor, "solver_exponents": solver_exps, "full": full, "scaled": scaled}
+        pts = [
+            (r["profiles"], r["seconds"])
+            for r in solver_rows
+            if r["method"] == m and r.get("seconds")
+        ]
+        solver_exps[m] = growth_exponent(
+            [p[0] for p in pts if p[0] >= 3000], [p[1] for p in pts if p[0] >= 3000]
+        )
+    return {
+        "exponents": exps,
+        "last_exponents": last,
+        "full_factor": factor,
+        "observe_factor": observe_factor,
+        "solver_exponents": solver_exps,
+        "full": full,
+        "scaled": scaled,
+    }
 
 
 def cost_markdown(records, solver_rows, summary, header, accuracy, *, quick: bool) -> str:
@@ -337,7 +437,8 @@ def cost_markdown(records, solver_rows, summary, header, accuracy, *, quick: boo
         "",
         "## seconds (peak memory GB) per stage",
         "",
-        "| stage | " + " | ".join(f"{r['label']} @ {r['beams']} beams" for r in cols)
+        "| stage | "
+        + " | ".join(f"{r['label']} @ {r['beams']} beams" for r in cols)
         + f" | growth exponent vs length (all {SCALED_BEAMS}-beam runs / two longest) |",
         "|---|" + "---|" * (len(cols) + 1),
     ]
@@ -345,24 +446,44 @@ def cost_markdown(records, solver_rows, summary, header, accuracy, *, quick: boo
         cells = []
         for r in cols:
             s = r["stages"].get(st, {})
-            cells.append("failed" if "error" in s else (f"{s['seconds']:.2f} ({s['peak_rss_gb']:.2f})" if s else "-"))
+            cells.append(
+                "failed"
+                if "error" in s
+                else (f"{s['seconds']:.2f} ({s['peak_rss_gb']:.2f})" if s else "-")
+            )
         e, e2 = summary["exponents"].get(st), summary["last_exponents"].get(st)
-        lines.append(f"| {st} | " + " | ".join(cells) + f" | {_fmt(e, 2) if e is not None else '-'} / "
-                     f"{_fmt(e2, 2) if e2 is not None else '-'} |")
+        lines.append(
+            f"| {st} | " + " | ".join(cells) + f" | {_fmt(e, 2) if e is not None else '-'} / "
+            f"{_fmt(e2, 2) if e2 is not None else '-'} |"
+        )
     totals = [sum(_stage(r, st) or 0 for st in PIPELINE) for r in cols]
     lines.append("| **pipeline total** | " + " | ".join(f"**{t:.1f}**" for t in totals) + " | |")
     if full and summary["full_factor"]:
         lines += ["", *_extrapolated(summary, scaled)]
-    lines += ["", *_facts(cols), "", *_solver_table(solver_rows, summary, quick=quick), "",
-              *_speed_ratio(accuracy, solver_rows), "",
-              "![stage cost](cost_stages.png)", "", "![solver cost](cost_solver.png)", ""]
+    lines += [
+        "",
+        *_facts(cols),
+        "",
+        *_solver_table(solver_rows, summary, quick=quick),
+        "",
+        *_speed_ratio(accuracy, solver_rows),
+        "",
+        "![stage cost](cost_stages.png)",
+        "",
+        "![solver cost](cost_solver.png)",
+        "",
+    ]
     return "\n".join(lines)
 
 
 def _extrapolated(summary, scaled) -> list[str]:
     f, full = summary["full_factor"], summary["full"]
-    out = [f"## at {full['beams']} beams per profile, seconds: measured at 30 s, extrapolated beyond", "",
-           "| stage | " + " | ".join(r["label"] for r in scaled) + " |", "|---|" + "---|" * len(scaled)]
+    out = [
+        f"## at {full['beams']} beams per profile, seconds: measured at 30 s, extrapolated beyond",
+        "",
+        "| stage | " + " | ".join(r["label"] for r in scaled) + " |",
+        "|---|" + "---|" * len(scaled),
+    ]
     total = [0.0] * len(scaled)
     for st in PIPELINE:
         cells = []
@@ -377,12 +498,15 @@ def _extrapolated(summary, scaled) -> list[str]:
     out.append("| **total** | " + " | ".join(f"**{_fmt(t)}**" for t in total) + " |")
     factors = ", ".join(f"{st} x{_fmt(v)}" for st, v in f.items() if v and st != "refine")
     obs = summary.get("observe_factor")
-    out += ["", f"\\* extrapolated: the {SCALED_BEAMS}-beam time times the ratio of the two 30 s runs ({factors}); "
-            f"for refine only its floor extraction (observe) is scaled (x{_fmt(obs)}), its solves are per profile "
-            "and kept as measured. That assumes the resolution costs the same factor at every length (a slight "
-            "underestimate for the filter, whose k-d tree grows as n log n). At full resolution a 1 h cloud "
-            "(2.9 G points, about 140 GB as a Cloud) would not fit in this machine's memory: those stages would "
-            "have to stream."]
+    out += [
+        "",
+        f"\\* extrapolated: the {SCALED_BEAMS}-beam time times the ratio of the two 30 s runs ({factors}); "
+        f"for refine only its floor extraction (observe) is scaled (x{_fmt(obs)}), its solves are per profile "
+        "and kept as measured. That assumes the resolution costs the same factor at every length (a slight "
+        "underestimate for the filter, whose k-d tree grows as n log n). At full resolution a 1 h cloud "
+        "(2.9 G points, about 140 GB as a Cloud) would not fit in this machine's memory: those stages would "
+        "have to stream.",
+    ]
     return out
 
 
@@ -399,37 +523,56 @@ def _scaled_up(record, stage, summary) -> float | None:
 
 
 def _facts(cols) -> list[str]:
-    out = ["| capture | profiles | valid returns | rolled | refine windows | refine theta RMS |", "|---|---|---|---|---|---|"]
+    out = [
+        "| capture | profiles | valid returns | rolled | refine windows | refine theta RMS |",
+        "|---|---|---|---|---|---|",
+    ]
     for r in cols:
         sim, ref = r["stages"].get("simulate", {}), r["stages"].get("refine", {})
-        out.append(f"| {r['label']} @ {r['beams']} | {sim.get('profiles', 0):,} | {sim.get('valid_points', 0):,} | "
-                   f"{_fmt(sim.get('rolled_m', float('nan')))} m | {ref.get('windows', '-')} | "
-                   f"{_fmt(ref.get('theta_rms_mrad', float('nan')), 2)} mrad |")
-    out += ["", "The long captures stop between pushes (one every 12 s), and the off-centre mass often stops the "
-            "wheel climbing with its scan plane near parallel to the floor: no floor is in view for seconds, the "
-            "refine's theta there follows its prior alone (errors up to 0.2 rad, the solver at max_iterations; in the "
-            "run of 2026-12-13, 7 % of the 1 h capture's profiles, 85 % of them at rest with |cos theta| ~ 0.1, "
-            "and 1.6 mrad RMS elsewhere). That, not the solver, sets a long capture's theta RMS when it is far "
-            "above the 30 s one; the paper's heuristic is blind there too."]
+        out.append(
+            f"| {r['label']} @ {r['beams']} | {sim.get('profiles', 0):,} | {sim.get('valid_points', 0):,} | "
+            f"{_fmt(sim.get('rolled_m', float('nan')))} m | {ref.get('windows', '-')} | "
+            f"{_fmt(ref.get('theta_rms_mrad', float('nan')), 2)} mrad |"
+        )
+    out += [
+        "",
+        "The long captures stop between pushes (one every 12 s), and the off-centre mass often stops the "
+        "wheel climbing with its scan plane near parallel to the floor: no floor is in view for seconds, the "
+        "refine's theta there follows its prior alone (errors up to 0.2 rad, the solver at max_iterations; in the "
+        "run of 2026-12-13, 7 % of the 1 h capture's profiles, 85 % of them at rest with |cos theta| ~ 0.1, "
+        "and 1.6 mrad RMS elsewhere). That, not the solver, sets a long capture's theta RMS when it is far "
+        "above the 30 s one; the paper's heuristic is blind there too.",
+    ]
     return out
 
 
 def _solver_table(rows, summary, *, quick: bool) -> list[str]:
     sizes = sorted({r["profiles"] for r in rows})
-    out = ["## the refine solver alone against the peers: seconds at P profiles", "",
-           "| method | " + " | ".join(f"{n:,}" for n in sizes) + " | growth exponent |", "|---|" + "---|" * (len(sizes) + 1)]
+    out = [
+        "## the refine solver alone against the peers: seconds at P profiles",
+        "",
+        "| method | " + " | ".join(f"{n:,}" for n in sizes) + " | growth exponent |",
+        "|---|" + "---|" * (len(sizes) + 1),
+    ]
     for m in methods_in(rows):
         cells = []
         for n in sizes:
             r = next((x for x in rows if x["method"] == m and x["profiles"] == n), None)
-            cells.append("skipped" if r is None or r.get("skipped") else (f"{r['seconds']:.2f}" if r.get("seconds") is not None else "failed"))
+            cells.append(
+                "skipped"
+                if r is None or r.get("skipped")
+                else (f"{r['seconds']:.2f}" if r.get("seconds") is not None else "failed")
+            )
         e = summary["solver_exponents"].get(m)
         out.append(f"| {m} | " + " | ".join(cells) + f" | {_fmt(e, 2) if e is not None else '-'} |")
-    out += ["", "Synthetic floor observations, two per profile (see `benchmarks/cost.py`); the refine solver is one "
-            "windowed solve (30,000-profile windows) from a guess 30 mrad off, the peers smooth a raw theta with 20 mrad "
-            "noise and the no-floor gaps. Exponents: least-squares slope of log time on log profiles from 3,000 "
-            "profiles up. 'skipped': the last time grown at the measured rate would pass the cap "
-            f"({'15' if quick else '90'} s)."]
+    out += [
+        "",
+        "Synthetic floor observations, two per profile (see `benchmarks/cost.py`); the refine solver is one "
+        "windowed solve (30,000-profile windows) from a guess 30 mrad off, the peers smooth a raw theta with 20 mrad "
+        "noise and the no-floor gaps. Exponents: least-squares slope of log time on log profiles from 3,000 "
+        "profiles up. 'skipped': the last time grown at the measured rate would pass the cap "
+        f"({'15' if quick else '90'} s).",
+    ]
     return out
 
 
@@ -440,27 +583,42 @@ def _speed_ratio(accuracy, solver_rows) -> list[str]:
     med = accuracy["median"]
     ours = {s: med.get((DEFAULT_REFINE, s), {}) for s in SCENES}
     peers = sorted({m for (m, _s) in med if _is_peer(m)})
-    equal = [p for p in peers if all(
-        med.get((p, s), {}).get("theta_rms_mrad", np.inf) <= EQUAL_ACCURACY * ours[s].get("theta_rms_mrad", np.nan)
-        for s in SCENES)]
+    equal = [
+        p
+        for p in peers
+        if all(
+            med.get((p, s), {}).get("theta_rms_mrad", np.inf)
+            <= EQUAL_ACCURACY * ours[s].get("theta_rms_mrad", np.nan)
+            for s in SCENES
+        )
+    ]
     t_ours = _median(ours[s].get("seconds") for s in SCENES)
     out = ["## speed against the fastest peer of equal accuracy", ""]
     if equal:
         fastest = min(equal, key=lambda p: _median(med[(p, s)]["seconds"] for s in SCENES))
         t_peer = _median(med[(fastest, s)]["seconds"] for s in SCENES)
-        out.append(f"The fastest peer within {EQUAL_ACCURACY}x of the refine's theta RMS is {fastest}: "
-                   f"{_fmt(t_peer, 2)} s against the refine's {_fmt(t_ours, 2)} s per capture.")
+        out.append(
+            f"The fastest peer within {EQUAL_ACCURACY}x of the refine's theta RMS is {fastest}: "
+            f"{_fmt(t_peer, 2)} s against the refine's {_fmt(t_ours, 2)} s per capture."
+        )
         return out
     timed = {p: _median(med[(p, s)].get("seconds") for s in SCENES) for p in peers}
     fastest = min(timed, key=timed.get)
     best = min(peers, key=lambda p: _median(med[(p, s)]["theta_rms_mrad"] for s in SCENES))
-    acc = lambda p: _median(med[(p, s)]["theta_rms_mrad"] / ours[s]["theta_rms_mrad"] for s in SCENES)
-    out.append(f"No peer comes within {EQUAL_ACCURACY}x of the refine's theta RMS on any scene, so there is no peer of "
-               f"equal accuracy to race. Per capture (median over the accuracy suite) the refine takes "
-               f"{_fmt(t_ours, 2)} s; the fastest peer, {fastest}, takes {_fmt(timed[fastest], 3)} s "
-               f"({_fmt(t_ours / max(timed[fastest], 1e-9))}x faster) at {_fmt(acc(fastest))}x the refine's theta RMS"
-               + ("; it is also the most accurate peer." if best == fastest else
-                  f"; the most accurate peer, {best}, takes {_fmt(timed[best], 2)} s at {_fmt(acc(best))}x its RMS."))
+    acc = lambda p: _median(
+        med[(p, s)]["theta_rms_mrad"] / ours[s]["theta_rms_mrad"] for s in SCENES
+    )
+    out.append(
+        f"No peer comes within {EQUAL_ACCURACY}x of the refine's theta RMS on any scene, so there is no peer of "
+        f"equal accuracy to race. Per capture (median over the accuracy suite) the refine takes "
+        f"{_fmt(t_ours, 2)} s; the fastest peer, {fastest}, takes {_fmt(timed[fastest], 3)} s "
+        f"({_fmt(t_ours / max(timed[fastest], 1e-9))}x faster) at {_fmt(acc(fastest))}x the refine's theta RMS"
+        + (
+            "; it is also the most accurate peer."
+            if best == fastest
+            else f"; the most accurate peer, {best}, takes {_fmt(timed[best], 2)} s at {_fmt(acc(best))}x its RMS."
+        )
+    )
     return out
 
 
@@ -476,14 +634,28 @@ def plot_cost(records, solver_rows, summary, out_dir: Path) -> None:
     for st in PIPELINE:
         y = [_stage(r, st) for r in scaled]
         e = summary["exponents"].get(st)
-        line, = ax.plot(x, [v if v else np.nan for v in y], "o-", label=f"{st} (exponent {_fmt(e, 2) if e else '-'})")
+        (line,) = ax.plot(
+            x,
+            [v if v else np.nan for v in y],
+            "o-",
+            label=f"{st} (exponent {_fmt(e, 2) if e else '-'})",
+        )
         if full and _stage(full, st):
-            ax.plot([full["duration_s"]], [_stage(full, st)], "s", color=line.get_color(), mfc="none", ms=9)
+            ax.plot(
+                [full["duration_s"]],
+                [_stage(full, st)],
+                "s",
+                color=line.get_color(),
+                mfc="none",
+                ms=9,
+            )
     ax.set_xscale("log")
     ax.set_yscale("log")
     ax.set_xlabel("capture length (s)")
     ax.set_ylabel("stage wall time (s)")
-    ax.set_title(f"stage cost at {SCALED_BEAMS} beams per profile (open squares: 30 s at full resolution)")
+    ax.set_title(
+        f"stage cost at {SCALED_BEAMS} beams per profile (open squares: 30 s at full resolution)"
+    )
     ax.grid(which="both", alpha=0.3)
     ax.legend(fontsize=8)
     fig.tight_layout()
@@ -491,9 +663,18 @@ def plot_cost(records, solver_rows, summary, out_dir: Path) -> None:
     plt.close(fig)
     fig, ax = plt.subplots(figsize=(9, 5.5))
     for m in methods_in(solver_rows):
-        pts = [(r["profiles"], r["seconds"]) for r in solver_rows if r["method"] == m and r.get("seconds")]
+        pts = [
+            (r["profiles"], r["seconds"])
+            for r in solver_rows
+            if r["method"] == m and r.get("seconds")
+        ]
         e = summary["solver_exponents"].get(m)
-        ax.plot([p[0] for p in pts], [p[1] for p in pts], "o-", label=f"{m} (exponent {_fmt(e, 2) if e else '-'})")
+        ax.plot(
+            [p[0] for p in pts],
+            [p[1] for p in pts],
+            "o-",
+            label=f"{m} (exponent {_fmt(e, 2) if e else '-'})",
+        )
     ax.set_xscale("log")
     ax.set_yscale("log")
     ax.set_xlabel("profiles")

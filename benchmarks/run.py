@@ -47,25 +47,39 @@ def run_accuracy(args) -> tuple[list, dict | None]:
     example = next(i for i, c in enumerate(cases) if c.scene_label == "car park, sloped")
     log(f"accuracy: {len(cases)} captures on {args.jobs} Dask worker(s)")
     rows, examples = [], None
-    with tempfile.TemporaryDirectory(prefix="vilma-accuracy-") as tmp, batch_client(workers=args.jobs) as client:
+    with (
+        tempfile.TemporaryDirectory(prefix="vilma-accuracy-") as tmp,
+        batch_client(workers=args.jobs) as client,
+    ):
         t0 = time.perf_counter()
         captures = client.gather(client.map(accuracy.prepare_case, cases, folder=tmp, pure=False))
         log(f"  simulated {len(cases)} captures in {time.perf_counter() - t0:.0f} s")
         t0 = time.perf_counter()
         refined = accuracy.refine_all(cases, captures, tmp, client, log=log)
-        log(f"  refined them with {len(accuracy.REFINE_VARIANTS)} variants in {time.perf_counter() - t0:.0f} s")
-        futures = [client.submit(accuracy.score_case, c, tmp, refined[i], keep_series=(i == example), pure=False)
-                   for i, c in enumerate(cases)]
+        log(
+            f"  refined them with {len(accuracy.REFINE_VARIANTS)} variants in {time.perf_counter() - t0:.0f} s"
+        )
+        futures = [
+            client.submit(
+                accuracy.score_case, c, tmp, refined[i], keep_series=(i == example), pure=False
+            )
+            for i, c in enumerate(cases)
+        ]
         for i, (case, fut) in enumerate(zip(cases, futures)):
             out = fut.result()
             rows.extend(out["rows"])
             if out["series"]:
-                examples = {"title": f"{case.scene_label}, {case.duration_s:g} s, {1e3 * case.noise_m:g} mm noise, "
-                                     f"seed {case.seed}", "series": out["series"]}
+                examples = {
+                    "title": f"{case.scene_label}, {case.duration_s:g} s, {1e3 * case.noise_m:g} mm noise, "
+                    f"seed {case.seed}",
+                    "series": out["series"],
+                }
             best = {r["method"]: r.get("theta_rms_mrad") for r in out["rows"]}
-            log(f"  [{i + 1}/{len(cases)}] {case.scene_label}, {1e3 * case.noise_m:g} mm, seed {case.seed}, "
+            log(
+                f"  [{i + 1}/{len(cases)}] {case.scene_label}, {1e3 * case.noise_m:g} mm, seed {case.seed}, "
                 f"{case.duration_s:g} s: paper {best.get(accuracy.PAPER, float('nan')):.1f} mrad, refine "
-                f"{best.get(report.DEFAULT_REFINE, float('nan')):.2f} mrad")
+                f"{best.get(report.DEFAULT_REFINE, float('nan')):.2f} mrad"
+            )
     return rows, examples
 
 
@@ -81,25 +95,43 @@ def run_stages(args) -> list:
 def run_solver(args) -> list:
     sizes = [1000, 3000, 10000, 30000] if args.quick else [1000, 3000, 10000, 30000, 100000, 300000]
     log(f"solver: {', '.join(f'{n:,}' for n in sizes)} profiles")
-    cost.run_solver_scaling([300], cap_s=1e9, seed=args.seed, log=lambda _m: None)  # imports, JIT, first calls
-    return cost.run_solver_scaling(sizes, cap_s=15.0 if args.quick else 90.0, seed=args.seed, log=log)
+    cost.run_solver_scaling(
+        [300], cap_s=1e9, seed=args.seed, log=lambda _m: None
+    )  # imports, JIT, first calls
+    return cost.run_solver_scaling(
+        sizes, cap_s=15.0 if args.quick else 90.0, seed=args.seed, log=log
+    )
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true", help="One seed, short captures, small sizes (minutes).")
+    parser.add_argument(
+        "--quick", action="store_true", help="One seed, short captures, small sizes (minutes)."
+    )
     parser.add_argument("--seed", type=int, default=0, help="Seed of every capture and problem.")
-    parser.add_argument("--jobs", type=int, default=2, help="Worker processes for the accuracy suite.")
-    parser.add_argument("--only", choices=SUITES, action="append", help="Run only this suite (repeatable).")
+    parser.add_argument(
+        "--jobs", type=int, default=2, help="Worker processes for the accuracy suite."
+    )
+    parser.add_argument(
+        "--only", choices=SUITES, action="append", help="Run only this suite (repeatable)."
+    )
     parser.add_argument("--out", type=Path, default=HERE / "results", help="Results folder.")
-    parser.add_argument("--report-only", action="store_true", help="Rebuild the tables and plots from the JSON files.")
+    parser.add_argument(
+        "--report-only",
+        action="store_true",
+        help="Rebuild the tables and plots from the JSON files.",
+    )
     args = parser.parse_args(argv)
     suites = args.only or list(SUITES)
     args.out.mkdir(parents=True, exist_ok=True)
     if args.report_only:
         return rebuild_reports(args.out, quick=args.quick)
     info = report.machine()
-    command = "python -m benchmarks.run" + (" --quick" if args.quick else "") + (f" --seed {args.seed}" if args.seed else "")
+    command = (
+        "python -m benchmarks.run"
+        + (" --quick" if args.quick else "")
+        + (f" --seed {args.seed}" if args.seed else "")
+    )
     start = time.perf_counter()
     acc_summary = None
     if "accuracy" in suites:
@@ -107,17 +139,48 @@ def main(argv: list[str] | None = None) -> int:
         acc_summary = report.accuracy_summary(rows)
         header = report.machine_lines(info, command=command, seconds=time.perf_counter() - start)
         (args.out / "accuracy.json").write_text(
-            json.dumps({"machine": info, "header": header, "rows": rows}, indent=1, default=str))
-        (args.out / "accuracy.md").write_text(report.accuracy_markdown(rows, acc_summary, header, quick=args.quick))
+            json.dumps({"machine": info, "header": header, "rows": rows}, indent=1, default=str)
+        )
+        (args.out / "accuracy.md").write_text(
+            report.accuracy_markdown(rows, acc_summary, header, quick=args.quick)
+        )
         report.plot_accuracy(rows, acc_summary, examples, args.out)
     elif (args.out / "accuracy.json").exists():
-        acc_summary = report.accuracy_summary(json.loads((args.out / "accuracy.json").read_text())["rows"])
+        acc_summary = report.accuracy_summary(
+            json.loads((args.out / "accuracy.json").read_text())["rows"]
+        )
     if "stress" in suites:
         n, n_slope = (40, 10) if args.quick else (200, 30)
-        log(f"stress: {n} random captures, and {n_slope} sloped ones with --model slope-heading, on {args.jobs} processes")
-        stress.main(["--captures", str(n), "--seed", str(args.seed), "--jobs", str(args.jobs), "--out", str(args.out / "stress")])
-        stress.main(["--captures", str(n_slope), "--floor", "sloped", "--seed", str(args.seed + 1000), "--jobs", str(args.jobs),
-                     "--slope", "--out", str(args.out / "stress_slope")])
+        log(
+            f"stress: {n} random captures, and {n_slope} sloped ones with --model slope-heading, on {args.jobs} processes"
+        )
+        stress.main(
+            [
+                "--captures",
+                str(n),
+                "--seed",
+                str(args.seed),
+                "--jobs",
+                str(args.jobs),
+                "--out",
+                str(args.out / "stress"),
+            ]
+        )
+        stress.main(
+            [
+                "--captures",
+                str(n_slope),
+                "--floor",
+                "sloped",
+                "--seed",
+                str(args.seed + 1000),
+                "--jobs",
+                str(args.jobs),
+                "--slope",
+                "--out",
+                str(args.out / "stress_slope"),
+            ]
+        )
     if "stages" in suites or "solver" in suites:
         t0 = time.perf_counter()
         old = _previous_cost(args.out)
@@ -126,9 +189,17 @@ def main(argv: list[str] | None = None) -> int:
         summary = report.cost_summary(records, solver_rows)
         header = report.machine_lines(info, command=command, seconds=time.perf_counter() - t0)
         (args.out / "cost.json").write_text(
-            json.dumps({"machine": info, "header": header, "stages": records, "solver": solver_rows}, indent=1, default=str))
+            json.dumps(
+                {"machine": info, "header": header, "stages": records, "solver": solver_rows},
+                indent=1,
+                default=str,
+            )
+        )
         (args.out / "cost.md").write_text(
-            report.cost_markdown(records, solver_rows, summary, header, acc_summary, quick=args.quick))
+            report.cost_markdown(
+                records, solver_rows, summary, header, acc_summary, quick=args.quick
+            )
+        )
         report.plot_cost(records, solver_rows, summary, args.out)
     log(f"done in {(time.perf_counter() - start) / 60:.1f} min -> {args.out}")
     return 0
@@ -141,14 +212,19 @@ def rebuild_reports(out: Path, *, quick: bool) -> int:
         data = json.loads((out / "accuracy.json").read_text())
         acc_summary = report.accuracy_summary(data["rows"])
         header = data.get("header") or _old_header(out / "accuracy.md")
-        (out / "accuracy.md").write_text(report.accuracy_markdown(data["rows"], acc_summary, header, quick=quick))
+        (out / "accuracy.md").write_text(
+            report.accuracy_markdown(data["rows"], acc_summary, header, quick=quick)
+        )
         report.plot_accuracy(data["rows"], acc_summary, None, out)
     if (out / "cost.json").exists():
         data = json.loads((out / "cost.json").read_text())
         summary = report.cost_summary(data["stages"], data["solver"])
         header = data.get("header") or _old_header(out / "cost.md")
         (out / "cost.md").write_text(
-            report.cost_markdown(data["stages"], data["solver"], summary, header, acc_summary, quick=quick))
+            report.cost_markdown(
+                data["stages"], data["solver"], summary, header, acc_summary, quick=quick
+            )
+        )
         report.plot_cost(data["stages"], data["solver"], summary, out)
     log(f"tables and plots rebuilt in {out}")
     return 0

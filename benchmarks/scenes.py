@@ -20,10 +20,12 @@ def long_hallway_toml(path: Path, length_m: float, *, half_width_m: float = 1.1)
     w = half_width_m
     fx = w + 0.5  # the floor reaches under the walls
     doors_r = ", ".join(
-        f"{{ at_m = {4.5 + 13.0 * k:.1f}, width_m = 1.0, depth_m = 0.15 }}" for k in range(int((end - 2) // 13))
+        f"{{ at_m = {4.5 + 13.0 * k:.1f}, width_m = 1.0, depth_m = 0.15 }}"
+        for k in range(int((end - 2) // 13))
     )
     doors_l = ", ".join(
-        f"{{ at_m = {11.0 + 13.0 * k:.1f}, width_m = 1.0, depth_m = 0.15 }}" for k in range(int((end - 9) // 13))
+        f"{{ at_m = {11.0 + 13.0 * k:.1f}, width_m = 1.0, depth_m = 0.15 }}"
+        for k in range(int((end - 9) // 13))
     )
     text = f"""
 name = "long-hallway"
@@ -81,7 +83,9 @@ step_m = [0.0, 8.0]
     return path
 
 
-def steady_pushes(duration_s: float, *, every_s: float = 6.0, impulse_N_s: float = 8.0) -> list[str]:
+def steady_pushes(
+    duration_s: float, *, every_s: float = 6.0, impulse_N_s: float = 8.0
+) -> list[str]:
     """``--set`` overrides for a push every ``every_s`` (a strong first push from rest)."""
     times = [0.5 + every_s * k for k in range(int((duration_s - 1.0) // every_s) + 1)]
     impulses = [22.0] + [impulse_N_s] * (len(times) - 1)

@@ -82,9 +82,14 @@ def simulate_inputs(work: Path, args: argparse.Namespace):
         write_capture(work / "capture.npz", sim.capture)
         _save_cloud(work / "tls.npz", sim.tls_reference)
         _save_theta(work / "truth_floor.npz", sim.theta_floor_truth)
-        return {"profiles": sim.capture.n_profiles, "beams": sim.capture.n_beams,
-                "valid_points": sim.capture.n_valid, "tls_points": len(sim.tls_reference),
-                "rolled_m": sim.distance_rolled_m, "simulate_stages_s": dict(sim.timing_s)}
+        return {
+            "profiles": sim.capture.n_profiles,
+            "beams": sim.capture.n_beams,
+            "valid_points": sim.capture.n_valid,
+            "tls_points": len(sim.tls_reference),
+            "rolled_m": sim.distance_rolled_m,
+            "simulate_stages_s": dict(sim.timing_s),
+        }
 
     return None, run
 
@@ -123,8 +128,12 @@ def refine_inputs(work: Path, args):
         _save_theta(work / "theta.npz", res.theta)
         truth = _load_theta(work / "truth_floor.npz")
         e = res.theta.theta_rad - truth.interpolate(res.theta.t_s)
-        return {"status": res.solution.status, "windows": res.windows, "seconds_inside": res.seconds,
-                "theta_rms_mrad": 1e3 * float(np.sqrt(np.mean(e**2)))}
+        return {
+            "status": res.solution.status,
+            "windows": res.windows,
+            "seconds_inside": res.seconds,
+            "theta_rms_mrad": 1e3 * float(np.sqrt(np.mean(e**2))),
+        }
 
     return capture, run
 
@@ -138,8 +147,13 @@ def reconstruct_inputs(work: Path, args):
     theta = _load_theta(work / "theta.npz")
 
     def run():
-        cloud = reconstruct(capture, theta, cfg.device, ReconstructMode.PER_POINT,
-                            chunk_profiles=cfg.reconstruct.chunk_profiles)
+        cloud = reconstruct(
+            capture,
+            theta,
+            cfg.device,
+            ReconstructMode.PER_POINT,
+            chunk_profiles=cfg.reconstruct.chunk_profiles,
+        )
         return {"points": len(cloud), "_save": lambda: _save_cloud(work / "cloud.npz", cloud)}
 
     return capture, run
@@ -153,8 +167,10 @@ def filter_inputs(work: Path, args):
 
     def run():
         filtered = filter_cloud(cloud, theta, cfg.filter)
-        return {"kept_fraction": filtered.kept_fraction,
-                "_save": lambda: _save_cloud(work / "filtered.npz", filtered.cloud)}
+        return {
+            "kept_fraction": filtered.kept_fraction,
+            "_save": lambda: _save_cloud(work / "filtered.npz", filtered.cloud),
+        }
 
     return cloud, run
 
@@ -186,8 +202,11 @@ def compare_inputs(work: Path, args):
 
     def run():
         c = compare_clouds(cloud, reference, cfg.compare)
-        return {"inside_s": c.timing_s, "reference_points": len(reference),
-                "c2c_overlap_median_mm": 1e3 * c.distances.overlap.median_m}
+        return {
+            "inside_s": c.timing_s,
+            "reference_points": len(reference),
+            "c2c_overlap_median_mm": 1e3 * c.distances.overlap.median_m,
+        }
 
     return cloud, run
 
@@ -222,7 +241,13 @@ def main() -> None:
     save = facts.pop("_save", None)
     if save is not None:
         save()  # the next stage's input, not part of this stage's cost
-    record = {"stage": args.stage, "seconds": seconds, "rss_before_gb": before, "peak_rss_gb": peak, **facts}
+    record = {
+        "stage": args.stage,
+        "seconds": seconds,
+        "rss_before_gb": before,
+        "peak_rss_gb": peak,
+        **facts,
+    }
     (args.work / f"{args.stage}.json").write_text(json.dumps(record, indent=1, default=str))
 
 

@@ -48,7 +48,11 @@ def _errors(theta: np.ndarray, truth: np.ndarray) -> dict[str, float]:
     d = np.asarray(theta) - truth
     d = d - 2 * math.pi * np.round(np.median(d) / (2 * math.pi))
     e = np.abs(d) * 1e3
-    return {"rms": float(np.sqrt(np.mean(e**2))), "p95": float(np.percentile(e, 95)), "max": float(e.max())}
+    return {
+        "rms": float(np.sqrt(np.mean(e**2))),
+        "p95": float(np.percentile(e, 95)),
+        "max": float(e.max()),
+    }
 
 
 def run_case(seed: int, *, slope: bool = False, floor: str = "any") -> dict:
@@ -89,7 +93,9 @@ def run_case(seed: int, *, slope: bool = False, floor: str = "any") -> dict:
             d = d - 2 * math.pi * np.round(np.median(d) / (2 * math.pi))
             row["error_share_flagged"] = float(np.sum(d[flagged] ** 2) / max(np.sum(d**2), 1e-300))
             if (~flagged).sum() > 10:
-                row["refine_unflagged"] = _errors(run.refined.theta.theta_rad[~flagged], truth[~flagged])
+                row["refine_unflagged"] = _errors(
+                    run.refined.theta.theta_rad[~flagged], truth[~flagged]
+                )
             row["start"] = _errors(run.start.theta.theta_rad, truth)
             row["start_method"] = run.start.method
             row["recovery"] = run.recovery
@@ -97,23 +103,39 @@ def run_case(seed: int, *, slope: bool = False, floor: str = "any") -> dict:
             if run.estimate is not None:
                 row["paper"] = _errors(run.estimate.theta.theta_rad, truth)
             scan = run.scan
-            robust = cfg.estimate.model_copy(update={"channel_statistic": ChannelStatistic.PERCENTILE,
-                                                     "initial_phase": InitialPhase.DETECT})
+            robust = cfg.estimate.model_copy(
+                update={
+                    "channel_statistic": ChannelStatistic.PERCENTILE,
+                    "initial_phase": InitialPhase.DETECT,
+                }
+            )
             try:
-                est = estimate_from_channels(scan.d_robust_m[:, 0], scan.d_robust_m[:, 1], scan.zenith_t_s,
-                                             cfg.device, robust, source=scan.source)
+                est = estimate_from_channels(
+                    scan.d_robust_m[:, 0],
+                    scan.d_robust_m[:, 1],
+                    scan.zenith_t_s,
+                    cfg.device,
+                    robust,
+                    source=scan.source,
+                )
                 row["paper_robust"] = _errors(est.theta.theta_rad, truth)
             except VilmaError:
                 pass
         except VilmaError as exc:
             row["refused"] = str(exc)
         if slope and row["sloped"] and "refused" not in row:
-            cfg_s = cfg.model_copy(update={"refine": cfg.refine.model_copy(update={"model": RefineModel.SLOPE_HEADING})})
+            cfg_s = cfg.model_copy(
+                update={
+                    "refine": cfg.refine.model_copy(update={"model": RefineModel.SLOPE_HEADING})
+                }
+            )
             try:
                 t0 = time.perf_counter()
                 run_s = refine_source(sim.capture, cfg_s)
                 row["slope_s"] = time.perf_counter() - t0
-                row["slope"] = _errors(run_s.theta.theta_rad, truth)  # what --model slope-heading gives
+                row["slope"] = _errors(
+                    run_s.theta.theta_rad, truth
+                )  # what --model slope-heading gives
                 if run_s.model_note:
                     row["slope_rejected"] = run_s.model_note  # the 1-DoF result, with a note
                 else:
@@ -138,8 +160,10 @@ def summarize(rows: list[dict]) -> str:
         rms = np.array([v["rms"] for v in vals])
         p95 = np.array([v["p95"] for v in vals])
         over = float(np.mean(rms > TARGET_RMS_MRAD)) * 100
-        return (f"| {NAMES.get(key, key)} | {len(vals)} | {np.median(rms):.2f} | {np.percentile(rms, 95):.2f} | "
-                f"{rms.max():.2f} | {p95.max():.2f} | {over:.1f} % |")
+        return (
+            f"| {NAMES.get(key, key)} | {len(vals)} | {np.median(rms):.2f} | {np.percentile(rms, 95):.2f} | "
+            f"{rms.max():.2f} | {p95.max():.2f} | {over:.1f} % |"
+        )
 
     lines = [
         f"# Stress benchmark: theta on {len(rows)} random captures",
@@ -155,11 +179,26 @@ def summarize(rows: list[dict]) -> str:
     ]
     refused = [r for r in rows if "refused" in r]
     crashed = [r for r in rows if "crash" in r]
-    for title, sub in (("all captures", rows), ("flat floors", [r for r in rows if not r.get("sloped")]),
-                       ("sloped floors", [r for r in rows if r.get("sloped")])):
-        lines += [f"## {title}", "", "| method | captures | median RMS | p95 of RMS | worst RMS | worst p95 | over 2 mrad |",
-                  "|---|---|---|---|---|---|---|"]
-        for key in ("refine", "refine_unflagged", "slope", "slope_model", "start", "paper_robust", "paper"):
+    for title, sub in (
+        ("all captures", rows),
+        ("flat floors", [r for r in rows if not r.get("sloped")]),
+        ("sloped floors", [r for r in rows if r.get("sloped")]),
+    ):
+        lines += [
+            f"## {title}",
+            "",
+            "| method | captures | median RMS | p95 of RMS | worst RMS | worst p95 | over 2 mrad |",
+            "|---|---|---|---|---|---|---|",
+        ]
+        for key in (
+            "refine",
+            "refine_unflagged",
+            "slope",
+            "slope_model",
+            "start",
+            "paper_robust",
+            "paper",
+        ):
             if any(key in r for r in sub):
                 lines.append(dist(key, sub))
         lines.append("")
@@ -167,19 +206,28 @@ def summarize(rows: list[dict]) -> str:
     tried = [r for r in rows if "slope" in r]
     if tried:
         rejected = [r for r in tried if "slope_rejected" in r]
-        lines += [f"--model slope-heading ran on {len(tried)} sloped captures; its result was rejected (its theta lost the "
-                  f"floor lines that the 1-DoF theta explains, so the 1-DoF result was written, and said) on "
-                  f"{len(rejected)}: seeds {', '.join(str(r['seed']) for r in rejected) or '-'}.", ""]
+        lines += [
+            f"--model slope-heading ran on {len(tried)} sloped captures; its result was rejected (its theta lost the "
+            f"floor lines that the 1-DoF theta explains, so the 1-DoF result was written, and said) on "
+            f"{len(rejected)}: seeds {', '.join(str(r['seed']) for r in rejected) or '-'}.",
+            "",
+        ]
     over = [r for r in rows if "refine" in r and r["refine"]["rms"] > TARGET_RMS_MRAD]
     explained = [r for r in over if r.get("error_share_flagged", 0.0) >= 0.8]
-    lines += [f"Captures over 2 mrad RMS: {len(over)}; of them {len(explained)} hold 80 % or more of their squared "
-              "error in stretches report.json flags as ambiguous (a rest with no floor in view, a mirror branch at "
-              "a vertical, the upright start): the row \"outside flagged stretches\" is the error where the report "
-              "claims the data decide.", ""]
+    lines += [
+        f"Captures over 2 mrad RMS: {len(over)}; of them {len(explained)} hold 80 % or more of their squared "
+        "error in stretches report.json flags as ambiguous (a rest with no floor in view, a mirror branch at "
+        'a vertical, the upright start): the row "outside flagged stretches" is the error where the report '
+        "claims the data decide.",
+        "",
+    ]
     times = [r["refine_s"] for r in rows if "refine_s" in r]
     if times:
-        lines += [f"Refine stage (scan, start, refine) per capture: median {np.median(times):.1f} s, "
-                  f"max {max(times):.1f} s.", ""]
+        lines += [
+            f"Refine stage (scan, start, refine) per capture: median {np.median(times):.1f} s, "
+            f"max {max(times):.1f} s.",
+            "",
+        ]
     missed = [r for r in rows if _missed(r) or "crash" in r]
     lines += ["## Captures that missed the targets (RMS <= 2 mrad, p95 <= 5 mrad)", ""]
     if not missed:
@@ -187,23 +235,36 @@ def summarize(rows: list[dict]) -> str:
     for r in missed:
         what = r.get("refused") or (r.get("crash", "").strip().splitlines() or [""])[-1]
         ref = r.get("refine")
-        err = f"RMS {ref['rms']:.2f}, p95 {ref['p95']:.2f}, max {ref['max']:.1f} mrad" if ref else what
+        err = (
+            f"RMS {ref['rms']:.2f}, p95 {ref['p95']:.2f}, max {ref['max']:.1f} mrad"
+            if ref
+            else what
+        )
         lines.append(f"- seed {r['seed']}: {r.get('label', '?')}: {err}")
     return "\n".join(lines) + "\n"
 
 
-NAMES = {"refine": "refine (default)", "refine_unflagged": "refine, outside flagged stretches",
-         "slope": "refine --model slope-heading (its result, or the 1-DoF one where it is rejected)",
-         "slope_model": "the slope-heading model where it was kept", "start": "its start (floor lines)",
-         "paper_robust": "paper, robust channels (5th percentile)", "paper": "paper's estimate (faithful)"}
+NAMES = {
+    "refine": "refine (default)",
+    "refine_unflagged": "refine, outside flagged stretches",
+    "slope": "refine --model slope-heading (its result, or the 1-DoF one where it is rejected)",
+    "slope_model": "the slope-heading model where it was kept",
+    "start": "its start (floor lines)",
+    "paper_robust": "paper, robust channels (5th percentile)",
+    "paper": "paper's estimate (faithful)",
+}
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--captures", type=int, default=200)
     parser.add_argument("--seed", type=int, default=0, help="first scenario seed")
     parser.add_argument("--jobs", type=int, default=2)
-    parser.add_argument("--slope", action="store_true", help="also run --model slope-heading on sloped floors")
+    parser.add_argument(
+        "--slope", action="store_true", help="also run --model slope-heading on sloped floors"
+    )
     parser.add_argument("--floor", default="any", choices=("any", "flat", "sloped"))
     parser.add_argument("--only", type=int, nargs="*", help="these scenario seeds only")
     parser.add_argument("--out", type=Path, default=RESULTS / "stress")
@@ -217,9 +278,17 @@ def main(argv: list[str] | None = None) -> int:
             row = fut.result()
             rows.append(row)
             ref = row.get("refine")
-            what = (f"refine {ref['rms']:.2f}/{ref['p95']:.2f}/{ref['max']:.1f} mrad" if ref else
-                    f"REFUSED {row.get('refused', '')[:80]}" if "refused" in row else "CRASH")
-            print(f"[{i + 1}/{len(seeds)}] seed {row['seed']}: {row.get('label', '')}: {what}", flush=True)
+            what = (
+                f"refine {ref['rms']:.2f}/{ref['p95']:.2f}/{ref['max']:.1f} mrad"
+                if ref
+                else f"REFUSED {row.get('refused', '')[:80]}"
+                if "refused" in row
+                else "CRASH"
+            )
+            print(
+                f"[{i + 1}/{len(seeds)}] seed {row['seed']}: {row.get('label', '')}: {what}",
+                flush=True,
+            )
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.with_suffix(".json").write_text(json.dumps(rows, indent=1, default=float) + "\n")
     text = summarize(rows)

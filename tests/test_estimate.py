@@ -318,7 +318,9 @@ def test_short_returns_break_the_channel_minima_and_percentiles_hold():
     up channel's 90 beams, still 0.175 rad; clean data: 0.039 and 0.055)."""
     from vilma_opt.config import ChannelStatistic, EstimateConfig
 
-    sim, device = simulate_scene("hallway", 8.0, 1201, sets=("simulate.sensor.short_return_probability=0.002",))
+    sim, device = simulate_scene(
+        "hallway", 8.0, 1201, sets=("simulate.sensor.short_return_probability=0.002",)
+    )
     device = with_geometric_r2(device)
     errors = {}
     for stat in ChannelStatistic:
@@ -340,8 +342,14 @@ def test_channel_percentile_is_an_order_statistic():
     r = rng.uniform(0.5, 3.0, (n, b))
     valid = np.ones((n, b), bool)
     valid[3] = False
-    cap = Capture(profile_t_s=np.arange(n) / 95.0, angle_rad=np.broadcast_to(angles, (n, b)), range_m=r,
-                  intensity=np.zeros((n, b), np.float32), valid=valid, point_dt_s=np.zeros((n, b), np.float32))
+    cap = Capture(
+        profile_t_s=np.arange(n) / 95.0,
+        angle_rad=np.broadcast_to(angles, (n, b)),
+        range_m=r,
+        intensity=np.zeros((n, b), np.float32),
+        valid=valid,
+        point_dt_s=np.zeros((n, b), np.float32),
+    )
     device = DeviceConfig()
     up = np.abs(angles) <= np.radians(device.up_channel_width_deg) / 2
     d_min, _ = channel_distances(cap, device)

@@ -11,8 +11,10 @@ from vilma_opt.testing.random_data import make_grid_capture
 
 
 def _arrays(cap: Capture) -> dict:
-    return {k: np.array(getattr(cap, k)) for k in
-            ("profile_t_s", "angle_rad", "range_m", "intensity", "valid", "point_dt_s")}
+    return {
+        k: np.array(getattr(cap, k))
+        for k in ("profile_t_s", "angle_rad", "range_m", "intensity", "valid", "point_dt_s")
+    }
 
 
 def test_capture_arrays_are_read_only(grid_capture):
@@ -42,7 +44,10 @@ def test_capture_derived_quantities():
 @pytest.mark.parametrize(
     "change, phrase",
     [
-        (lambda a: a.__setitem__("profile_t_s", a["profile_t_s"][::-1].copy()), "increase strictly"),
+        (
+            lambda a: a.__setitem__("profile_t_s", a["profile_t_s"][::-1].copy()),
+            "increase strictly",
+        ),
         (lambda a: a["profile_t_s"].__setitem__(5, a["profile_t_s"][4]), "profile 5"),
         (lambda a: a.__setitem__("range_m", np.where(a["valid"], -1.0, 0.0)), "finite, positive"),
         (lambda a: a.__setitem__("point_dt_s", -a["point_dt_s"] - 1), "point_dt_s"),

@@ -40,6 +40,11 @@ def sin_score_keep(
     kept when S_i >= limit. ``total``: S before the first value (None: the first value starts S).
     """
     values = np.ascontiguousarray(s, dtype=np.float64)
-    keep, end = _sin_score(values, float(limit), bool(clamped), 0.0 if total is None else float(total),
-                           total is not None)
+    keep, end = _sin_score(
+        values,
+        float(limit),
+        bool(clamped),
+        0.0 if total is None else float(total),
+        total is not None,
+    )
     return keep, float(end)

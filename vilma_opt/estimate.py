@@ -133,7 +133,11 @@ class ThetaEstimate:
 
 
 def channel_distances(
-    capture: Capture, device: DeviceConfig, *, chunk_profiles: int = 4096, percentile: float | None = None
+    capture: Capture,
+    device: DeviceConfig,
+    *,
+    chunk_profiles: int = 4096,
+    percentile: float | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """(P,) d_m of the up and the down channel: the minimum valid range there (the paper), inf if
     none; with ``percentile``, that percentile of the channel's valid ranges instead (the robust
@@ -162,13 +166,21 @@ def _channel_statistic(r: np.ndarray, inside: np.ndarray, percentile: float | No
     values = np.sort(np.where(inside[:, cols], r[:, cols], np.inf), axis=1)
     n = np.isfinite(values).sum(axis=1)
     k = np.floor(percentile / 100.0 * np.maximum(n - 1, 0)).astype(np.int64)
-    out = np.take_along_axis(values, k[:, None], axis=1)[:, 0] if cols.size else np.full(r.shape[0], np.inf)
+    out = (
+        np.take_along_axis(values, k[:, None], axis=1)[:, 0]
+        if cols.size
+        else np.full(r.shape[0], np.inf)
+    )
     return np.where(n > 0, out, np.inf)
 
 
 def channel_percentile(config: EstimateConfig) -> float | None:
     """The percentile :func:`channel_distances` takes for ``config`` (None: the paper's minimum)."""
-    return config.channel_percentile if config.channel_statistic is ChannelStatistic.PERCENTILE else None
+    return (
+        config.channel_percentile
+        if config.channel_statistic is ChannelStatistic.PERCENTILE
+        else None
+    )
 
 
 def tilt_from_distance(d_m: np.ndarray, rolling_radius_m: float, r_i_m: float) -> np.ndarray:
@@ -223,7 +235,9 @@ def estimate_source(
     d_up, d_down, zenith = np.empty(n), np.empty(n), np.empty(n)
     for a, chunk in iter_chunks(source, chunk_profiles, device=device):
         b = a + chunk.n_profiles
-        d_up[a:b], d_down[a:b] = channel_distances(chunk, device, percentile=channel_percentile(config))
+        d_up[a:b], d_down[a:b] = channel_distances(
+            chunk, device, percentile=channel_percentile(config)
+        )
         zenith[a:b] = chunk.zenith_t_s()
         if progress:
             progress(b, n)
@@ -534,7 +548,13 @@ def paper_candidates(
                 continue
             try:
                 est = estimate_from_channels(
-                    d_up, d_down, zenith_t_s, device, cfg.model_copy(update={"initial_phase": phase}), source=source)
+                    d_up,
+                    d_down,
+                    zenith_t_s,
+                    device,
+                    cfg.model_copy(update={"initial_phase": phase}),
+                    source=source,
+                )
             except InputFileError:
                 continue
             out[f"{name}, start {phase.value}"] = est.theta

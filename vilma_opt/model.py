@@ -96,7 +96,9 @@ class Capture:
         shape = self.range_m.shape
         for name in ("angle_rad", "intensity", "valid", "point_dt_s"):
             if getattr(self, name).shape != shape:
-                raise DataError(f"{name} has shape {getattr(self, name).shape}, range_m has {shape}")
+                raise DataError(
+                    f"{name} has shape {getattr(self, name).shape}, range_m has {shape}"
+                )
         if shape[0] != n_profiles:
             raise DataError(f"{n_profiles} profile times but {shape[0]} profiles of ranges")
         if n_profiles == 0 or shape[1] == 0:
@@ -245,9 +247,14 @@ def usable_beams(chunk: Capture, device: DeviceConfig) -> Capture:
     if not outside.any():
         return chunk
     return Capture(
-        profile_t_s=chunk.profile_t_s, angle_rad=chunk.angle_rad, range_m=chunk.range_m,
-        intensity=chunk.intensity, valid=chunk.valid & ~outside, point_dt_s=chunk.point_dt_s,
-        source=chunk.source, meta=chunk.meta,
+        profile_t_s=chunk.profile_t_s,
+        angle_rad=chunk.angle_rad,
+        range_m=chunk.range_m,
+        intensity=chunk.intensity,
+        valid=chunk.valid & ~outside,
+        point_dt_s=chunk.point_dt_s,
+        source=chunk.source,
+        meta=chunk.meta,
     )
 
 

@@ -160,8 +160,8 @@ def banded_normal_matrix(
     """
     k, a = interp
     bands = np.zeros((4, n))
-    bands[3] += (
-        np.bincount(k, data_weight * (1 - a) ** 2, n) + np.bincount(k + 1, data_weight * a * a, n)
+    bands[3] += np.bincount(k, data_weight * (1 - a) ** 2, n) + np.bincount(
+        k + 1, data_weight * a * a, n
     )
     bands[2, 1:] += np.bincount(k + 1, data_weight * a * (1 - a), n)[1:]
     rows = np.arange(jerk_coef.shape[0])
@@ -213,8 +213,16 @@ def banded_inverse_diagonal(
 # -- line search ------------------------------------------------------------------------------
 
 
-def backtrack(evaluate, x: np.ndarray, step: np.ndarray, cost: float, slope: float, *,
-              monotone: int | None = None, halvings: int = 30):
+def backtrack(
+    evaluate,
+    x: np.ndarray,
+    step: np.ndarray,
+    cost: float,
+    slope: float,
+    *,
+    monotone: int | None = None,
+    halvings: int = 30,
+):
     """Armijo backtracking along ``step`` from ``x`` (objective ``cost``, directional derivative
     ``slope``): halve the step until F(x + a step) <= F(x) + 1e-4 a min(slope, 0). With
     ``monotone`` the first ``monotone`` entries (theta) are made non-decreasing in every trial.

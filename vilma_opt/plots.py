@@ -48,7 +48,9 @@ def _extent(c: np.ndarray, r: np.ndarray) -> tuple[float, float, float, float]:
     return x0 - 1, x1 + 1, y0 - 1, y1 + 1
 
 
-def plot_overlay(path: Path, cloud_xyz: np.ndarray, reference_xyz: np.ndarray, comparison: Comparison) -> Path:
+def plot_overlay(
+    path: Path, cloud_xyz: np.ndarray, reference_xyz: np.ndarray, comparison: Comparison
+) -> Path:
     """Fig. 5a: reference grey, cloud red, from above (rolling direction to the right), with the
     assumed straight path (black) and the traversed one from the drift dx(y) (green)."""
     # A horizontal band between floor and ceiling: walls, pillars and cars, as in Fig. 5a.
@@ -66,14 +68,23 @@ def plot_overlay(path: Path, cloud_xyz: np.ndarray, reference_xyz: np.ndarray, c
     if prof.y_m.size:
         ax.plot([prof.y_m[0], prof.y_m[-1]], [0, 0], "k-", lw=1.2, label="assumed path")
         ok = np.isfinite(prof.dx_m)
-        ax.plot(prof.y_m[ok], prof.dx_m[ok], "-", color="tab:green", lw=2.0, label="traversed path (x = dx)")
+        ax.plot(
+            prof.y_m[ok],
+            prof.dx_m[ok],
+            "-",
+            color="tab:green",
+            lw=2.0,
+            label="traversed path (x = dx)",
+        )
     x0, x1, y0, y1 = _extent(c, r)
     ax.set_xlim(y0, y1)
     ax.set_ylim(x0, x1)
     ax.set_aspect("equal")
     ax.set_xlabel("y: distance rolled (m)")
     ax.set_ylabel("x: lateral (m)")
-    ax.set_title("Cloud (red) over the reference (grey), from above: points 0.3-2.0 m above the floor")
+    ax.set_title(
+        "Cloud (red) over the reference (grey), from above: points 0.3-2.0 m above the floor"
+    )
     ax.legend(loc="upper right", markerscale=40, fontsize=8)
     return _save(fig, path)
 
@@ -118,18 +129,28 @@ def plot_distance_histogram(path: Path, comparison: Comparison) -> Path:
     plt = _plt()
     d = comparison.distances
     lim = d.overlap_distance_m
-    fig, axes = plt.subplots(1, 2 if comparison.m3c2.available else 1, figsize=(12 if comparison.m3c2.available else 7, 4.2), squeeze=False)
+    fig, axes = plt.subplots(
+        1,
+        2 if comparison.m3c2.available else 1,
+        figsize=(12 if comparison.m3c2.available else 7, 4.2),
+        squeeze=False,
+    )
     ax = axes[0, 0]
     vals = 100 * np.clip(d.distance_m, 0, lim)
     ax.hist(vals, bins=100, color="tab:blue")
-    for v, style, name in ((d.overlap.median_m, "-", "median"), (d.overlap.p95_m, "--", "95th pct")):
+    for v, style, name in (
+        (d.overlap.median_m, "-", "median"),
+        (d.overlap.p95_m, "--", "95th pct"),
+    ):
         if math.isfinite(v):
             ax.axvline(100 * v, color="k", ls=style, lw=1, label=f"{name} {100 * v:.1f} cm")
     ax.set_xlabel(f"C2C distance (cm; above {100 * lim:g} cm piled in the last bin)")
     ax.set_ylabel("cloud points")
     ax.set_yscale("log")
     ax.legend(fontsize=8)
-    ax.set_title(f"Cloud to reference (nearest neighbour), {100 * d.overlap_fraction:.1f} % within {100 * lim:g} cm")
+    ax.set_title(
+        f"Cloud to reference (nearest neighbour), {100 * d.overlap_fraction:.1f} % within {100 * lim:g} cm"
+    )
     if comparison.m3c2.available and comparison.m3c2.distance_m is not None:
         ax = axes[0, 1]
         m = comparison.m3c2.distance_m
@@ -149,7 +170,16 @@ def plot_distance_top(path: Path, cloud_xyz: np.ndarray, comparison: Comparison)
     order = np.argsort(d)  # far points drawn last, on top
     fig, ax = _top_figure_landscape(c)
     lim = min(comparison.distances.overlap_distance_m, max(float(np.percentile(d, 98)), 0.01))
-    sc = ax.scatter(c[order, 1], c[order, 0], c=100 * np.clip(d[order], 0, lim), s=0.1, cmap="viridis", vmin=0, vmax=100 * lim, rasterized=True)
+    sc = ax.scatter(
+        c[order, 1],
+        c[order, 0],
+        c=100 * np.clip(d[order], 0, lim),
+        s=0.1,
+        cmap="viridis",
+        vmin=0,
+        vmax=100 * lim,
+        rasterized=True,
+    )
     fig.colorbar(sc, ax=ax, label="C2C distance (cm)", fraction=0.03, pad=0.01)
     ax.set_aspect("equal")
     ax.set_xlabel("y: distance rolled (m)")
@@ -164,15 +194,27 @@ def plot_pillars(path: Path, comparison: Comparison) -> Path:
     fig, ax = plt.subplots(figsize=(max(6, 0.6 * len(pairs) + 3), 4))
     if pairs:
         err = [1000 * p.error_m for p in pairs]
-        labels = [f"{p.cloud.pillar_a}-{p.cloud.pillar_b}\n{'+y' if p.cloud.normal_xy[1] > 0.5 else '-y' if p.cloud.normal_xy[1] < -0.5 else '+x' if p.cloud.normal_xy[0] > 0 else '-x'} face" for p in pairs]
+        labels = [
+            f"{p.cloud.pillar_a}-{p.cloud.pillar_b}\n{'+y' if p.cloud.normal_xy[1] > 0.5 else '-y' if p.cloud.normal_xy[1] < -0.5 else '+x' if p.cloud.normal_xy[0] > 0 else '-x'} face"
+            for p in pairs
+        ]
         ax.bar(range(len(err)), err, color="tab:purple")
         ax.set_xticks(range(len(err)), labels, fontsize=8)
         s = comparison.pillars.summary
-        ax.axhline(1000 * s.mean_error_m, color="k", lw=1, label=f"mean {1000 * s.mean_error_m:.1f} mm")
+        ax.axhline(
+            1000 * s.mean_error_m, color="k", lw=1, label=f"mean {1000 * s.mean_error_m:.1f} mm"
+        )
         ax.legend(fontsize=8)
         ax.set_title(f"Pillar-to-pillar distance: cloud minus reference (1:{s.ratio_n:.0f})")
     else:
-        ax.text(0.5, 0.5, "no pillar pair found in both clouds", ha="center", va="center", transform=ax.transAxes)
+        ax.text(
+            0.5,
+            0.5,
+            "no pillar pair found in both clouds",
+            ha="center",
+            va="center",
+            transform=ax.transAxes,
+        )
     ax.set_ylabel("error (mm)")
     ax.grid(axis="y", alpha=0.3)
     fig.tight_layout()
@@ -182,7 +224,9 @@ def plot_pillars(path: Path, comparison: Comparison) -> Path:
 def plot_theta(path: Path, series: dict, comparison: ThetaComparison, truth=None) -> Path:
     """theta(t) of each series (and the truth), and below their errors or their difference."""
     plt = _plt()
-    fig, (ax, ax2) = plt.subplots(2, 1, figsize=(11, 7), sharex=True, gridspec_kw={"height_ratios": [2, 1]})
+    fig, (ax, ax2) = plt.subplots(
+        2, 1, figsize=(11, 7), sharex=True, gridspec_kw={"height_ratios": [2, 1]}
+    )
     if truth is not None:
         ax.plot(truth.t_s, truth.theta_rad, color="0.5", lw=3, label="truth")
     for name, s in series.items():
@@ -197,8 +241,12 @@ def plot_theta(path: Path, series: dict, comparison: ThetaComparison, truth=None
     elif len(series) >= 2:
         a, b = (series[n] for n in comparison.names[:2])
         inside = (a.t_s >= b.t_s[0]) & (a.t_s <= b.t_s[-1])
-        ax2.plot(a.t_s[inside], 1e3 * (np.interp(a.t_s[inside], b.t_s, b.theta_rad) - a.theta_rad[inside]), lw=1,
-                 label=f"{comparison.names[1]} - {comparison.names[0]}")
+        ax2.plot(
+            a.t_s[inside],
+            1e3 * (np.interp(a.t_s[inside], b.t_s, b.theta_rad) - a.theta_rad[inside]),
+            lw=1,
+            label=f"{comparison.names[1]} - {comparison.names[0]}",
+        )
         ax2.set_ylabel("difference (mrad)")
     ax2.set_xlabel("t (s)")
     ax2.legend(fontsize=8)
@@ -207,12 +255,16 @@ def plot_theta(path: Path, series: dict, comparison: ThetaComparison, truth=None
     return _save(fig, path)
 
 
-def plot_trajectories(path: Path, trajectories: dict, comparison: TrajectoryComparison, truth=None) -> Path:
+def plot_trajectories(
+    path: Path, trajectories: dict, comparison: TrajectoryComparison, truth=None
+) -> Path:
     """Paths from above (x against y) and, with a truth, APE over time."""
     plt = _plt()
     fig, (ax, ax2) = plt.subplots(2, 1, figsize=(11, 7), gridspec_kw={"height_ratios": [1, 1]})
     if truth is not None:
-        ax.plot(truth.positions_xyz[:, 1], truth.positions_xyz[:, 0], color="0.5", lw=3, label="truth")
+        ax.plot(
+            truth.positions_xyz[:, 1], truth.positions_xyz[:, 0], color="0.5", lw=3, label="truth"
+        )
     for name, t in trajectories.items():
         ax.plot(t.positions_xyz[:, 1], t.positions_xyz[:, 0], lw=1, label=name)
     ax.set_xlabel("y (m)")
@@ -222,7 +274,9 @@ def plot_trajectories(path: Path, trajectories: dict, comparison: TrajectoryComp
     ax.set_title("Sensor positions from above")
     if comparison.errors:
         for name, e in comparison.errors.items():
-            ax2.plot(e.t_s, 100 * e.ape_series_m, lw=1, label=f"{name}: RMSE {100 * e.ape_m.rmse:.1f} cm")
+            ax2.plot(
+                e.t_s, 100 * e.ape_series_m, lw=1, label=f"{name}: RMSE {100 * e.ape_m.rmse:.1f} cm"
+            )
         ax2.set_ylabel("APE (cm)")
         ax2.set_title("Absolute position error (translation, no alignment)")
     else:
@@ -236,7 +290,11 @@ def plot_trajectories(path: Path, trajectories: dict, comparison: TrajectoryComp
     return _save(fig, path)
 
 
-_AMBIGUITY_LABELS = {"mirror": "mirror", "rest with no floor": "no floor", "start held": "theta(0)=0"}
+_AMBIGUITY_LABELS = {
+    "mirror": "mirror",
+    "rest with no floor": "no floor",
+    "start held": "theta(0)=0",
+}
 
 
 def plot_refine(path: Path, theta, paper_theta, report: dict) -> Path:
@@ -246,7 +304,9 @@ def plot_refine(path: Path, theta, paper_theta, report: dict) -> Path:
     (report.json's start.ambiguous: a rest at a vertical with a mirror branch, a rest with no
     floor in view) drawn as bars with the spread of theta they leave open."""
     plt = _plt()
-    fig, (ax, ax2) = plt.subplots(2, 1, figsize=(11, 6.5), sharex=True, gridspec_kw={"height_ratios": [3, 2]})
+    fig, (ax, ax2) = plt.subplots(
+        2, 1, figsize=(11, 6.5), sharex=True, gridspec_kw={"height_ratios": [3, 2]}
+    )
     ref = report["refine"]
     series = [("refined", theta, dict(color="C0", lw=1.0))]
     if paper_theta is not None:  # the paper's estimate can fail where refine does not
@@ -257,25 +317,53 @@ def plot_refine(path: Path, theta, paper_theta, report: dict) -> Path:
     for t in ref.get("jerk_event_times_s", []):
         ax.axvline(t, color="C3", lw=0.6, alpha=0.5)
     ax.set_ylabel("d theta / dt (rad/s)")
-    ax.set_title(f"{report['capture']['source']}: {ref['turns']:.1f} turns; red lines: pushes / knocks "
-                 f"({ref['jerk_events']})", fontsize=9)
+    ax.set_title(
+        f"{report['capture']['source']}: {ref['turns']:.1f} turns; red lines: pushes / knocks "
+        f"({ref['jerk_events']})",
+        fontsize=9,
+    )
     ax.legend(fontsize=8, loc="upper right")
     ax.grid(alpha=0.3)
     if theta.sigma_rad is not None:
-        ax2.semilogy(theta.t_s, 1e3 * np.maximum(theta.sigma_rad, 1e-6), color="C0", lw=0.8, label="theta sigma")
+        ax2.semilogy(
+            theta.t_s,
+            1e3 * np.maximum(theta.sigma_rad, 1e-6),
+            color="C0",
+            lw=0.8,
+            label="theta sigma",
+        )
     ax2.axhline(1e3 * ref["weak_sigma_rad"], color="C3", ls="--", lw=0.8, label="weak above")
     for i, (a, b) in enumerate(ref["no_floor_intervals_s"]):
         ax2.axvspan(a, b, color="0.8", lw=0, label="no floor in view" if i == 0 else None)
     for i, (a, b) in enumerate(ref["weak_intervals_s"]):
         ax2.axvspan(a, b, color="C3", alpha=0.15, lw=0, label="weak" if i == 0 else None)
-    ambiguous = report.get("start", {}).get("ambiguous", []) if isinstance(report.get("start"), dict) else []
+    ambiguous = (
+        report.get("start", {}).get("ambiguous", [])
+        if isinstance(report.get("start"), dict)
+        else []
+    )
     for i, amb in enumerate(ambiguous):
         (a, b), spread = amb["t_s"], max(amb["spread_mrad"], 1e-3)
-        ax2.plot([a, b], [spread, spread], color="C1", lw=3, solid_capstyle="butt",
-                 label="ambiguous: theta open by (mrad)" if i == 0 else None)
-        label = next((v for k, v in _AMBIGUITY_LABELS.items() if amb["kind"].startswith(k)), amb["kind"])
-        ax2.annotate(label, (0.5 * (a + b), spread),
-                     textcoords="offset points", xytext=(0, 4), ha="center", fontsize=7, color="C1")
+        ax2.plot(
+            [a, b],
+            [spread, spread],
+            color="C1",
+            lw=3,
+            solid_capstyle="butt",
+            label="ambiguous: theta open by (mrad)" if i == 0 else None,
+        )
+        label = next(
+            (v for k, v in _AMBIGUITY_LABELS.items() if amb["kind"].startswith(k)), amb["kind"]
+        )
+        ax2.annotate(
+            label,
+            (0.5 * (a + b), spread),
+            textcoords="offset points",
+            xytext=(0, 4),
+            ha="center",
+            fontsize=7,
+            color="C1",
+        )
     ax2.set_ylabel("sigma (mrad)")
     ax2.set_xlabel("t (s)")
     ax2.legend(fontsize=8, loc="upper right")
@@ -294,12 +382,19 @@ def plot_slope_heading(path: Path, result) -> Path:
     lo, hi = result.seen_range_m()
     s = result.states.knots_m
     inside = (s >= lo) & (s <= hi)
-    panels = (("pitch", 1e3, "pitch (mrad)"), ("roll", 1e3, "roll (mrad)"), ("heading", 1e3, "heading (mrad)"),
-              ("lateral", 1e2, "lateral drift (cm)"), ("elevation", 1e2, "elevation (cm)"))
+    panels = (
+        ("pitch", 1e3, "pitch (mrad)"),
+        ("roll", 1e3, "roll (mrad)"),
+        ("heading", 1e3, "heading (mrad)"),
+        ("lateral", 1e2, "lateral drift (cm)"),
+        ("elevation", 1e2, "elevation (cm)"),
+    )
     for ax, (name, scale, label) in zip(axes.flat, panels):
         v = scale * result.state(name)[inside]
         sig = scale * result.state_sigma(name)[inside]
-        ax.fill_between(s[inside], v - 2 * sig, v + 2 * sig, color="C0", alpha=0.2, lw=0, label="2 sigma")
+        ax.fill_between(
+            s[inside], v - 2 * sig, v + 2 * sig, color="C0", alpha=0.2, lw=0, label="2 sigma"
+        )
         ax.plot(s[inside], v, color="C0", lw=1.0, label=name)
         ax.set_ylabel(label)
         ax.grid(alpha=0.3)
@@ -314,7 +409,9 @@ def plot_slope_heading(path: Path, result) -> Path:
         width = 0.8 / max(len(sources), 1)
         for i, src in enumerate(sources):
             vals = [min(float(contrib[src].get(n, np.nan)), 1e3) for n in names]
-            ax.bar(np.arange(len(names)) + (i - (len(sources) - 1) / 2) * width, vals, width, label=src)
+            ax.bar(
+                np.arange(len(names)) + (i - (len(sources) - 1) / 2) * width, vals, width, label=src
+            )
         ax.axhline(1.0, color="0.3", lw=0.8)
         ax.set_yscale("log")
         from matplotlib.ticker import ScalarFormatter
@@ -328,8 +425,11 @@ def plot_slope_heading(path: Path, result) -> Path:
     else:
         ax.set_axis_off()
     levels = ", ".join(f"{h:.2f} m" for h in result.levels_m) or "none"
-    fig.suptitle(f"slope-heading model: {hi - lo:.1f} m rolled, {result.status} after {result.iterations} "
-                 f"iterations; horizontal levels {levels}", fontsize=10)
+    fig.suptitle(
+        f"slope-heading model: {hi - lo:.1f} m rolled, {result.status} after {result.iterations} "
+        f"iterations; horizontal levels {levels}",
+        fontsize=10,
+    )
     fig.tight_layout()
     return _save(fig, path)
 

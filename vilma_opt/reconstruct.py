@@ -44,7 +44,9 @@ class Placement(Protocol):
 
     def trajectory(self) -> Trajectory: ...  # the sensor poses T_world_sensor at theta's instants
 
-    def extra_outputs(self) -> dict[str, Callable[[Path], None]]: ...  # file name -> writer, the model's own files
+    def extra_outputs(
+        self,
+    ) -> dict[str, Callable[[Path], None]]: ...  # file name -> writer, the model's own files
 
     def report_sections(self) -> dict[str, Any]: ...  # the model's own sections of report.json
 
@@ -80,8 +82,13 @@ def place(
 ) -> Cloud:
     """Every valid beam of ``capture`` (or of one chunk of a longer capture whose first profile
     has index ``first_profile``) in the world frame under ``placement``."""
-    return place_beams(capture, placement.place_fn(capture), first_profile=first_profile,
-                       chunk_profiles=chunk_profiles, progress=progress)
+    return place_beams(
+        capture,
+        placement.place_fn(capture),
+        first_profile=first_profile,
+        chunk_profiles=chunk_profiles,
+        progress=progress,
+    )
 
 
 def sensor_position_yz(
@@ -129,7 +136,12 @@ def reconstruct(
     The cloud carries each point's own time, intensity, profile index (row of the capture) and
     beam index (column). Profiles are processed in chunks so memory stays bounded.
     """
-    return place_beams(capture, _eq8(capture, theta, device, mode), chunk_profiles=chunk_profiles, progress=progress)
+    return place_beams(
+        capture,
+        _eq8(capture, theta, device, mode),
+        chunk_profiles=chunk_profiles,
+        progress=progress,
+    )
 
 
 def reconstruct_chunk(
@@ -168,19 +180,23 @@ def place_beams(
         r = capture.range_m[a:b][valid]
         angle = capture.angle_rad[a:b][valid]
         t = capture.profile_t_s[a:b][rows] + capture.point_dt_s[a:b][valid].astype(np.float64)
-        parts.append(Cloud(
-            points_xyz=place(r * np.sin(angle), r * np.cos(angle), t, rows + a),
-            t_s=t,
-            intensity=capture.intensity[a:b][valid],
-            profile_index=rows.astype(np.int64) + a + first_profile,
-            beam_index=cols.astype(np.int32),
-        ))
+        parts.append(
+            Cloud(
+                points_xyz=place(r * np.sin(angle), r * np.cos(angle), t, rows + a),
+                t_s=t,
+                intensity=capture.intensity[a:b][valid],
+                profile_index=rows.astype(np.int64) + a + first_profile,
+                beam_index=cols.astype(np.int32),
+            )
+        )
         if progress:
             progress(b, n)
     return parts[0] if len(parts) == 1 else Cloud.concatenate(parts)
 
 
-def _eq8(capture: Capture, theta: ThetaSeries, device: DeviceConfig, mode: ReconstructMode) -> PlaceFn:
+def _eq8(
+    capture: Capture, theta: ThetaSeries, device: DeviceConfig, mode: ReconstructMode
+) -> PlaceFn:
     """Eq. 8 with theta per point (at each beam's time) or per profile (at its zenith beam)."""
     if ReconstructMode(mode) is ReconstructMode.PER_POINT:
         return lambda x, z, t, rows: sensor_to_world(x, z, theta.interpolate(t), device)

@@ -7,7 +7,9 @@ import numpy as np
 from .model import Capture, CaptureSource, Cloud, as_source, iter_chunks
 
 
-def describe_capture(capture: Capture | CaptureSource, chunk_profiles: int = 2048) -> list[tuple[str, str]]:
+def describe_capture(
+    capture: Capture | CaptureSource, chunk_profiles: int = 2048
+) -> list[tuple[str, str]]:
     """Rows describing a capture, read chunk by chunk (a source of any length)."""
     src = as_source(capture)
     lo, hi, n_valid, last_dt = np.inf, -np.inf, 0, 0.0
@@ -51,5 +53,8 @@ def describe_cloud(cloud: Cloud) -> list[tuple[str, str]]:
             "intensity",
             f"{finite_i.min():.4g} .. {finite_i.max():.4g}" if finite_i.size else "none",
         ),
-        ("source profiles", f"{int(cloud.profile_index.max()) + 1:,}" if has_profiles else "unknown"),
+        (
+            "source profiles",
+            f"{int(cloud.profile_index.max()) + 1:,}" if has_profiles else "unknown",
+        ),
     ]

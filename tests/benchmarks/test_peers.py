@@ -29,7 +29,9 @@ PEER_FUNCTIONS = [
     pytest.param(
         peers.l1_trend_filter,
         id="l1_trend_filter",
-        marks=pytest.mark.skipif(not HAVE_TRENDFILTER, reason="needs the bench extra (trendfilter)"),
+        marks=pytest.mark.skipif(
+            not HAVE_TRENDFILTER, reason="needs the bench extra (trendfilter)"
+        ),
     ),
 ]
 

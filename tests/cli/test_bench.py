@@ -32,7 +32,9 @@ def test_bench_passes_its_options_to_the_runner(tmp_path):
 
 
 def test_bench_without_a_checkout_says_so(monkeypatch, tmp_path):
-    monkeypatch.setattr("vilma_opt.__file__", str(tmp_path / "site-packages" / "vilma_opt" / "__init__.py"))
+    monkeypatch.setattr(
+        "vilma_opt.__file__", str(tmp_path / "site-packages" / "vilma_opt" / "__init__.py")
+    )
     result = runner.invoke(app, ["bench", "--quick"])
     assert result.exit_code == 2
     assert "needs a source checkout" in result.output

@@ -49,12 +49,17 @@ def test_convert_cloud_and_capture(tmp_path, cloud, grid_capture):
     write_capture(tmp_path / "a.npz", grid_capture)
     result = runner.invoke(app, ["convert", str(tmp_path / "a.npz"), str(tmp_path / "b.npz")])
     assert result.exit_code == 0, result.output
-    np.testing.assert_array_equal(read_capture(tmp_path / "b.npz").profile_t_s, grid_capture.profile_t_s)
+    np.testing.assert_array_equal(
+        read_capture(tmp_path / "b.npz").profile_t_s, grid_capture.profile_t_s
+    )
 
 
 def _run(*args: str) -> subprocess.CompletedProcess:
     return subprocess.run(
-        [sys.executable, "-m", "vilma_opt.cli.main", *args], capture_output=True, text=True, timeout=120
+        [sys.executable, "-m", "vilma_opt.cli.main", *args],
+        capture_output=True,
+        text=True,
+        timeout=120,
     )
 
 

@@ -20,8 +20,12 @@ runner = CliRunner()
 DEVICE = small_device(601)
 # The analytic device's R2 (the geometric value), so the paper's estimate is set up as the
 # paper sets it up; everything else is the shipped config.
-SETS = ["--set", f"device.upright_down_channel_distance_m={DEVICE.upright_down_channel_distance_m}",
-        "--set", "device.beams_per_profile=601"]
+SETS = [
+    "--set",
+    f"device.upright_down_channel_distance_m={DEVICE.upright_down_channel_distance_m}",
+    "--set",
+    "device.beams_per_profile=601",
+]
 
 
 @pytest.fixture(scope="module")
@@ -38,8 +42,16 @@ def test_refine_runs_end_to_end_on_every_format(tmp_path, rolling, name):
     result = runner.invoke(app, ["refine", str(path), "--out", str(out), *SETS])
     assert result.exit_code == 0, result.output
     names = {p.name for p in out.iterdir()}
-    assert {"theta.csv", "theta_paper.csv", "theta_sigma.csv", "trajectory.tum", "cloud.laz",
-            "cloud.ply", "report.json", "config.toml"} <= names
+    assert {
+        "theta.csv",
+        "theta_paper.csv",
+        "theta_sigma.csv",
+        "trajectory.tum",
+        "cloud.laz",
+        "cloud.ply",
+        "report.json",
+        "config.toml",
+    } <= names
     assert not any(n.startswith(".") for n in names)  # no staging left behind
     theta = read_theta(out / "theta.csv")
     e = theta.theta_rad - rolling.truth_at(theta.t_s)
@@ -59,14 +71,23 @@ def _floorless(capture: Capture) -> Capture:
     x, z = capture.points_sensor_xz()
     keep = capture.valid & ~(np.abs(x) < 0.9)  # only the far side walls remain
     return Capture(
-        profile_t_s=capture.profile_t_s, angle_rad=capture.angle_rad, range_m=capture.range_m,
-        intensity=capture.intensity, valid=keep, point_dt_s=capture.point_dt_s, source="x",
+        profile_t_s=capture.profile_t_s,
+        angle_rad=capture.angle_rad,
+        range_m=capture.range_m,
+        intensity=capture.intensity,
+        valid=keep,
+        point_dt_s=capture.point_dt_s,
+        source="x",
     )
 
 
 def _cli(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "vilma_opt.cli.main", *args],
-                          capture_output=True, text=True, timeout=300)
+    return subprocess.run(
+        [sys.executable, "-m", "vilma_opt.cli.main", *args],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
 
 
 def test_capture_without_floor_is_one_line_error_and_no_outputs(tmp_path, rolling):

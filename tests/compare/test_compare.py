@@ -84,7 +84,12 @@ def test_align_first_metres_uses_only_that_window(cloud_xyz, reference_xyz):
 
 def test_align_first_metres_without_points_says_how_to_fix(cloud_xyz, reference_xyz):
     with pytest.raises(DataError, match="raise compare.align_first_m or set it to 0"):
-        register(cloud_xyz + [0, 100.0, 0], reference_xyz, CompareConfig(align_first_m=1.0), initial=T_TRUE)
+        register(
+            cloud_xyz + [0, 100.0, 0],
+            reference_xyz,
+            CompareConfig(align_first_m=1.0),
+            initial=T_TRUE,
+        )
 
 
 def test_cloud_to_cloud_agrees_with_brute_force(cloud_xyz, reference_xyz):
@@ -128,10 +133,15 @@ def test_m3c2_turned_off_says_so(cloud_xyz):
 
 def test_reference_pillar_spacing_is_781(reference_xyz):
     """The paper's measure in the reference alone (moved upright by its known transform)."""
-    feats = detect_vertical_features(apply_transform(invert(T_TRUE), reference_xyz), CompareConfig())
+    feats = detect_vertical_features(
+        apply_transform(invert(T_TRUE), reference_xyz), CompareConfig()
+    )
     assert len(feats.pillars) == len(scene.pillar_centres())
     for p in feats.pillars:
-        assert min(np.hypot(p.centre_xy[0] - x, p.centre_xy[1] - y) for x, y in scene.pillar_centres()) < 0.01
+        assert (
+            min(np.hypot(p.centre_xy[0] - x, p.centre_xy[1] - y) for x, y in scene.pillar_centres())
+            < 0.01
+        )
         assert p.size_m == pytest.approx((0.6, 0.6), abs=0.01)
     spacings = consecutive_spacings(feats, CompareConfig())
     assert len(spacings) >= 2 * (scene.N_PILLARS - 1) * 2  # two rows, +y and -y faces
@@ -141,7 +151,9 @@ def test_reference_pillar_spacing_is_781(reference_xyz):
 def test_tilted_pillars_show_their_tilt():
     """Faces of pillars sheared by 1 deg (top towards +y): -1 deg on +y faces, +1 deg on -y."""
     feats = detect_vertical_features(scene.carpark(seed=5, pillar_tilt_deg=1.0), CompareConfig())
-    tilts = {(round(f.normal_xy[0]), round(f.normal_xy[1])): [] for p in feats.pillars for f in p.faces}
+    tilts = {
+        (round(f.normal_xy[0]), round(f.normal_xy[1])): [] for p in feats.pillars for f in p.faces
+    }
     for p in feats.pillars:
         for f in p.faces:
             tilts[(round(f.normal_xy[0]), round(f.normal_xy[1]))].append(f.tilt_deg)
@@ -168,10 +180,16 @@ def test_drift_recovers_injected_heading_drift():
     assert seen.sum() >= 0.5 * ok.sum()
     assert_allclose(prof.dy_m[seen], (ey - prof.y_m[ok])[seen[ok]], atol=0.01)
     assert_allclose(prof.dz_m[ok], 0.0, atol=0.003)
-    assert_allclose(np.radians(prof.heading_deg[ok]), k * np.clip(prof.y_m[ok] - y0, 0, None), atol=0.002)
+    assert_allclose(
+        np.radians(prof.heading_deg[ok]), k * np.clip(prof.y_m[ok] - y0, 0, None), atol=0.002
+    )
     y_all = prof.y_m
     ex_all, _ = scene.expected_path(y_all, start_y_m=y0, rate_rad_per_m=k)
-    change = np.max(np.abs(np.interp(y_all + 10.0, y_all, ex_all, right=np.nan) - ex_all)[y_all + 10.0 <= y_all[-1]])
+    change = np.max(
+        np.abs(np.interp(y_all + 10.0, y_all, ex_all, right=np.nan) - ex_all)[
+            y_all + 10.0 <= y_all[-1]
+        ]
+    )
     assert drift.summary.dx_max_change_10m_m == pytest.approx(change, abs=0.01)
 
 
@@ -185,7 +203,9 @@ def test_drift_follows_a_floor_step_in_dz():
 
 
 def test_compare_clouds_end_to_end_and_json(cloud_xyz, reference_xyz):
-    result = compare_clouds(Cloud.from_points(cloud_xyz), Cloud.from_points(reference_xyz), CompareConfig(m3c2=False))
+    result = compare_clouds(
+        Cloud.from_points(cloud_xyz), Cloud.from_points(reference_xyz), CompareConfig(m3c2=False)
+    )
     dt, dr = rigid_difference(result.registration.T_reference_cloud, T_TRUE, cloud_xyz.mean(axis=0))
     assert dt < 0.002 and dr < 0.01
     assert result.distances.overlap.median_m < 0.06  # set by the reference spacing (8 cm)
@@ -202,7 +222,11 @@ def test_compare_clouds_end_to_end_and_json(cloud_xyz, reference_xyz):
 
 def test_too_few_points_is_a_data_error():
     with pytest.raises(DataError, match="too few points to compare"):
-        compare_clouds(Cloud.from_points(np.zeros((10, 3))), Cloud.from_points(np.zeros((10, 3))), CompareConfig())
+        compare_clouds(
+            Cloud.from_points(np.zeros((10, 3))),
+            Cloud.from_points(np.zeros((10, 3))),
+            CompareConfig(),
+        )
 
 
 def test_rotation_angle_is_accurate_near_zero():
@@ -243,7 +267,9 @@ def test_compare_config_rejects_bad_values(override, phrase):
 
 
 def test_open3d_only_by_default():
-    assert CompareConfig().backend.value == "open3d" and not math.isnan(CompareConfig().coarse_voxel_m)
+    assert CompareConfig().backend.value == "open3d" and not math.isnan(
+        CompareConfig().coarse_voxel_m
+    )
 
 
 def test_coarse_alignment_is_not_fooled_by_a_repeating_pillar_grid():

@@ -13,10 +13,15 @@ from vilma_opt.simulate import simulate
 
 
 def _sim(duration_s: float, beams: int, stations: int, step_deg: float):
-    cfg = load_config(None, [
-        f"simulate.duration_s={duration_s}", f"device.beams_per_profile={beams}",
-        f"simulate.tls.stations={stations}", f"simulate.tls.angular_step_deg={step_deg}",
-    ])
+    cfg = load_config(
+        None,
+        [
+            f"simulate.duration_s={duration_s}",
+            f"device.beams_per_profile={beams}",
+            f"simulate.tls.stations={stations}",
+            f"simulate.tls.angular_step_deg={step_deg}",
+        ],
+    )
     return simulate(cfg.simulate, cfg.device)
 
 
@@ -42,8 +47,12 @@ def test_registration_recovers_the_tls_transform(small_sim):
 
 
 def test_tls_pillar_spacing_is_781(small_sim):
-    ref_world = apply_transform(np.linalg.inv(small_sim.T_tls_world), small_sim.tls_reference.points_xyz)
-    spacings = consecutive_spacings(detect_vertical_features(ref_world, CompareConfig()), CompareConfig())
+    ref_world = apply_transform(
+        np.linalg.inv(small_sim.T_tls_world), small_sim.tls_reference.points_xyz
+    )
+    spacings = consecutive_spacings(
+        detect_vertical_features(ref_world, CompareConfig()), CompareConfig()
+    )
     assert spacings
     np.testing.assert_allclose([s.distance_m for s in spacings], 7.81, atol=0.005)
 

@@ -21,7 +21,9 @@ def _wheel_path(t, *, drift=0.0, seed=0):
     """A rolling wheel: 1 m/s along y, turning about x, with an optional lateral drift (m/m^2)."""
     rng = np.random.default_rng(seed)
     y = 1.0 * t
-    pos = np.column_stack([drift * y**2, y, np.full_like(t, 0.25)]) + 0.002 * rng.standard_normal((t.size, 3))
+    pos = np.column_stack([drift * y**2, y, np.full_like(t, 0.25)]) + 0.002 * rng.standard_normal(
+        (t.size, 3)
+    )
     half = 0.5 * (y / 0.25)
     quat = np.column_stack([np.sin(half), np.zeros_like(t), 0.01 * np.sin(t), np.cos(half)])
     quat /= np.linalg.norm(quat, axis=1, keepdims=True)
@@ -58,12 +60,16 @@ def test_matches_evo():
 
     def to_evo(tr):
         wxyz = np.roll(tr.quat_xyzw, 1, axis=1)
-        return PoseTrajectory3D(positions_xyz=tr.positions_xyz, orientations_quat_wxyz=wxyz, timestamps=tr.t_s)
+        return PoseTrajectory3D(
+            positions_xyz=tr.positions_xyz, orientations_quat_wxyz=wxyz, timestamps=tr.t_s
+        )
 
     r, e = sync.associate_trajectories(to_evo(truth), to_evo(est), max_diff=0.01)
     ape = metrics.APE(metrics.PoseRelation.translation_part)
     ape.process_data((r, e))
-    rpe = metrics.RPE(metrics.PoseRelation.translation_part, delta=10.0, delta_unit=metrics.Unit.meters)
+    rpe = metrics.RPE(
+        metrics.PoseRelation.translation_part, delta=10.0, delta_unit=metrics.Unit.meters
+    )
     rpe.process_data((r, e))
     ours = trajectory_errors(truth, est, delta_m=10.0)
     ape_stats, rpe_stats = ape.get_all_statistics(), rpe.get_all_statistics()
@@ -77,7 +83,9 @@ def test_matches_evo():
 def test_poses_are_proper_rotations():
     T = poses_se3(_wheel_path(np.linspace(0, 5, 50)))
     R = T[:, :3, :3]
-    assert_allclose(np.einsum("nij,nkj->nik", R, R), np.broadcast_to(np.eye(3), R.shape), atol=1e-12)
+    assert_allclose(
+        np.einsum("nij,nkj->nik", R, R), np.broadcast_to(np.eye(3), R.shape), atol=1e-12
+    )
 
 
 def test_path_pairs_consecutive_like_evo():

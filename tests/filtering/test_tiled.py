@@ -48,8 +48,10 @@ def corridor():
 def clusters():
     """Three Gaussian clusters and isolated outliers scattered over a 20 m x 20 m x 3 m box."""
     rng = np.random.default_rng(11)
-    parts = [rng.normal(c, s, (4000, 3)) for c, s in (((2, 3, 1), 0.4), ((9, 12, 1.5), 0.8),
-                                                      ((15, 4, 0.5), 0.2))]
+    parts = [
+        rng.normal(c, s, (4000, 3))
+        for c, s in (((2, 3, 1), 0.4), ((9, 12, 1.5), 0.8), ((15, 4, 0.5), 0.2))
+    ]
     parts.append(rng.uniform((0, 0, 0), (20, 20, 3), (300, 3)))
     return _cloud(np.concatenate(parts), rng)
 
@@ -112,7 +114,9 @@ def test_engines_give_the_same_distances_bit_for_bit(clusters, monkeypatch):
     c = knn_distance_stats_kdtree(pts, 50, engine="open3d")
     np.testing.assert_array_equal(a[0], c[0])
     few = knn_distance_stats_kdtree(pts[:60], 50, engine="open3d")  # candidates: all points
-    np.testing.assert_array_equal(few[0], knn_distance_stats_kdtree(pts[:60], 50, engine="scipy")[0])
+    np.testing.assert_array_equal(
+        few[0], knn_distance_stats_kdtree(pts[:60], 50, engine="scipy")[0]
+    )
 
 
 def test_exact_moments_are_exact_and_grouping_free():
@@ -145,8 +149,9 @@ def test_exact_moments_are_exact_and_grouping_free():
     [(100.0, 1), (1.5, 42)],  # one tile; many
 )
 def test_tiled_equals_untiled_on_the_corridor(corridor, engine, tile_m, tiles):
-    res = tiled_statistical_outlier_filter(corridor, engine=engine, tile_m=tile_m,
-                                           chunk_points=7000)
+    res = tiled_statistical_outlier_filter(
+        corridor, engine=engine, tile_m=tile_m, chunk_points=7000
+    )
     _assert_identical(res, _reference(corridor))
     st = res.stats
     assert st.tiles == tiles and st.tiles_split == 0
@@ -223,8 +228,9 @@ def test_uneven_density_needs_the_bigger_search_and_stays_exact(uneven):
 
 def test_over_full_tiles_are_split_and_stay_exact(clusters):
     """tile_points small: tiles split in two (streamed) until each owns at most that many."""
-    res = tiled_statistical_outlier_filter(clusters, tile_m=50.0, tile_points=1500,
-                                           chunk_points=5000, engine="scipy")
+    res = tiled_statistical_outlier_filter(
+        clusters, tile_m=50.0, tile_points=1500, chunk_points=5000, engine="scipy"
+    )
     _assert_identical(res, _reference(clusters))
     st = res.stats
     assert st.tiles_split >= 8 and st.max_tile_points <= 1500
@@ -293,8 +299,9 @@ def test_tiled_equals_untiled_on_a_bigger_capture(engine):
     shuffled = cloud.select(np.random.default_rng(1).permutation(len(cloud)))
     back = np.argsort(np.random.default_rng(1).permutation(len(cloud)))
     for tile_m, tile_points in ((3.0, None), (0.5, None), (20.0, 10_000)):
-        res = tiled_statistical_outlier_filter(shuffled, engine=engine, tile_m=tile_m,
-                                               tile_points=tile_points, chunk_points=20_000)
+        res = tiled_statistical_outlier_filter(
+            shuffled, engine=engine, tile_m=tile_m, tile_points=tile_points, chunk_points=20_000
+        )
         np.testing.assert_array_equal(res.keep[back], ref.keep)
         np.testing.assert_array_equal(res.mean_distance_m[back], ref.mean_distance_m)
         assert res.threshold_m == ref.threshold_m

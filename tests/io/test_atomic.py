@@ -32,8 +32,12 @@ from vilma_opt.testing.analytic import Motion, analytic_capture, small_device
 pytestmark = pytest.mark.skipif(sys.platform == "win32", reason="POSIX signals and fork")
 
 DEVICE = small_device(601)
-SETS = ["--set", f"device.upright_down_channel_distance_m={DEVICE.upright_down_channel_distance_m}",
-        "--set", "device.beams_per_profile=601"]
+SETS = [
+    "--set",
+    f"device.upright_down_channel_distance_m={DEVICE.upright_down_channel_distance_m}",
+    "--set",
+    "device.beams_per_profile=601",
+]
 REFINE_FILES = {"theta.csv", "report.json", "config.toml", "cloud.ply"}  # at least these
 ONE_LINE = "vilma-opt: interrupted; no output was published"
 MOTION = Motion(knots=((0.0, 2 * math.pi * 0.9), (3.0, 2 * math.pi * 0.7)), mass_wobble=0.15)
@@ -60,7 +64,10 @@ def _start(*args: str, pause_publish_s: float | None = None, **env: str) -> subp
         command = [sys.executable, str(SLOW_PUBLISH), str(pause_publish_s), *args]
     return subprocess.Popen(
         command,
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_env(**env),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=_env(**env),
         # A test runner may ignore SIGINT (jobs started with &); the CLI respects an inherited
         # "ignore", so give the child the default disposition.
         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),  # noqa: PLW1509 - no threads here
@@ -119,8 +126,11 @@ def _hidden(out: Path) -> list[str]:
 
 def _visible(out: Path) -> dict[str, str]:
     """{name: sha256} of the folder's non-hidden files."""
-    return {p.name: hashlib.sha256(p.read_bytes()).hexdigest()
-            for p in sorted(out.iterdir()) if not p.name.startswith(".") and p.is_file()}
+    return {
+        p.name: hashlib.sha256(p.read_bytes()).hexdigest()
+        for p in sorted(out.iterdir())
+        if not p.name.startswith(".") and p.is_file()
+    }
 
 
 def _is_timing(key: str) -> bool:
@@ -140,7 +150,8 @@ def _assert_same_run(out: Path, reference: Path) -> None:
     """theta.csv bytes equal, report.json equal but for timings, the same file set."""
     assert (out / "theta.csv").read_bytes() == (reference / "theta.csv").read_bytes()
     assert _without_timings(json.loads((out / "report.json").read_text())) == _without_timings(
-        json.loads((reference / "report.json").read_text()))
+        json.loads((reference / "report.json").read_text())
+    )
     assert set(_visible(out)) == set(_visible(reference))
 
 
@@ -160,7 +171,10 @@ def captures(tmp_path_factory) -> dict[str, Path]:
     for name, seed in (("x", 8), ("y", 9)):
         (d / name).mkdir()
         paths[name] = d / name / "capture.npz"
-        write_capture(paths[name], analytic_capture(MOTION, 3.0, device=DEVICE, noise_m=0.002, seed=seed).capture)
+        write_capture(
+            paths[name],
+            analytic_capture(MOTION, 3.0, device=DEVICE, noise_m=0.002, seed=seed).capture,
+        )
     return paths
 
 
@@ -189,7 +203,11 @@ def test_sigkill_early_and_mid_run_keeps_previous_output(tmp_path, captures, bas
     assert _visible(out) == before and _hidden(out) == [first.name]
     # Mid-run: half a second into the next run (which has removed the dead run's folder).
     proc = _refine(captures["y"], out)
-    _wait_for(lambda: not first.exists() and _owned_stagings(out) == 1, proc, what="the next staging folder")
+    _wait_for(
+        lambda: not first.exists() and _owned_stagings(out) == 1,
+        proc,
+        what="the next staging folder",
+    )
     time.sleep(0.5)
     assert _kill(proc)[0] == -signal.SIGKILL
     assert _visible(out) == before  # the earlier complete output, untouched
@@ -198,12 +216,17 @@ def test_sigkill_early_and_mid_run_keeps_previous_output(tmp_path, captures, bas
     # (The re-run after a kill: test_sigkill_while_publishing_never_looks_complete.)
 
 
-def test_sigkill_while_publishing_never_looks_complete_and_rerun_restarts(tmp_path, captures, baseline):
+def test_sigkill_while_publishing_never_looks_complete_and_rerun_restarts(
+    tmp_path, captures, baseline
+):
     out = _copy(baseline, tmp_path / "out")
     old = _inodes(out)
     proc = _refine(captures["y"], out, pause_publish_s=0.3)
-    _wait_for(lambda: any(_inodes(out).get(n) not in (None, i) for n, i in old.items()), proc,
-              what="the first rename")
+    _wait_for(
+        lambda: any(_inodes(out).get(n) not in (None, i) for n, i in old.items()),
+        proc,
+        what="the first rename",
+    )
     _kill(proc)
     # Killed between two renames: some files new, the others old, and no report.json, so the
     # folder does not look complete.
@@ -211,7 +234,10 @@ def test_sigkill_while_publishing_never_looks_complete_and_rerun_restarts(tmp_pa
     assert "report.json" not in new
     renamed = {n for n in new if new[n] != old[n]}
     assert renamed and set(new) - renamed  # a mix ...
-    assert all((out / n).read_bytes() != (baseline / n).read_bytes() for n in renamed & {"theta.csv", "cloud.ply"})
+    assert all(
+        (out / n).read_bytes() != (baseline / n).read_bytes()
+        for n in renamed & {"theta.csv", "cloud.ply"}
+    )
     assert set(new) == set(old) - {"report.json"}  # ... without its marker
     assert [p.name for p in _staging(out)] == _hidden(out) and len(_hidden(out)) == 1
 
@@ -247,7 +273,9 @@ def test_sigterm_while_publishing_completes_the_set_then_exits_143(tmp_path, cap
     rc, _, stderr = _kill(proc, signal.SIGTERM)
     # The signal is held back during the renames: the new set is complete, then the run stops.
     assert rc == 143
-    assert stderr.splitlines() == ["vilma-opt: interrupted; outputs published before the signal are complete"]
+    assert stderr.splitlines() == [
+        "vilma-opt: interrupted; outputs published before the signal are complete"
+    ]
     assert set(_visible(out)) == set(_visible(baseline)) and _hidden(out) == []
     assert all(p.stat().st_ino != inodes[p.name] for p in out.iterdir())  # every file is new
     assert (out / "theta.csv").read_bytes() != (baseline / "theta.csv").read_bytes()
@@ -322,17 +350,31 @@ def test_two_concurrent_runs_in_one_folder_publish_one_consistent_set(tmp_path, 
         rc, _, stderr = _finish(proc)
         assert rc == 0, stderr  # neither removed the other's staging folder
     assert _hidden(out) == [] and set(_visible(out)) == set(_visible(baseline))
-    same = [(out / n).read_bytes() == (baseline / n).read_bytes() for n in ("theta.csv", "cloud.ply")]
-    report_same = _without_timings(json.loads((out / "report.json").read_text())) == _without_timings(
-        json.loads((baseline / "report.json").read_text()))
+    same = [
+        (out / n).read_bytes() == (baseline / n).read_bytes() for n in ("theta.csv", "cloud.ply")
+    ]
+    report_same = _without_timings(
+        json.loads((out / "report.json").read_text())
+    ) == _without_timings(json.loads((baseline / "report.json").read_text()))
     assert same in ([True, True], [False, False]) and report_same == same[0]  # all X's or all Y's
 
 
 # ------------------------------------------------------------------------------------ simulate
 
 
-SIMULATE = ["simulate", "--duration", "3", "--beams", "601", "--capture-format", "npz",
-            "--set", "simulate.tls.stations=2", "--set", "simulate.tls.angular_step_deg=1.0"]
+SIMULATE = [
+    "simulate",
+    "--duration",
+    "3",
+    "--beams",
+    "601",
+    "--capture-format",
+    "npz",
+    "--set",
+    "simulate.tls.stations=2",
+    "--set",
+    "simulate.tls.angular_step_deg=1.0",
+]
 
 
 def test_simulate_killed_mid_run_leaves_only_staging_and_reruns_cleanly(tmp_path):
@@ -341,7 +383,9 @@ def test_simulate_killed_mid_run_leaves_only_staging_and_reruns_cleanly(tmp_path
     _wait_for(lambda: out.exists() and _staging(out), proc, what="the staging folder")
     time.sleep(0.05)  # writing the files
     _kill(proc)
-    assert _visible(out) == {} and len(_staging(out)) == 1 and _hidden(out) == [_staging(out)[0].name]
+    assert (
+        _visible(out) == {} and len(_staging(out)) == 1 and _hidden(out) == [_staging(out)[0].name]
+    )
 
     rc, _, stderr = _finish(_start(*SIMULATE, "--out", str(out)))
     assert rc == 0, stderr
@@ -394,21 +438,35 @@ def test_publishing_removes_the_old_marker_first_and_writes_the_new_one_last(tmp
     assert not (out / "report.json").exists()  # a torn publish does not look complete
     assert _hidden(out) == []
     events.clear()
-    monkeypatch.setattr(atomic.os, "replace", lambda s, d: (
-        Path(d).name.startswith(".") or events.append(f"replace {Path(d).name}"), real_replace(s, d)))
+    monkeypatch.setattr(
+        atomic.os,
+        "replace",
+        lambda s, d: (
+            Path(d).name.startswith(".") or events.append(f"replace {Path(d).name}"),
+            real_replace(s, d),
+        ),
+    )
     with StagedOutputDir(out) as stage:
         for name in ("a.csv", "report.json", "z.txt"):
             stage.path(name).write_text("new\n")
     assert events == ["unlink report.json", "replace a.csv", "replace z.txt", "replace report.json"]
-    assert {p.name: p.read_text() for p in out.iterdir()} == dict.fromkeys(["a.csv", "report.json", "z.txt"], "new\n")
+    assert {p.name: p.read_text() for p in out.iterdir()} == dict.fromkeys(
+        ["a.csv", "report.json", "z.txt"], "new\n"
+    )
 
 
-@pytest.mark.parametrize(("names", "marker"), [
-    (["theta.csv", "report.json", "config.toml"], "report.json"),
-    (["capture.npz", "tls_transform.json", "config.toml", "simulation.json"], "simulation.json"),
-    (["metrics.json", "report.md", "config.toml"], "metrics.json"),
-    (["capture.npz", "truth_theta.csv"], "truth_theta.csv"),
-])
+@pytest.mark.parametrize(
+    ("names", "marker"),
+    [
+        (["theta.csv", "report.json", "config.toml"], "report.json"),
+        (
+            ["capture.npz", "tls_transform.json", "config.toml", "simulation.json"],
+            "simulation.json",
+        ),
+        (["metrics.json", "report.md", "config.toml"], "metrics.json"),
+        (["capture.npz", "truth_theta.csv"], "truth_theta.csv"),
+    ],
+)
 def test_the_marker_is_the_sets_report(tmp_path, names, marker):
     with StagedOutputDir(tmp_path) as stage:
         for name in names:
@@ -432,18 +490,26 @@ def _owned(out: Path, **changes) -> Path:
 def test_stale_rules(tmp_path):
     out = tmp_path
     week = atomic.STALE_AFTER_S + 60
-    dead_pid = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"],
-                              capture_output=True, text=True, check=True).stdout.strip()
+    dead_pid = subprocess.run(
+        [sys.executable, "-c", "import os; print(os.getpid())"],
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout.strip()
     keep = {
         "live": _owned(out),  # this process
         "other host, recent": _owned(out, host="elsewhere", pid=1),
-        "unreadable owner, just created": Path(atomic.tempfile.mkdtemp(prefix=".staging-", dir=out)),
+        "unreadable owner, just created": Path(
+            atomic.tempfile.mkdtemp(prefix=".staging-", dir=out)
+        ),
     }
     gone = {
         "dead pid": _owned(out, pid=int(dead_pid)),
         "pid reused": _owned(out, process_start=12345),
         "rebooted": _owned(out, boot_id="another-boot"),
-        "other host, a week old": _owned(out, host="elsewhere", pid=1, created_unix=time.time() - week),
+        "other host, a week old": _owned(
+            out, host="elsewhere", pid=1, created_unix=time.time() - week
+        ),
         "no owner, an hour old": Path(atomic.tempfile.mkdtemp(prefix=".staging-", dir=out)),
     }
     if read_owner(keep["live"])["process_start"] is None:
@@ -452,8 +518,17 @@ def test_stale_rules(tmp_path):
         gone.pop("rebooted")
     _age(gone["no owner, an hour old"], atomic.ORPHAN_AFTER_S + 60)
     tag = atomic.machine_tag()
-    partial_keep = [f".a.{os.getpid()}-{tag}-abcdef.partial.csv", ".b.1-00000000-abcdef.partial.laz", ".notes", "c.partial"]
-    partial_gone = [f".d.{dead_pid}-{tag}-abcdef.partial.csv", ".e.1-00000000-abcdef.partial.ply", ".f.0123abcd.partial.csv"]
+    partial_keep = [
+        f".a.{os.getpid()}-{tag}-abcdef.partial.csv",
+        ".b.1-00000000-abcdef.partial.laz",
+        ".notes",
+        "c.partial",
+    ]
+    partial_gone = [
+        f".d.{dead_pid}-{tag}-abcdef.partial.csv",
+        ".e.1-00000000-abcdef.partial.ply",
+        ".f.0123abcd.partial.csv",
+    ]
     for name in partial_keep + partial_gone:
         (out / name).write_text("x")
     _age(out / ".e.1-00000000-abcdef.partial.ply", week)

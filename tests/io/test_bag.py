@@ -170,10 +170,13 @@ def test_round_trip_property(n_profiles, n_beams, seed, rotation, suffix):
 # --- reading conventions, on bags written by rosbags directly -------------------------------
 
 
-@pytest.mark.parametrize("rotation, beam_angle", [
-    (TOWARD_MINUS_X, lambda phi: -phi),
-    (LASER_X_DOWN, lambda phi: wrap(math.pi - phi)),
-])
+@pytest.mark.parametrize(
+    "rotation, beam_angle",
+    [
+        (TOWARD_MINUS_X, lambda phi: -phi),
+        (LASER_X_DOWN, lambda phi: wrap(math.pi - phi)),
+    ],
+)
 def test_mounting_rotation_gives_beam_angles(tmp_path, rotation, beam_angle):
     bag = write_bag(tmp_path / "r.bag", scans(ROS1, 3, angle_min=-1.2, angle_increment=0.1))
     phi = np.float32(-1.2) + np.arange(20) * np.float64(np.float32(0.1))
@@ -183,8 +186,13 @@ def test_mounting_rotation_gives_beam_angles(tmp_path, rotation, beam_angle):
 
 
 def test_stamps_and_time_increment(tmp_path):
-    msgs = [("/scan", scan(ROS2, 1_700_000_000_123_456_789 + k * 10_526_316, np.ones(5),
-                           time_increment=2e-5)) for k in range(3)]
+    msgs = [
+        (
+            "/scan",
+            scan(ROS2, 1_700_000_000_123_456_789 + k * 10_526_316, np.ones(5), time_increment=2e-5),
+        )
+        for k in range(3)
+    ]
     out = read(write_bag(tmp_path / "t", msgs))
     expected = 1_700_000_000 + (123_456_789 + np.arange(3) * 10_526_316) * 1e-9
     assert_allclose(out.profile_t_s, expected, rtol=0, atol=5e-7)  # float64 resolution at 1.7e9 s
@@ -192,9 +200,10 @@ def test_stamps_and_time_increment(tmp_path):
 
 
 def test_zero_time_increment_falls_back_to_scan_time(tmp_path):
-    bag = write_bag(tmp_path / "s.bag",
-                    scans(ROS1, 2, n_rays=50, time_increment=0.0, scan_time=0.02,
-                          angle_increment=-0.01))
+    bag = write_bag(
+        tmp_path / "s.bag",
+        scans(ROS1, 2, n_rays=50, time_increment=0.0, scan_time=0.02, angle_increment=-0.01),
+    )
     step = float(np.float32(0.02)) * float(np.float32(0.01)) / (2 * math.pi)
     assert_allclose(read(bag).point_dt_s, np.broadcast_to(np.arange(50) * step, (2, 50)), rtol=1e-6)
 
@@ -220,14 +229,26 @@ def test_invalid_ranges(tmp_path):
     bag = write_bag(tmp_path / "v.bag", [("/scan", msg), ("/scan", msg2)])
     out = read(bag, device)
     assert_array_equal(out.valid[0], expected)
-    assert_array_equal(out.valid[1], [False, False, False, True, False, True, True, False, True,
-                                      False])
+    assert_array_equal(
+        out.valid[1], [False, False, False, True, False, True, True, False, True, False]
+    )
     assert_array_equal(read(bag, device_min).valid[1], [False] * 6 + [True] + [False] * 3)
 
 
 def test_messages_of_differing_length_are_padded(tmp_path):
-    msgs = [("/scan", scan(ROS2, (k + 1) * 10**9, np.full(n, 2.0), angle_min=-0.5 + 0.1 * k,
-                           intensities=np.arange(n))) for k, n in enumerate([4, 6, 3])]
+    msgs = [
+        (
+            "/scan",
+            scan(
+                ROS2,
+                (k + 1) * 10**9,
+                np.full(n, 2.0),
+                angle_min=-0.5 + 0.1 * k,
+                intensities=np.arange(n),
+            ),
+        )
+        for k, n in enumerate([4, 6, 3])
+    ]
     out = read(write_bag(tmp_path / "p", msgs))
     assert out.range_m.shape == (3, 6)
     real = np.arange(6)[None, :] < np.array([4, 6, 3])[:, None]
@@ -252,8 +273,9 @@ def test_topic_selection(tmp_path):
     out = read(bag, bag_topic="/scan_b")
     assert out.range_m.shape == (3, 7) and np.all(out.range_m == 3.0)
     assert out.meta["topic"] == "/scan_b"
-    with pytest.raises(InputFileError, match="'/chatter' .*not found; LaserScan topics present: "
-                                             "/scan_a, /scan_b"):
+    with pytest.raises(
+        InputFileError, match="'/chatter' .*not found; LaserScan topics present: /scan_a, /scan_b"
+    ):
         read(bag, bag_topic="/chatter")
     only = write_bag(tmp_path / "one.bag", a + other)
     assert read(only).meta["topic"] == "/scan_a"
@@ -304,8 +326,9 @@ def test_garbage_bag(tmp_path):
 def test_bag_without_laserscan(tmp_path):
     string = ROS1.types["std_msgs/msg/String"]
     bag = write_bag(tmp_path / "s.bag", [("/chatter", string(data="hello"))])
-    assert_input_error(bag, "no sensor_msgs/LaserScan messages; the bag holds "
-                            "/chatter (std_msgs/msg/String)")
+    assert_input_error(
+        bag, "no sensor_msgs/LaserScan messages; the bag holds /chatter (std_msgs/msg/String)"
+    )
 
 
 def test_all_ranges_nan(tmp_path):
@@ -364,8 +387,9 @@ def test_writer_accepts_angles_within_tolerance(tmp_path):
     cap = make_capture()
     angles = np.array(cap.angle_rad)
     angles[cap.valid] += np.random.default_rng(3).uniform(-3e-7, 3e-7, cap.n_valid)
-    jittered = Capture(cap.profile_t_s, angles, cap.range_m, cap.intensity, cap.valid,
-                       cap.point_dt_s)
+    jittered = Capture(
+        cap.profile_t_s, angles, cap.range_m, cap.intensity, cap.valid, cap.point_dt_s
+    )
     write_bag_capture(tmp_path / "x.bag", jittered)
     assert_allclose(read(tmp_path / "x.bag").angle_rad, cap.angle_rad, atol=1e-6)
 

@@ -84,13 +84,18 @@ def test_other_tool_spherical_file_without_times_uses_time_model(tmp_path):
     keep[2, 3] = keep[4, 0] = keep[5, 8] = False
     x, z = range_m * np.sin(angle), range_m * np.cos(angle)
     path = tmp_path / "other.e57"
-    write_raw_e57(path, [{
-        "sphericalRange": np.hypot(x, z)[keep],
-        "sphericalAzimuth": np.arctan2(0.0, x)[keep],  # 0 or pi: the X-Z plane
-        "sphericalElevation": np.arcsin(z / np.hypot(x, z))[keep],
-        "columnIndex": (col0 + k)[keep],
-        "rowIndex": (row0 + i)[keep],
-    }])
+    write_raw_e57(
+        path,
+        [
+            {
+                "sphericalRange": np.hypot(x, z)[keep],
+                "sphericalAzimuth": np.arctan2(0.0, x)[keep],  # 0 or pi: the X-Z plane
+                "sphericalElevation": np.arcsin(z / np.hypot(x, z))[keep],
+                "columnIndex": (col0 + k)[keep],
+                "rowIndex": (row0 + i)[keep],
+            }
+        ],
+    )
     device = DeviceConfig(profile_rate_hz=50.0, field_of_view_deg=270.0)
     capture = read_e57_capture(path, device, OPTIONS)
 
@@ -130,8 +135,10 @@ def test_other_tool_file_past_65535_columns_without_bounds(tmp_path):
     rows = np.tile([0, 1], 70_000)
     angle = np.where(rows == 0, -0.5, 0.5)
     path = tmp_path / "wide.e57"
-    write_raw_e57(path, [{**planar_xyz(angle, np.full(angle.size, 2.0)), "columnIndex": cols,
-                          "rowIndex": rows}])
+    write_raw_e57(
+        path,
+        [{**planar_xyz(angle, np.full(angle.size, 2.0)), "columnIndex": cols, "rowIndex": rows}],
+    )
     capture = read_e57_capture(path, DEVICE, OPTIONS)
     assert capture.range_m.shape == (70_000, 2)
     assert capture.valid.all()
@@ -142,8 +149,17 @@ def test_wrong_index_bounds_fall_back_to_the_indices(tmp_path):
     cols, rows = np.repeat(np.arange(3, 8), 4), np.tile(np.arange(4), 5)
     angle = np.linspace(-1, 1, 4)[rows]
     path = tmp_path / "bounds.e57"
-    write_raw_e57(path, [{**planar_xyz(angle, np.ones(20)), "columnIndex": cols, "rowIndex": rows,
-                          "_index_bounds": (3, 5, 0, 3)}])  # declares 3 profiles, holds 5
+    write_raw_e57(
+        path,
+        [
+            {
+                **planar_xyz(angle, np.ones(20)),
+                "columnIndex": cols,
+                "rowIndex": rows,
+                "_index_bounds": (3, 5, 0, 3),
+            }
+        ],
+    )  # declares 3 profiles, holds 5
     capture = read_e57_capture(path, DEVICE, OPTIONS)
     assert capture.range_m.shape == (5, 4)
     assert capture.valid.all()
@@ -156,9 +172,19 @@ def test_missing_timestamps_are_filled(tmp_path):
     bad_stamp = np.zeros(16, int)
     bad_stamp[6] = 1  # column 2, row 2
     path = tmp_path / "stamps.e57"
-    write_raw_e57(path, [{**planar_xyz(np.linspace(-1, 1, 4)[rows], np.ones(16)), "timeStamp": t,
-                          "isTimeStampInvalid": bad_stamp, "columnIndex": cols, "rowIndex": rows,
-                          "_index_bounds": (0, 4, 0, 3)}])
+    write_raw_e57(
+        path,
+        [
+            {
+                **planar_xyz(np.linspace(-1, 1, 4)[rows], np.ones(16)),
+                "timeStamp": t,
+                "isTimeStampInvalid": bad_stamp,
+                "columnIndex": cols,
+                "rowIndex": rows,
+                "_index_bounds": (0, 4, 0, 3),
+            }
+        ],
+    )
     capture = read_e57_capture(path, DEVICE, OPTIONS)
     assert_allclose(capture.profile_t_s, 2.0 + np.arange(5) * 0.01, atol=1e-12)
     assert_allclose(capture.point_dt_s[2], np.arange(4) * 1e-3, atol=1e-9)  # interpolated beam
@@ -171,8 +197,17 @@ def test_only_first_returns_enter_a_capture(tmp_path):
     returns = np.array([0, 0, 1, 0, 0, 1])  # second echoes of (0, 1) and (1, 0)
     range_m = np.array([1.0, 2.0, 9.0, 3.0, 4.0, 9.0])
     path = tmp_path / "echo.e57"
-    write_raw_e57(path, [{**planar_xyz(np.array([-1.0, 1, 1, -1, 1, -1]), range_m),
-                          "columnIndex": cols, "rowIndex": rows, "returnIndex": returns}])
+    write_raw_e57(
+        path,
+        [
+            {
+                **planar_xyz(np.array([-1.0, 1, 1, -1, 1, -1]), range_m),
+                "columnIndex": cols,
+                "rowIndex": rows,
+                "returnIndex": returns,
+            }
+        ],
+    )
     capture = read_e57_capture(path, DEVICE, OPTIONS)
     assert_allclose(capture.range_m, [[1.0, 2.0], [3.0, 4.0]], rtol=1e-12)
     assert len(read_e57_cloud(path)) == 6  # a cloud keeps every return
@@ -203,7 +238,7 @@ def test_unstructured_file_is_split_into_profiles(tmp_path, increasing):
         n = len(a)
         assert capture.valid[k, :n].all() and not capture.valid[k, n:].any()
         assert_allclose(capture.angle_rad[k, :n], a, atol=1e-12)
-        assert_allclose(capture.range_m[k, :n], range_m[start:start + n], rtol=1e-12)
+        assert_allclose(capture.range_m[k, :n], range_m[start : start + n], rtol=1e-12)
         start += n
     assert_allclose(capture.profile_t_s, np.arange(len(lengths)) * 0.01, atol=1e-12)
     assert_allclose(capture.point_dt_s[0, :12], np.arange(12) * 1e-4, atol=1e-9)
@@ -241,13 +276,25 @@ def test_capture_ignores_pose_but_cloud_applies_it(tmp_path):
 def test_cloud_reads_all_scans_drops_invalid_and_keeps_fields(tmp_path):
     path = tmp_path / "tls.e57"
     xyz = np.arange(12, dtype=float).reshape(4, 3)
-    write_raw_e57(path, [
-        {"cartesianX": xyz[:, 0], "cartesianY": xyz[:, 1], "cartesianZ": xyz[:, 2],
-         "cartesianInvalidState": np.array([0, 2, 0, 1]), "intensity": np.array([1.0, 2, 3, 4]),
-         "timeStamp": np.array([0.5, 0.6, 0.7, 0.8])},
-        {"sphericalRange": np.array([2.0]), "sphericalAzimuth": np.array([math.pi / 2]),
-         "sphericalElevation": np.array([0.0]), "_pose": ((1, 0, 0, 0), (0, 0, 1))},
-    ])
+    write_raw_e57(
+        path,
+        [
+            {
+                "cartesianX": xyz[:, 0],
+                "cartesianY": xyz[:, 1],
+                "cartesianZ": xyz[:, 2],
+                "cartesianInvalidState": np.array([0, 2, 0, 1]),
+                "intensity": np.array([1.0, 2, 3, 4]),
+                "timeStamp": np.array([0.5, 0.6, 0.7, 0.8]),
+            },
+            {
+                "sphericalRange": np.array([2.0]),
+                "sphericalAzimuth": np.array([math.pi / 2]),
+                "sphericalElevation": np.array([0.0]),
+                "_pose": ((1, 0, 0, 0), (0, 0, 1)),
+            },
+        ],
+    )
     cloud = read_e57_cloud(path)
     assert_allclose(cloud.points_xyz, [xyz[0], xyz[2], [0.0, 2.0, 1.0]], atol=1e-12)
     assert_array_equal(cloud.intensity[:2], np.float32([1, 3]))
@@ -351,8 +398,9 @@ def test_not_an_e57_file(tmp_path):
 
 def test_no_points(tmp_path):
     path = tmp_path / "empty.e57"
-    write_raw_e57(path, [{"cartesianX": np.empty(0), "cartesianY": np.empty(0),
-                          "cartesianZ": np.empty(0)}])
+    write_raw_e57(
+        path, [{"cartesianX": np.empty(0), "cartesianY": np.empty(0), "cartesianZ": np.empty(0)}]
+    )
     with pytest.raises(InputFileError) as excinfo:
         read_e57_capture(path, DEVICE, OPTIONS)
     assert_input_error(excinfo, path, "holds no points")
@@ -378,8 +426,16 @@ def test_scan_index_out_of_range(written):
 def test_no_valid_points(tmp_path):
     path = tmp_path / "invalid.e57"
     n = 6
-    write_raw_e57(path, [{**planar_xyz(np.zeros(n), np.ones(n)),
-                          "cartesianInvalidState": np.full(n, 2), **grid_indices(n, 1)}])
+    write_raw_e57(
+        path,
+        [
+            {
+                **planar_xyz(np.zeros(n), np.ones(n)),
+                "cartesianInvalidState": np.full(n, 2),
+                **grid_indices(n, 1),
+            }
+        ],
+    )
     with pytest.raises(InputFileError) as excinfo:
         read_e57_capture(path, DEVICE, OPTIONS)
     assert_input_error(excinfo, path, "holds no valid points")
@@ -391,12 +447,14 @@ def test_nan_coordinates_marked_valid(tmp_path):
     fields["cartesianX"][[9, 14]] = np.nan  # profiles 2 and 3
     fields["cartesianZ"][15] = np.inf
     path = tmp_path / "nan.e57"
-    write_raw_e57(path, [{**fields, "cartesianInvalidState": np.zeros(angle.size, int),
-                          **grid_indices(5, 4)}])
+    write_raw_e57(
+        path, [{**fields, "cartesianInvalidState": np.zeros(angle.size, int), **grid_indices(5, 4)}]
+    )
     with pytest.raises(InputFileError) as excinfo:
         read_e57_capture(path, DEVICE, OPTIONS)
-    assert_input_error(excinfo, path, "3 points marked valid have NaN or infinite coordinates "
-                                      "(first in profile 2)")
+    assert_input_error(
+        excinfo, path, "3 points marked valid have NaN or infinite coordinates (first in profile 2)"
+    )
 
 
 def test_missing_coordinate_fields(tmp_path):
@@ -433,9 +491,12 @@ def test_profile_times_must_increase(tmp_path):
     angle = np.tile([-1.0, 0.0, 1.0], 4)
     t = np.repeat([0.0, 0.01, 0.01, 0.03], 3) + np.tile([0, 1e-4, 2e-4], 4)
     path = tmp_path / "dup.e57"
-    write_raw_e57(path, [{**planar_xyz(angle, np.ones(12)), "timeStamp": t,
-                          **grid_indices(4, 3, first_column=7)}])
+    write_raw_e57(
+        path,
+        [{**planar_xyz(angle, np.ones(12)), "timeStamp": t, **grid_indices(4, 3, first_column=7)}],
+    )
     with pytest.raises(InputFileError) as excinfo:
         read_e57_capture(path, DEVICE, OPTIONS)
-    assert_input_error(excinfo, path, "profile 2 (columnIndex 9) starts at 0.010000000 s, not "
-                                      "after profile 1")
+    assert_input_error(
+        excinfo, path, "profile 2 (columnIndex 9) starts at 0.010000000 s, not after profile 1"
+    )

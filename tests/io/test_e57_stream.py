@@ -23,10 +23,13 @@ from vilma_opt.testing.e57_raw import grid_indices, planar_xyz, write_raw_e57
 from vilma_opt.testing.random_data import make_grid_capture
 
 DEVICE = small_device(301)
-CONFIG = load_config(None, [
-    f"device.upright_down_channel_distance_m={DEVICE.upright_down_channel_distance_m}",
-    "device.beams_per_profile=301",
-])
+CONFIG = load_config(
+    None,
+    [
+        f"device.upright_down_channel_distance_m={DEVICE.upright_down_channel_distance_m}",
+        "device.beams_per_profile=301",
+    ],
+)
 
 
 @pytest.fixture(scope="module")
@@ -40,13 +43,20 @@ def _grid_with_nan_angles() -> Capture:
     angle = np.array(cap.angle_rad)
     rng = np.random.default_rng(1)
     angle[(~cap.valid) & (rng.random(angle.shape) < 0.5)] = np.nan  # invalid, no direction
-    return Capture(profile_t_s=cap.profile_t_s, angle_rad=angle, range_m=cap.range_m,
-                   intensity=cap.intensity, valid=cap.valid, point_dt_s=cap.point_dt_s,
-                   source="grid")
+    return Capture(
+        profile_t_s=cap.profile_t_s,
+        angle_rad=angle,
+        range_m=cap.range_m,
+        intensity=cap.intensity,
+        valid=cap.valid,
+        point_dt_s=cap.point_dt_s,
+        source="grid",
+    )
 
 
-def _write_custom(path, capture: Capture, *, order=None, timestamps=True, drop_invalid=False,
-                  y_m=None):
+def _write_custom(
+    path, capture: Capture, *, order=None, timestamps=True, drop_invalid=False, y_m=None
+):
     """A structured E57 scan of ``capture`` with its cells written in ``order`` (default: grid
     order), with or without timeStamp, optionally leaving out invalid cells (a sparse grid)."""
     n_p, n_b = capture.range_m.shape
@@ -156,9 +166,15 @@ def test_missing_profiles_get_the_time_model(tmp_path):
     cap = _grid_with_nan_angles()
     valid = np.array(cap.valid)
     valid[[0, 9, 10, 36]] = False  # first, two inner and the last profile hold no point
-    cap = Capture(profile_t_s=cap.profile_t_s, angle_rad=cap.angle_rad,
-                  range_m=np.where(valid, cap.range_m, np.nan), intensity=cap.intensity,
-                  valid=valid, point_dt_s=cap.point_dt_s, source="gaps")
+    cap = Capture(
+        profile_t_s=cap.profile_t_s,
+        angle_rad=cap.angle_rad,
+        range_m=np.where(valid, cap.range_m, np.nan),
+        intensity=cap.intensity,
+        valid=valid,
+        point_dt_s=cap.point_dt_s,
+        source="gaps",
+    )
     path = tmp_path / "gaps.e57"
     _write_custom(path, cap, drop_invalid=True)
     assert isinstance(_check_source(path, sizes=(1, 9, 64)), E57Source)
@@ -225,23 +241,38 @@ def _other_tool_scans() -> dict[str, dict]:
     dup = np.sort(np.concatenate([np.arange(k.size), echoes]))  # the same cell written twice
     return {
         "spherical_sparse_no_time": {
-            "sphericalRange": np.hypot(x, z)[keep], "sphericalAzimuth": np.arctan2(0.0, x)[keep],
+            "sphericalRange": np.hypot(x, z)[keep],
+            "sphericalAzimuth": np.arctan2(0.0, x)[keep],
             "sphericalElevation": np.arcsin(z / np.hypot(x, z))[keep],
-            "columnIndex": (k + 100)[keep], "rowIndex": (i + 5)[keep]},
+            "columnIndex": (k + 100)[keep],
+            "rowIndex": (i + 5)[keep],
+        },
         "bad_stamps_and_bounds": {
-            **{n: v[keep] for n, v in planar_xyz(angle, r).items()}, "timeStamp": t[keep],
-            "isTimeStampInvalid": stamp_bad[keep], "columnIndex": k[keep], "rowIndex": i[keep],
-            "_index_bounds": (0, 10, 0, n_b - 1)},  # declares too few columns
+            **{n: v[keep] for n, v in planar_xyz(angle, r).items()},
+            "timeStamp": t[keep],
+            "isTimeStampInvalid": stamp_bad[keep],
+            "columnIndex": k[keep],
+            "rowIndex": i[keep],
+            "_index_bounds": (0, 10, 0, n_b - 1),
+        },  # declares too few columns
         "multi_echo": {
             **{n: v[order] * np.where(second, 2.0, 1.0) for n, v in planar_xyz(angle, r).items()},
-            "timeStamp": t[order] + second * 1e-6, "returnIndex": second,
-            "columnIndex": k[order], "rowIndex": i[order], "_index_bounds": (0, n_p - 1, 0, n_b - 1)},
+            "timeStamp": t[order] + second * 1e-6,
+            "returnIndex": second,
+            "columnIndex": k[order],
+            "rowIndex": i[order],
+            "_index_bounds": (0, n_p - 1, 0, n_b - 1),
+        },
         "duplicate_cells": {
-            **{n: v[dup] + (n != "cartesianY") * 1e-3 * np.arange(dup.size)
-               for n, v in planar_xyz(angle, r).items()},
+            **{
+                n: v[dup] + (n != "cartesianY") * 1e-3 * np.arange(dup.size)
+                for n, v in planar_xyz(angle, r).items()
+            },
             # the overwritten record is the earlier: a profile's start is the kept cells' minimum
             "timeStamp": t[dup] - 1e-5 * np.r_[dup[1:] == dup[:-1], False],
-            "columnIndex": k[dup], "rowIndex": i[dup]},
+            "columnIndex": k[dup],
+            "rowIndex": i[dup],
+        },
     }
 
 
@@ -298,4 +329,5 @@ def test_open_source_streams_large_e57_and_refine_matches_npz(tmp_path, rolling,
     refine_file(e57_path, tmp_path / "from_e57", CONFIG)
     refine_file(npz_path, tmp_path / "from_npz", CONFIG)
     assert (tmp_path / "from_e57" / "theta.csv").read_bytes() == (
-        tmp_path / "from_npz" / "theta.csv").read_bytes()
+        tmp_path / "from_npz" / "theta.csv"
+    ).read_bytes()

@@ -61,11 +61,14 @@ def test_native_bit_flip_is_caught(tmp_path, grid_capture):
 
 
 def test_native_rejects_nan_range_on_valid_beam(tmp_path, grid_capture):
-    arrays = {k: np.array(getattr(grid_capture, k)) for k in
-              ("profile_t_s", "angle_rad", "range_m", "intensity", "valid", "point_dt_s")}
+    arrays = {
+        k: np.array(getattr(grid_capture, k))
+        for k in ("profile_t_s", "angle_rad", "range_m", "intensity", "valid", "point_dt_s")
+    }
     i, j = np.argwhere(arrays["valid"])[3]
     arrays["range_m"][i, j] = np.nan
     import json
+
     header = json.dumps({"format": "vilma-opt-capture", "version": 1, "source": "x", "meta": {}})
     path = tmp_path / "nan.npz"
     np.savez(path, header=np.array(header), **arrays)
@@ -80,10 +83,16 @@ def test_native_rejects_foreign_npz_and_empty(tmp_path):
     with pytest.raises(InputFileError, match="no header"):
         read_capture(path)
     import json
+
     header = json.dumps({"format": "vilma-opt-capture", "version": 1, "source": "x", "meta": {}})
     empty = {k: np.zeros((0, 4)) for k in ("angle_rad", "range_m", "intensity", "point_dt_s")}
-    np.savez(tmp_path / "empty.npz", header=np.array(header), profile_t_s=np.zeros(0),
-             valid=np.zeros((0, 4), bool), **empty)
+    np.savez(
+        tmp_path / "empty.npz",
+        header=np.array(header),
+        profile_t_s=np.zeros(0),
+        valid=np.zeros((0, 4), bool),
+        **empty,
+    )
     with pytest.raises(InputFileError, match="no profiles"):
         read_capture(tmp_path / "empty.npz")
 
@@ -193,7 +202,9 @@ def _trajectory(n: int = 50) -> Trajectory:
     return Trajectory(
         t_s=1.7e9 + np.arange(n) / 95.0,
         positions_xyz=np.column_stack([np.zeros(n), 0.25 * theta, 0.25 + 0.12 * np.cos(theta)]),
-        quat_xyzw=np.column_stack([np.sin(-theta / 2), np.zeros(n), np.zeros(n), np.cos(-theta / 2)]),
+        quat_xyzw=np.column_stack(
+            [np.sin(-theta / 2), np.zeros(n), np.zeros(n), np.cos(-theta / 2)]
+        ),
     )
 
 

@@ -100,7 +100,11 @@ def test_fast_solver_reaches_the_ipopt_optimum(pushed, jerk_loss):
     _, res = _refine(pushed, config)
     tau = res.theta.t_s
     problem = build_problem(
-        tau, res.observations, res.theta, pushed.device, config,
+        tau,
+        res.observations,
+        res.theta,
+        pushed.device,
+        config,
         start_anchor=(float(pushed.capture.profile_t_s[0]), 0.0, config.start_anchor_sigma_rad),
     )
     start = res.theta.theta_rad + 0.01 * np.sin(np.arange(tau.size) / 7.0)
@@ -127,8 +131,13 @@ def _corrupt_floor(ac, share: float, seed: int) -> Capture:
     ranges = np.array(cap.range_m)
     ranges[hit] *= 0.85  # an object 15 % closer than the floor along every beam
     return Capture(
-        profile_t_s=cap.profile_t_s, angle_rad=cap.angle_rad, range_m=ranges, intensity=cap.intensity,
-        valid=cap.valid, point_dt_s=cap.point_dt_s, source="corrupted",
+        profile_t_s=cap.profile_t_s,
+        angle_rad=cap.angle_rad,
+        range_m=ranges,
+        intensity=cap.intensity,
+        valid=cap.valid,
+        point_dt_s=cap.point_dt_s,
+        source="corrupted",
     )
 
 
@@ -187,8 +196,12 @@ def test_too_short_and_floorless_captures_fail(wobbly):
     x, z = cap.points_sensor_xz()
     height = DEVICE.rolling_radius_m + (DEVICE.sensor_offset_m + z) * np.cos(wobbly.beam_theta_rad)
     no_floor = Capture(
-        profile_t_s=cap.profile_t_s, angle_rad=cap.angle_rad, range_m=cap.range_m,
-        intensity=cap.intensity, valid=cap.valid & (height > 0.02), point_dt_s=cap.point_dt_s,
+        profile_t_s=cap.profile_t_s,
+        angle_rad=cap.angle_rad,
+        range_m=cap.range_m,
+        intensity=cap.intensity,
+        valid=cap.valid & (height > 0.02),
+        point_dt_s=cap.point_dt_s,
         source="floorless.npz",
     )
     guess = ThetaSeries(cap.zenith_t_s(), wobbly.truth_at(cap.zenith_t_s()))
@@ -201,10 +214,17 @@ def test_pipeline_handles_a_start_in_any_orientation():
     from vilma_opt.config import load_config
     from vilma_opt.run import run_refine
 
-    cfg = load_config(None, [f"device.upright_down_channel_distance_m={DEVICE.upright_down_channel_distance_m}",
-                             "filter.enabled=false"])
+    cfg = load_config(
+        None,
+        [
+            f"device.upright_down_channel_distance_m={DEVICE.upright_down_channel_distance_m}",
+            "filter.enabled=false",
+        ],
+    )
     for theta0 in (0.0, 2.0):
-        motion = Motion(knots=((0.0, 2 * math.pi), (4.0, 2 * math.pi * 0.8)), mass_wobble=0.1, theta0_rad=theta0)
+        motion = Motion(
+            knots=((0.0, 2 * math.pi), (4.0, 2 * math.pi * 0.8)), mass_wobble=0.1, theta0_rad=theta0
+        )
         ac = analytic_capture(motion, 4.0, device=DEVICE, noise_m=0.002, seed=9)
         run = run_refine(ac.capture, cfg)
         e = _errors(run.theta, ac)
@@ -228,8 +248,12 @@ def test_a_stop_with_no_floor_in_view_is_bridged_and_reported_weak():
     t = result.theta.t_s
     rest = (t > 2.0) & (t < 4.0)
     away = (t < 1.6) | (t > 4.3)  # the floor in view, away from the approach and the restart
-    assert any(a <= 2.0 and b >= 3.9 for a, b in report["no_floor_intervals_s"]), report["no_floor_intervals_s"]
-    assert any(a <= 2.0 and b >= 3.9 for a, b in report["weak_intervals_s"]), report["weak_intervals_s"]
+    assert any(a <= 2.0 and b >= 3.9 for a, b in report["no_floor_intervals_s"]), report[
+        "no_floor_intervals_s"
+    ]
+    assert any(a <= 2.0 and b >= 3.9 for a, b in report["weak_intervals_s"]), report[
+        "weak_intervals_s"
+    ]
     sigma = result.theta.sigma_rad
     assert np.median(sigma[rest]) > 100 * np.median(sigma[away])
     err = _errors(result.theta, ac)

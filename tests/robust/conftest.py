@@ -12,8 +12,18 @@ from .corpus import FORMATS, Sample, write_sample
 runner = CliRunner()
 
 # Files a run publishes; none may appear (nor a partial file of any name) when it fails.
-PUBLISHED = ("theta.csv", "theta_paper.csv", "theta_sigma.csv", "trajectory.tum", "report.json",
-             "config.toml", "metrics.json", "estimate.json", "reconstruct.json", "report.md")
+PUBLISHED = (
+    "theta.csv",
+    "theta_paper.csv",
+    "theta_sigma.csv",
+    "trajectory.tum",
+    "report.json",
+    "config.toml",
+    "metrics.json",
+    "estimate.json",
+    "reconstruct.json",
+    "report.md",
+)
 
 
 @pytest.fixture(scope="session")

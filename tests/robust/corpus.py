@@ -37,17 +37,38 @@ import numpy as np
 
 from vilma_opt.model import Capture, Cloud, ThetaSeries, Trajectory
 
-FORMATS = ("e57", "e57-cloud", "las", "laz", "ply", "pcd", "bag", "db3", "mcap", "npz", "tum",
-           "theta")
+FORMATS = (
+    "e57",
+    "e57-cloud",
+    "las",
+    "laz",
+    "ply",
+    "pcd",
+    "bag",
+    "db3",
+    "mcap",
+    "npz",
+    "tum",
+    "theta",
+)
 CAPTURE_FORMATS = ("e57", "bag", "db3", "mcap", "npz")
 CLOUD_FORMATS = ("e57-cloud", "las", "laz", "ply", "pcd")
 # Formats whose every byte is covered by a checksum (E57 pages, zip members): a read that
 # succeeds must give back exactly what was written, unless the mutation kept the checksums.
 CHECKSUMMED = ("e57", "e57-cloud")
 _FILE_NAMES = {
-    "e57": "capture.e57", "e57-cloud": "cloud.e57", "las": "cloud.las", "laz": "cloud.laz",
-    "ply": "cloud.ply", "pcd": "cloud.pcd", "bag": "capture.bag", "db3": "capture.db3",
-    "mcap": "capture.mcap", "npz": "capture.npz", "tum": "trajectory.tum", "theta": "theta.csv",
+    "e57": "capture.e57",
+    "e57-cloud": "cloud.e57",
+    "las": "cloud.las",
+    "laz": "cloud.laz",
+    "ply": "cloud.ply",
+    "pcd": "cloud.pcd",
+    "bag": "capture.bag",
+    "db3": "capture.db3",
+    "mcap": "capture.mcap",
+    "npz": "capture.npz",
+    "tum": "trajectory.tum",
+    "theta": "theta.csv",
 }
 
 
@@ -340,14 +361,21 @@ MUTATIONS: dict[str, Callable[[bytes, np.random.Generator, bytes], tuple[bytes, 
 
 
 def mutate_sample(
-    sample: Sample, folder: Path, rng: np.random.Generator, donor: bytes = b"",
+    sample: Sample,
+    folder: Path,
+    rng: np.random.Generator,
+    donor: bytes = b"",
     mutation: str | None = None,
 ) -> tuple[Path, str]:
     """Copy ``sample`` into ``folder`` and damage one of its files; return (path to read, what)."""
     path = copy_sample(sample, folder)
     names = sample.mutable
     # The storage file of a bag folder takes most of the damage; its metadata.yaml some.
-    rel = names[0] if len(names) == 1 or rng.random() < 0.8 else names[int(rng.integers(1, len(names)))]
+    rel = (
+        names[0]
+        if len(names) == 1 or rng.random() < 0.8
+        else names[int(rng.integers(1, len(names)))]
+    )
     victim = folder / rel
     if mutation is None:
         choices = list(MUTATIONS) + (["e57-crc"] * 3 if sample.fmt in CHECKSUMMED else [])
@@ -428,6 +456,7 @@ def e57_edit_xml(data: bytes, old: bytes, new: bytes, count: int = 1) -> bytes:
     logical += bytes(-len(logical) % body)
     pages = len(logical) // body
     major, minor, _, xml_offset, _, page_size = struct.unpack_from("<IIQQQQ", logical, 8)
-    struct.pack_into("<IIQQQQ", logical, 8, major, minor, pages * E57_PAGE, xml_offset, len(xml),
-                     page_size)
+    struct.pack_into(
+        "<IIQQQQ", logical, 8, major, minor, pages * E57_PAGE, xml_offset, len(xml), page_size
+    )
     return e57_physical(logical)

@@ -46,7 +46,11 @@ def _limit_memory() -> None:
         import resource
 
         soft, hard = resource.getrlimit(resource.RLIMIT_AS)
-        limit = WORKER_MEMORY_BYTES if hard == resource.RLIM_INFINITY else min(hard, WORKER_MEMORY_BYTES)
+        limit = (
+            WORKER_MEMORY_BYTES
+            if hard == resource.RLIM_INFINITY
+            else min(hard, WORKER_MEMORY_BYTES)
+        )
         resource.setrlimit(resource.RLIMIT_AS, (limit, hard))
     except (ImportError, ValueError, OSError):
         pass
@@ -72,8 +76,15 @@ def _worker(conn, samples: dict[str, Sample]) -> None:
             return
         fmt, path, exact = job
         path = Path(path)
-        size = sum(p.stat().st_size for p in ([path] if path.is_file() else path.parent.rglob("*"))
-                   if p.is_file()) if path.exists() else 0
+        size = (
+            sum(
+                p.stat().st_size
+                for p in ([path] if path.is_file() else path.parent.rglob("*"))
+                if p.is_file()
+            )
+            if path.exists()
+            else 0
+        )
         try:
             if fmt in ("e57", "e57-cloud"):
                 guess_kind(path)  # as `vilma-opt info` and `convert` do first
@@ -164,8 +175,10 @@ class Failure:
 
     def __str__(self) -> str:
         first = self.detail.strip().splitlines()[0] if self.detail.strip() else ""
-        return (f"FAIL seed={self.seed} case={self.case} format={self.fmt} [{self.mutation}] "
-                f"-> {self.outcome}: {first}\n  replay: {self.replay()}")
+        return (
+            f"FAIL seed={self.seed} case={self.case} format={self.fmt} [{self.mutation}] "
+            f"-> {self.outcome}: {first}\n  replay: {self.replay()}"
+        )
 
 
 @dataclass
@@ -183,11 +196,15 @@ class FuzzReport:
         return len(self.cases) / self.seconds if self.seconds > 0 else float("nan")
 
     def summary(self) -> str:
-        lines = [f"seed {self.seed}: {len(self.cases)} cases in {self.seconds:.1f} s "
-                 f"({self.rate:.1f} cases/s), worker restarts {self.worker_restarts}"]
+        lines = [
+            f"seed {self.seed}: {len(self.cases)} cases in {self.seconds:.1f} s "
+            f"({self.rate:.1f} cases/s), worker restarts {self.worker_restarts}"
+        ]
         for fmt, counts in sorted(self.by_format.items()):
             lines.append(f"  {fmt:10s} " + ", ".join(f"{k} {v}" for k, v in sorted(counts.items())))
-        lines.append("  total      " + ", ".join(f"{k} {v}" for k, v in sorted(self.outcomes.items())))
+        lines.append(
+            "  total      " + ", ".join(f"{k} {v}" for k, v in sorted(self.outcomes.items()))
+        )
         return "\n".join(lines)
 
 
@@ -195,7 +212,9 @@ def case_format(case: int, formats: tuple[str, ...]) -> str:
     return formats[case % len(formats)]
 
 
-def build_samples(folder: Path, formats: tuple[str, ...]) -> tuple[dict[str, Sample], dict[str, bytes]]:
+def build_samples(
+    folder: Path, formats: tuple[str, ...]
+) -> tuple[dict[str, Sample], dict[str, bytes]]:
     """The valid sample of each format, and a second valid file's bytes to splice from."""
     samples, donors = {}, {}
     for fmt in formats:
@@ -259,18 +278,30 @@ def run_fuzz(
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m tests.robust.fuzz", description=__doc__.split("\n\n")[0])
+    parser = argparse.ArgumentParser(
+        prog="python -m tests.robust.fuzz", description=__doc__.split("\n\n")[0]
+    )
     parser.add_argument("--seed", type=int, default=0, help="seed of the run (default 0)")
     parser.add_argument("--cases", type=int, default=100, help="number of cases (default 100)")
     parser.add_argument("--case", type=int, action="append", help="run only this case (repeatable)")
-    parser.add_argument("--format", action="append", choices=FORMATS, help="formats (repeatable; default all)")
-    parser.add_argument("--keep", type=Path, help="copy failing (or the replayed) cases' files here")
+    parser.add_argument(
+        "--format", action="append", choices=FORMATS, help="formats (repeatable; default all)"
+    )
+    parser.add_argument(
+        "--keep", type=Path, help="copy failing (or the replayed) cases' files here"
+    )
     parser.add_argument("--timeout", type=float, default=CASE_TIMEOUT_S, help="seconds per case")
     args = parser.parse_args(argv)
     formats = tuple(args.format) if args.format else FORMATS
     cases = args.case if args.case else args.cases
-    report = run_fuzz(args.seed, cases, formats, keep=args.keep, timeout_s=args.timeout,
-                      log=lambda s: print(s, flush=True))
+    report = run_fuzz(
+        args.seed,
+        cases,
+        formats,
+        keep=args.keep,
+        timeout_s=args.timeout,
+        log=lambda s: print(s, flush=True),
+    )
     print(report.summary())
     return 1 if report.failures else 0
 

@@ -33,8 +33,10 @@ P, B = 6, 10
 def raw_npz(path: Path, **changes) -> Path:
     """A native capture file with arrays as given, never passed through the model."""
     cap = sample_capture(P, B)
-    arrays = {name: np.array(getattr(cap, name)) for name in
-              ("profile_t_s", "angle_rad", "range_m", "intensity", "valid", "point_dt_s")}
+    arrays = {
+        name: np.array(getattr(cap, name))
+        for name in ("profile_t_s", "angle_rad", "range_m", "intensity", "valid", "point_dt_s")
+    }
     for name, edit in changes.items():
         arrays[name] = edit(arrays[name]) if callable(edit) else edit
     header = json.dumps({"format": "vilma-opt-capture", "version": 1, "source": "raw", "meta": {}})
@@ -48,6 +50,7 @@ def _set(index, value):
         a = np.array(a)
         a[index] = value
         return a
+
     return edit
 
 
@@ -58,8 +61,11 @@ def raw_e57(path: Path, *, range_m=None, t=None, spherical=False, state=None) ->
     if t is None:
         t = np.repeat(np.arange(P) / 95.0, B) + np.tile(np.arange(B) * 1e-5, P)
     if spherical:  # the scan plane X-Z: azimuth 0 (X) or pi, elevation = pi/2 - |angle|
-        fields = {"sphericalRange": r, "sphericalAzimuth": np.where(angle >= 0, 0.0, np.pi),
-                  "sphericalElevation": np.pi / 2 - np.abs(angle)}
+        fields = {
+            "sphericalRange": r,
+            "sphericalAzimuth": np.where(angle >= 0, 0.0, np.pi),
+            "sphericalElevation": np.pi / 2 - np.abs(angle),
+        }
     else:
         fields = planar_xyz(angle, r)
     if state is not None:
@@ -124,8 +130,9 @@ BAD_RANGES = {"nan": np.nan, "negative": -1.5, "zero": 0.0, "huge": 1e9}
 
 @pytest.mark.parametrize("kind", ["nan", "negative", "zero"])
 def test_native_bad_range_on_valid_beam_is_refused(tmp_path, kind):
-    path = raw_npz(tmp_path / f"{kind}.npz", range_m=_set((2, 3), BAD_RANGES[kind]),
-                   valid=_set((2, 3), True))
+    path = raw_npz(
+        tmp_path / f"{kind}.npz", range_m=_set((2, 3), BAD_RANGES[kind]), valid=_set((2, 3), True)
+    )
     assert_error(path, "valid beams must have finite, positive ranges")
 
 
@@ -186,9 +193,11 @@ def test_bag_bad_ranges_are_invalid_beams(tmp_path, suffix):
 # ------------------------------------------------------------------------------- times
 
 
-@pytest.mark.parametrize("times", [[0.0, 0.01, 0.01, 0.03, 0.04, 0.05],
-                                   [0.0, 0.01, 0.03, 0.02, 0.04, 0.05]],
-                         ids=["duplicated", "out-of-order"])
+@pytest.mark.parametrize(
+    "times",
+    [[0.0, 0.01, 0.01, 0.03, 0.04, 0.05], [0.0, 0.01, 0.03, 0.02, 0.04, 0.05]],
+    ids=["duplicated", "out-of-order"],
+)
 def test_native_profile_times_must_increase(tmp_path, times):
     path = raw_npz(tmp_path / "t.npz", profile_t_s=np.array(times))
     assert_error(path, "profile times must increase strictly")
@@ -199,15 +208,19 @@ def test_native_nan_profile_time(tmp_path):
     assert_error(path, "profile times contain NaN")
 
 
-@pytest.mark.parametrize("profile_times", [[0, 1, 1, 3, 4, 5], [0, 1, 3, 2, 4, 5]],
-                         ids=["duplicated", "out-of-order"])
+@pytest.mark.parametrize(
+    "profile_times", [[0, 1, 1, 3, 4, 5], [0, 1, 3, 2, 4, 5]], ids=["duplicated", "out-of-order"]
+)
 def test_e57_profile_times_must_increase(tmp_path, profile_times):
     t = np.repeat(np.array(profile_times) / 95.0, B) + np.tile(np.arange(B) * 1e-5, P)
-    assert_error(raw_e57(tmp_path / "t.e57", t=t), "profile times (timeStamp) must increase strictly")
+    assert_error(
+        raw_e57(tmp_path / "t.e57", t=t), "profile times (timeStamp) must increase strictly"
+    )
 
 
-@pytest.mark.parametrize("stamps", [[1.0, 1.01, 1.01, 1.03], [1.0, 1.02, 1.01, 1.03]],
-                         ids=["duplicated", "out-of-order"])
+@pytest.mark.parametrize(
+    "stamps", [[1.0, 1.01, 1.01, 1.03], [1.0, 1.02, 1.01, 1.03]], ids=["duplicated", "out-of-order"]
+)
 @pytest.mark.parametrize("suffix", [".bag", ".mcap"])
 def test_bag_stamps_must_increase(tmp_path, stamps, suffix):
     path = laser_bag(tmp_path / f"s{suffix}", [np.full(5, 2.0)] * 4, stamps_s=stamps)
@@ -269,9 +282,16 @@ def test_native_wrong_dtype_is_refused(tmp_path):
 
 
 def test_native_without_profiles(tmp_path):
-    empty = {name: np.zeros((0, B), dtype) for name, dtype in
-             (("angle_rad", float), ("range_m", float), ("intensity", np.float32),
-              ("valid", bool), ("point_dt_s", np.float32))}
+    empty = {
+        name: np.zeros((0, B), dtype)
+        for name, dtype in (
+            ("angle_rad", float),
+            ("range_m", float),
+            ("intensity", np.float32),
+            ("valid", bool),
+            ("point_dt_s", np.float32),
+        )
+    }
     path = raw_npz(tmp_path / "empty.npz", profile_t_s=np.zeros(0), **empty)
     assert_error(path, "capture holds no profiles")
 
@@ -287,8 +307,9 @@ def test_native_without_valid_beams(tmp_path):
 
 def test_e57_without_points_or_valid_points(tmp_path):
     path = tmp_path / "nopoints.e57"
-    write_raw_e57(path, [{"cartesianX": np.zeros(0), "cartesianY": np.zeros(0),
-                          "cartesianZ": np.zeros(0)}])
+    write_raw_e57(
+        path, [{"cartesianX": np.zeros(0), "cartesianY": np.zeros(0), "cartesianZ": np.zeros(0)}]
+    )
     assert_error(path, "holds no points")
     state = np.full(P * B, 2)
     assert_error(raw_e57(tmp_path / "novalid.e57", state=state), "holds no valid points")
@@ -306,13 +327,20 @@ def test_bag_without_messages_or_valid_ranges(tmp_path):
 
 def test_model_rejects_what_the_readers_refuse():
     cap = sample_capture(P, B)
-    base = {n: np.array(getattr(cap, n)) for n in
-            ("profile_t_s", "angle_rad", "range_m", "intensity", "valid", "point_dt_s")}
-    for name, edit in (("profile_t_s", _set(0, math.inf)), ("range_m", _set((0, 0), -1.0)),
-                       ("point_dt_s", _set((0, 0), np.nan))):
+    base = {
+        n: np.array(getattr(cap, n))
+        for n in ("profile_t_s", "angle_rad", "range_m", "intensity", "valid", "point_dt_s")
+    }
+    for name, edit in (
+        ("profile_t_s", _set(0, math.inf)),
+        ("range_m", _set((0, 0), -1.0)),
+        ("point_dt_s", _set((0, 0), np.nan)),
+    ):
         values = dict(base)
         values["valid"] = np.ones((P, B), bool) if name == "range_m" else base["valid"]
-        values["range_m"] = np.where(values["valid"], 1.0, np.nan) if name == "range_m" else base["range_m"]
+        values["range_m"] = (
+            np.where(values["valid"], 1.0, np.nan) if name == "range_m" else base["range_m"]
+        )
         values[name] = edit(values[name])
         with pytest.raises(DataError):
             Capture(**values)

@@ -12,23 +12,40 @@ from vilma_opt.errors import ConfigError
 from .conftest import assert_nothing_published, assert_one_line_error, invoke
 
 CONFIG_FILES = {
-    "wheel-in-mm": ("[device]\ndistance_per_turn_m = 1572\n",
-                    ("device.distance_per_turn_m", "millimetres")),
-    "r1-in-mm": ("[device]\nptf_floor_distance_m = 130\n",
-                 ("device.ptf_floor_distance_m", "millimetres")),
-    "r2-in-cm": ("[device]\nupright_down_channel_distance_m = 42.0\n",
-                 ("device.upright_down_channel_distance_m", "centimetres")),
-    "fov-in-radians": ("[device]\nfield_of_view_deg = 5.236\n",
-                       ("device.field_of_view_deg", "radians")),
-    "channel-in-radians": ("[device]\nup_channel_width_deg = 0.3927\n",
-                           ("device.up_channel_width_deg", "radians")),
-    "unknown-key": ("[device]\nrolling_radius_m = 0.25\n", ("device.rolling_radius_m", "unknown key")),
+    "wheel-in-mm": (
+        "[device]\ndistance_per_turn_m = 1572\n",
+        ("device.distance_per_turn_m", "millimetres"),
+    ),
+    "r1-in-mm": (
+        "[device]\nptf_floor_distance_m = 130\n",
+        ("device.ptf_floor_distance_m", "millimetres"),
+    ),
+    "r2-in-cm": (
+        "[device]\nupright_down_channel_distance_m = 42.0\n",
+        ("device.upright_down_channel_distance_m", "centimetres"),
+    ),
+    "fov-in-radians": (
+        "[device]\nfield_of_view_deg = 5.236\n",
+        ("device.field_of_view_deg", "radians"),
+    ),
+    "channel-in-radians": (
+        "[device]\nup_channel_width_deg = 0.3927\n",
+        ("device.up_channel_width_deg", "radians"),
+    ),
+    "unknown-key": (
+        "[device]\nrolling_radius_m = 0.25\n",
+        ("device.rolling_radius_m", "unknown key"),
+    ),
     "unknown-section": ("[wheel]\nradius_m = 0.25\n", ("wheel", "unknown key")),
-    "r1-beyond-r0": ("[device]\nptf_floor_distance_m = 0.3\n",
-                     ("device", "R1 = 0.3 m", "must be smaller than the rolling radius")),
+    "r1-beyond-r0": (
+        "[device]\nptf_floor_distance_m = 0.3\n",
+        ("device", "R1 = 0.3 m", "must be smaller than the rolling radius"),
+    ),
     "ranges-crossed": ("[device]\nmin_range_m = 200.0\n", ("device", "min_range_m < max_range_m")),
-    "channel-beyond-fov": ("[device]\ndown_channel_width_deg = 170.0\n",
-                           ("device", "down_channel_width_deg")),
+    "channel-beyond-fov": (
+        "[device]\ndown_channel_width_deg = 170.0\n",
+        ("device", "down_channel_width_deg"),
+    ),
     "text-for-number": ('[device]\nprofile_rate_hz = "fast"\n', ("device.profile_rate_hz",)),
     "infinite": ("[refine]\njerk_scale_rad_s3 = inf\n", ("refine.jerk_scale_rad_s3", "finite")),
     "nan": ("[device]\nmax_range_m = nan\n", ("device.max_range_m", "finite")),
@@ -70,20 +87,24 @@ def test_bad_config_file(samples, tmp_path, name):
 def test_bad_set_value(samples, override):
     with pytest.raises(ConfigError):
         load_config(None, [override])
-    assert_one_line_error(invoke("info", samples["npz"].root, "--set", override),
-                          *SET_VALUES[override])
+    assert_one_line_error(
+        invoke("info", samples["npz"].root, "--set", override), *SET_VALUES[override]
+    )
 
 
 def test_config_not_utf8_missing_or_a_folder(samples, tmp_path):
     binary = tmp_path / "binary.toml"
     binary.write_bytes(b"\xff\xfe[device]\n")
-    assert_one_line_error(invoke("info", samples["npz"].root, "--config", binary), binary,
-                          "not valid TOML")
+    assert_one_line_error(
+        invoke("info", samples["npz"].root, "--config", binary), binary, "not valid TOML"
+    )
     missing = tmp_path / "missing.toml"
-    assert_one_line_error(invoke("info", samples["npz"].root, "--config", missing), missing,
-                          "not found")
-    assert_one_line_error(invoke("info", samples["npz"].root, "--config", tmp_path), tmp_path,
-                          "cannot read")
+    assert_one_line_error(
+        invoke("info", samples["npz"].root, "--config", missing), missing, "not found"
+    )
+    assert_one_line_error(
+        invoke("info", samples["npz"].root, "--config", tmp_path), tmp_path, "cannot read"
+    )
 
 
 @pytest.mark.parametrize("command", ["refine", "estimate", "reconstruct"])
@@ -95,7 +116,8 @@ def test_bad_config_publishes_nothing(samples, tmp_path, command):
     result = invoke(command, samples["npz"].root, *extra, "--out", out, "--config", cfg)
     assert_one_line_error(result, cfg, "device.distance_per_turn_m")
     assert_nothing_published(out)
-    result = invoke(command, samples["npz"].root, *extra, "--out", out, "--set",
-                    "refine.max_iterations=many")
+    result = invoke(
+        command, samples["npz"].root, *extra, "--out", out, "--set", "refine.max_iterations=many"
+    )
     assert_one_line_error(result, "refine.max_iterations")
     assert_nothing_published(out)

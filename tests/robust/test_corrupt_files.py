@@ -31,8 +31,13 @@ FLIP_SEEDS = range(6)
 
 
 def _cut_at(name: str, size: int) -> int:
-    return {"empty": 0, "header-10": 10, "header-100": 100, "mid-data": size // 2,
-            "last-byte": size - 1}[name]
+    return {
+        "empty": 0,
+        "header-10": 10,
+        "header-100": 100,
+        "mid-data": size // 2,
+        "last-byte": size - 1,
+    }[name]
 
 
 def _rows(value) -> np.ndarray:
@@ -73,7 +78,13 @@ def _assert_truncated_read(sample, path):
 def test_truncated_file_library(samples, fmt, cut, tmp_path):
     sample, path = _truncated(samples, fmt, cut, tmp_path)
     outcome = _assert_truncated_read(sample, path)
-    if cut in ("empty", "header-10", "header-100") or fmt in CHECKSUMMED + ("las", "laz", "npz", "ply", "pcd"):
+    if cut in ("empty", "header-10", "header-100") or fmt in CHECKSUMMED + (
+        "las",
+        "laz",
+        "npz",
+        "ply",
+        "pcd",
+    ):
         assert outcome == "error"
 
 
@@ -81,8 +92,9 @@ def test_truncated_file_library(samples, fmt, cut, tmp_path):
 @pytest.mark.parametrize("fmt", FORMATS)
 def test_bit_flipped_file_library(samples, fmt, seed, tmp_path):
     sample = samples[fmt]
-    path, what = mutate_sample(sample, tmp_path / "in", np.random.default_rng([seed, 7]),
-                               mutation="flip")
+    path, what = mutate_sample(
+        sample, tmp_path / "in", np.random.default_rng([seed, 7]), mutation="flip"
+    )
     try:
         value = read_format(fmt, path)
     except InputFileError as exc:
@@ -132,8 +144,9 @@ def test_truncated_file_convert_writes_nothing(samples, fmt, tmp_path):
 def test_flipped_file_convert(samples, fmt, seed, tmp_path):
     """A flipped file either converts to what it holds or fails without writing anything."""
     sample = samples[fmt]
-    path, what = mutate_sample(sample, tmp_path / "in", np.random.default_rng([seed, 11]),
-                               mutation="flip")
+    path, what = mutate_sample(
+        sample, tmp_path / "in", np.random.default_rng([seed, 11]), mutation="flip"
+    )
     target = tmp_path / "out" / ("converted.npz" if sample.kind == "capture" else "converted.las")
     target.parent.mkdir()
     result = invoke("convert", path, target)

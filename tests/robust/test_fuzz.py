@@ -43,7 +43,9 @@ def test_cases_are_reproducible(tmp_path, samples):
     a = mutate_sample(sample, tmp_path / "a", np.random.default_rng([5, 9]))
     b = mutate_sample(sample, tmp_path / "b", np.random.default_rng([5, 9]))
     assert a[1] == b[1]
-    assert (tmp_path / "a" / sample.mutable[0]).read_bytes() == (tmp_path / "b" / sample.mutable[0]).read_bytes()
+    assert (tmp_path / "a" / sample.mutable[0]).read_bytes() == (
+        tmp_path / "b" / sample.mutable[0]
+    ).read_bytes()
 
 
 def test_e57_repaging_keeps_a_valid_file_valid(samples):

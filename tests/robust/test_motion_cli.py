@@ -21,8 +21,12 @@ from .conftest import assert_nothing_published, assert_one_line_error, invoke
 
 BEAMS = 301
 DEVICE = small_device(BEAMS)
-SETS = ["--set", f"device.upright_down_channel_distance_m={DEVICE.upright_down_channel_distance_m}",
-        "--set", f"device.beams_per_profile={BEAMS}"]
+SETS = [
+    "--set",
+    f"device.upright_down_channel_distance_m={DEVICE.upright_down_channel_distance_m}",
+    "--set",
+    f"device.beams_per_profile={BEAMS}",
+]
 SPEED = 2 * math.pi * 0.9  # rad/s
 
 
@@ -64,8 +68,15 @@ def test_no_floor_in_view_is_one_error_line(tmp_path):
     cap = ac.capture
     x, _ = cap.points_sensor_xz()
     keep = cap.valid & ~(np.abs(x) < 0.9)  # only the far side walls remain
-    blind = Capture(profile_t_s=cap.profile_t_s, angle_rad=cap.angle_rad, range_m=cap.range_m,
-                    intensity=cap.intensity, valid=keep, point_dt_s=cap.point_dt_s, source="x")
+    blind = Capture(
+        profile_t_s=cap.profile_t_s,
+        angle_rad=cap.angle_rad,
+        range_m=cap.range_m,
+        intensity=cap.intensity,
+        valid=keep,
+        point_dt_s=cap.point_dt_s,
+        source="x",
+    )
     path = tmp_path / "nofloor.npz"
     write_capture(path, blind)
     out = tmp_path / "out"
@@ -93,7 +104,9 @@ def test_rolling_backwards_reads_as_the_mirror_forward_roll(tmp_path):
     """A capture rolled backwards from start to end holds exactly the data of a forward roll
     through the mirror image of the scene (theta -> -theta, y -> -y): the scan data cannot tell
     them apart, so by default refine returns that mirror, a forward (increasing) theta."""
-    ac, path = _write(tmp_path, "backwards", BackwardsMotion(knots=((0.0, SPEED), (1.0, SPEED))), 1.5)
+    ac, path = _write(
+        tmp_path, "backwards", BackwardsMotion(knots=((0.0, SPEED), (1.0, SPEED))), 1.5
+    )
     out = tmp_path / "out"
     result = _refine(path, out)
     assert result.exit_code == 0, result.output
@@ -106,7 +119,9 @@ def test_rolling_backwards_reads_as_the_mirror_forward_roll(tmp_path):
 def test_rolling_backwards_declared_is_correct(tmp_path):
     """``input.rolling_direction = "backward"`` turns the mirror back: theta decreases and
     matches the truth."""
-    ac, path = _write(tmp_path, "backwards", BackwardsMotion(knots=((0.0, SPEED), (1.0, SPEED))), 1.5)
+    ac, path = _write(
+        tmp_path, "backwards", BackwardsMotion(knots=((0.0, SPEED), (1.0, SPEED))), 1.5
+    )
     out = tmp_path / "out"
     result = _refine(path, out, "--set", "input.rolling_direction='backward'")
     assert result.exit_code == 0, result.output
@@ -119,8 +134,9 @@ def test_rolling_backwards_declared_is_correct(tmp_path):
 def _stopping_motion(stop_s: float) -> Motion:
     """1.6 s rolling, slowing to rest, ``stop_s`` at rest, rolling on again."""
     a, b = 2.0, 2.0 + stop_s
-    return Motion(knots=((0.0, SPEED), (1.6, SPEED), (a, 0.0), (b, 0.0), (b + 0.4, SPEED),
-                         (b + 2.0, SPEED)))
+    return Motion(
+        knots=((0.0, SPEED), (1.6, SPEED), (a, 0.0), (b, 0.0), (b + 0.4, SPEED), (b + 2.0, SPEED))
+    )
 
 
 def _check_stop(tmp_path, stop_s):
@@ -150,16 +166,26 @@ def test_stop_of_a_minute(tmp_path):
 
 def _with_huge_ranges(tmp_path):
     """A rolling capture where 1 % of the beams return 1e9 m (a scanner's overflow value)."""
-    ac = analytic_capture(Motion(knots=((0.0, SPEED), (1.0, SPEED))), 2.0, device=DEVICE,
-                          noise_m=0.002, seed=3)
+    ac = analytic_capture(
+        Motion(knots=((0.0, SPEED), (1.0, SPEED))), 2.0, device=DEVICE, noise_m=0.002, seed=3
+    )
     cap = ac.capture
     ranges, valid = np.array(cap.range_m), np.array(cap.valid)
     huge = np.random.default_rng(0).random(ranges.shape) < 0.01
     ranges[huge], valid[huge] = 1e9, True
     path = tmp_path / "huge.npz"
-    write_capture(path, Capture(profile_t_s=cap.profile_t_s, angle_rad=cap.angle_rad,
-                                range_m=ranges, intensity=cap.intensity, valid=valid,
-                                point_dt_s=cap.point_dt_s, source="huge"))
+    write_capture(
+        path,
+        Capture(
+            profile_t_s=cap.profile_t_s,
+            angle_rad=cap.angle_rad,
+            range_m=ranges,
+            intensity=cap.intensity,
+            valid=valid,
+            point_dt_s=cap.point_dt_s,
+            source="huge",
+        ),
+    )
     return ac, path
 
 
@@ -178,9 +204,21 @@ def test_huge_ranges_refine_finishes(tmp_path):
     _, path = _with_huge_ranges(tmp_path)
     out = tmp_path / "out"
     try:
-        proc = subprocess.run([sys.executable, "-m", "vilma_opt.cli.main", "refine", str(path),
-                               "--out", str(out), *SETS], capture_output=True, text=True,
-                              timeout=120)
+        proc = subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "vilma_opt.cli.main",
+                "refine",
+                str(path),
+                "--out",
+                str(out),
+                *SETS,
+            ],
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
     except subprocess.TimeoutExpired:
         pytest.fail("refine did not finish within 120 s")
     assert proc.returncode in (0, 2), proc.stderr

@@ -37,8 +37,11 @@ def captures(draw, equal_steps: bool = False):
     n_b = draw(st.integers(2, 12))
     seed = draw(st.integers(0, 2**32 - 1))
     rng = np.random.default_rng(seed)
-    t0 = draw(st.floats(0.0, 2e9, allow_nan=False)) if equal_steps else draw(
-        st.floats(-1e6, 2e9, allow_nan=False))
+    t0 = (
+        draw(st.floats(0.0, 2e9, allow_nan=False))
+        if equal_steps
+        else draw(st.floats(-1e6, 2e9, allow_nan=False))
+    )
     period = draw(st.floats(1e-3, 1.0))
     span = draw(st.floats(0.1, 2 * math.pi - 0.1))
     angles = -span / 2 + np.arange(n_b) * span / (n_b - 1)
@@ -60,9 +63,15 @@ def captures(draw, equal_steps: bool = False):
     times = t0 + np.arange(n_p) * period
     if equal_steps:  # profiles must stay apart at nanosecond stamps
         times = np.round(times * 1e6) / 1e6
-    return Capture(profile_t_s=times, angle_rad=np.broadcast_to(angles, (n_p, n_b)),
-                   range_m=ranges, intensity=intensity, valid=valid, point_dt_s=dt,
-                   source="hypothesis")
+    return Capture(
+        profile_t_s=times,
+        angle_rad=np.broadcast_to(angles, (n_p, n_b)),
+        range_m=ranges,
+        intensity=intensity,
+        valid=valid,
+        point_dt_s=dt,
+        source="hypothesis",
+    )
 
 
 @st.composite
@@ -70,11 +79,13 @@ def clouds(draw):
     n = draw(st.integers(1, 200))
     rng = np.random.default_rng(draw(st.integers(0, 2**32 - 1)))
     scale = draw(st.sampled_from([1.0, 100.0, 5000.0]))
-    return Cloud(points_xyz=rng.uniform(-scale, scale, (n, 3)),
-                 t_s=draw(st.floats(0, 2e9)) + np.sort(rng.uniform(0, 100, n)),
-                 intensity=rng.uniform(0, 1, n).astype(np.float32),
-                 profile_index=rng.integers(-1, 10**6, n),
-                 beam_index=rng.integers(-1, 10**4, n).astype(np.int32))
+    return Cloud(
+        points_xyz=rng.uniform(-scale, scale, (n, 3)),
+        t_s=draw(st.floats(0, 2e9)) + np.sort(rng.uniform(0, 100, n)),
+        intensity=rng.uniform(0, 1, n).astype(np.float32),
+        profile_index=rng.integers(-1, 10**6, n),
+        beam_index=rng.integers(-1, 10**4, n).astype(np.int32),
+    )
 
 
 def _tmp() -> Path:
@@ -89,13 +100,18 @@ def _tmp() -> Path:
 def test_native_and_e57_capture_round_trip_exact(cap):
     folder = _tmp()
     for name in ("c.npz", "c.e57"):
-        back = io.read_capture(folder / name) if io.write_capture(folder / name, cap) is None else None
+        back = (
+            io.read_capture(folder / name) if io.write_capture(folder / name, cap) is None else None
+        )
         assert_array_equal(back.valid, cap.valid)
         v = cap.valid
         assert_allclose(back.range_m[v], cap.range_m[v], rtol=1e-15)
         assert_allclose(_wrap(back.angle_rad[v] - cap.angle_rad[v]), 0, atol=1e-12)
-        assert_array_equal(back.profile_t_s, cap.profile_t_s) if name == "c.npz" else assert_allclose(
-            back.profile_t_s, cap.profile_t_s, rtol=0, atol=1e-6)
+        assert_array_equal(
+            back.profile_t_s, cap.profile_t_s
+        ) if name == "c.npz" else assert_allclose(
+            back.profile_t_s, cap.profile_t_s, rtol=0, atol=1e-6
+        )
         assert_allclose(back.point_dt_s, cap.point_dt_s, rtol=0, atol=1e-6)
         assert_array_equal(back.intensity, cap.intensity)
 
@@ -111,7 +127,9 @@ def test_bag_capture_round_trip_within_float32(cap, name):
     v = cap.valid
     assert_array_equal(back.range_m[v], cap.range_m[v].astype(np.float32))  # ranges are float32
     assert_allclose(_wrap(back.angle_rad[v] - cap.angle_rad[v]), 0, atol=2e-6)
-    assert_allclose(back.profile_t_s, cap.profile_t_s, rtol=0, atol=1e-9 + 1e-15 * abs(cap.profile_t_s).max())
+    assert_allclose(
+        back.profile_t_s, cap.profile_t_s, rtol=0, atol=1e-9 + 1e-15 * abs(cap.profile_t_s).max()
+    )
     assert_allclose(back.point_dt_s, cap.point_dt_s, rtol=0, atol=1e-7)
 
 
@@ -140,8 +158,11 @@ def test_text_round_trips_within_their_decimals(n, t0, seed):
     t = t0 + np.cumsum(rng.uniform(1e-3, 1.0, n))
     theta = ThetaSeries(t_s=t, theta_rad=np.cumsum(rng.uniform(0, 0.2, n)) - 5.0)
     q = rng.normal(size=(n, 4))
-    traj = Trajectory(t_s=t, positions_xyz=rng.uniform(-100, 100, (n, 3)),
-                      quat_xyzw=q / np.linalg.norm(q, axis=1, keepdims=True))
+    traj = Trajectory(
+        t_s=t,
+        positions_xyz=rng.uniform(-100, 100, (n, 3)),
+        quat_xyzw=q / np.linalg.norm(q, axis=1, keepdims=True),
+    )
     folder = _tmp()
     io.write_theta(folder / "t.csv", theta)
     io.write_trajectory(folder / "t.tum", traj)
@@ -173,10 +194,15 @@ def _prefix(fmt: str) -> bytes:
 
 
 @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(st.sampled_from([f for f in FORMATS if f not in ("db3", "mcap")]),
-       st.integers(0, 600), st.binary(max_size=3000))
+@given(
+    st.sampled_from([f for f in FORMATS if f not in ("db3", "mcap")]),
+    st.integers(0, 600),
+    st.binary(max_size=3000),
+)
 def test_garbage_bytes_raise_only_input_file_error(fmt, keep, noise):
-    suffix = {"e57": ".e57", "e57-cloud": ".e57", "tum": ".tum", "theta": ".csv"}.get(fmt, f".{fmt}")
+    suffix = {"e57": ".e57", "e57-cloud": ".e57", "tum": ".tum", "theta": ".csv"}.get(
+        fmt, f".{fmt}"
+    )
     path = _tmp() / f"garbage{suffix}"
     path.write_bytes(_prefix(fmt)[:keep] + noise)
     try:
@@ -231,13 +257,22 @@ def test_eq8_puts_a_floor_point_at_z0_for_any_theta(theta, x, per_turn):
 
 
 @settings(max_examples=60, deadline=None)
-@given(st.integers(2, 20), st.integers(0, 19), st.sampled_from([np.nan, np.inf, -np.inf]),
-       st.sampled_from(["profile_t_s", "point_dt_s"]))
+@given(
+    st.integers(2, 20),
+    st.integers(0, 19),
+    st.sampled_from([np.nan, np.inf, -np.inf]),
+    st.sampled_from(["profile_t_s", "point_dt_s"]),
+)
 def test_capture_rejects_non_finite_times(n, k, bad, name):
     k = k % n
-    values = dict(profile_t_s=np.arange(n, dtype=float), angle_rad=np.zeros((n, 3)),
-                  range_m=np.ones((n, 3)), intensity=np.zeros((n, 3), np.float32),
-                  valid=np.ones((n, 3), bool), point_dt_s=np.zeros((n, 3), np.float32))
+    values = dict(
+        profile_t_s=np.arange(n, dtype=float),
+        angle_rad=np.zeros((n, 3)),
+        range_m=np.ones((n, 3)),
+        intensity=np.zeros((n, 3), np.float32),
+        valid=np.ones((n, 3), bool),
+        point_dt_s=np.zeros((n, 3), np.float32),
+    )
     values[name] = np.array(values[name])
     values[name][(k,) if name == "profile_t_s" else (k, 1)] = bad
     with pytest.raises(DataError):

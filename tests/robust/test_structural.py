@@ -40,6 +40,7 @@ def _las_field(offset: int, fmt: str, value: int):
         out = bytearray(data)
         struct.pack_into(fmt, out, offset, value)
         return bytes(out)
+
     return edit
 
 
@@ -62,23 +63,27 @@ def test_las_offset_to_points_beyond_the_file(samples, tmp_path):
 
 def test_laz_chunk_table_count_huge_does_not_abort(samples, tmp_path):
     """lazrs allocated the announced chunk table (26 GB) and aborted the process."""
+
     def edit(data: bytes) -> bytes:
         offset = struct.unpack_from("<I", data, 96)[0]
         table = struct.unpack_from("<q", data, offset)[0]
         out = bytearray(data)
         struct.pack_into("<I", out, table + 4, 0x7FFFFFFF)
         return bytes(out)
+
     path = _damaged(samples, "laz", tmp_path, edit)
     _assert_refused("laz", path, "chunk table lists 2147483647 chunks")
 
 
 def test_laz_points_filled_with_ones_do_not_crash(samples, tmp_path):
     """lazrs reads out of bounds (SIGSEGV) on this; the decoder runs in a child process."""
+
     def edit(data: bytes) -> bytes:
         offset = struct.unpack_from("<I", data, 96)[0]
         table = struct.unpack_from("<q", data, offset)[0]
         start = offset + 8 + 300
         return data[:start] + b"\xff" * (table - start) + data[table:]
+
     path = _damaged(samples, "laz", tmp_path, edit)
     _assert_refused("laz", path)
 
@@ -87,22 +92,29 @@ def _replace(old: bytes, new: bytes):
     def edit(data: bytes) -> bytes:
         assert old in data
         return data.replace(old, new, 1)
+
     return edit
 
 
 @pytest.mark.parametrize("count", [b"900000000", b"9000000000000", b"-5", b"299"])
 def test_ply_vertex_count_must_fit_the_file(samples, tmp_path, count):
-    path = _damaged(samples, "ply", tmp_path, _replace(b"element vertex 300", b"element vertex " + count))
+    path = _damaged(
+        samples, "ply", tmp_path, _replace(b"element vertex 300", b"element vertex " + count)
+    )
     _assert_refused("ply", path, "not a readable point cloud")
 
 
-@pytest.mark.parametrize("edit", [
-    (b"POINTS 300", b"POINTS 90000000000"),
-    (b"WIDTH 300", b"WIDTH 90000000000"),
-    (b"POINTS 300", b"POINTS 299"),
-    (b"SIZE 8 8 8", b"SIZE 8 8 3"),
-    (b"DATA binary", b"DATA binary_compressed"),
-], ids=["points", "width", "one-less", "size", "compressed"])
+@pytest.mark.parametrize(
+    "edit",
+    [
+        (b"POINTS 300", b"POINTS 90000000000"),
+        (b"WIDTH 300", b"WIDTH 90000000000"),
+        (b"POINTS 300", b"POINTS 299"),
+        (b"SIZE 8 8 8", b"SIZE 8 8 3"),
+        (b"DATA binary", b"DATA binary_compressed"),
+    ],
+    ids=["points", "width", "one-less", "size", "compressed"],
+)
 def test_pcd_header_must_fit_the_file(samples, tmp_path, edit):
     path = _damaged(samples, "pcd", tmp_path, _replace(*edit))
     _assert_refused("pcd", path, "not a readable point cloud")
@@ -113,14 +125,22 @@ def test_pcd_header_must_fit_the_file(samples, tmp_path, edit):
 def test_e57_record_count_beyond_the_file(samples, tmp_path, fmt, count):
     """A CRC-valid file claiming more points than it holds: numpy was asked for petabytes."""
     real = b'recordCount="288"' if fmt == "e57" else b'recordCount="300"'
-    path = _damaged(samples, fmt, tmp_path,
-                    lambda data: e57_edit_xml(data, real, b'recordCount="' + count + b'"'))
+    path = _damaged(
+        samples,
+        fmt,
+        tmp_path,
+        lambda data: e57_edit_xml(data, real, b'recordCount="' + count + b'"'),
+    )
     _assert_refused(fmt, path, "claims")
 
 
 def test_e57_binary_section_offset_beyond_the_file(samples, tmp_path):
-    path = _damaged(samples, "e57", tmp_path,
-                    lambda data: e57_edit_xml(data, b'fileOffset="48"', b'fileOffset="99999999"'))
+    path = _damaged(
+        samples,
+        "e57",
+        tmp_path,
+        lambda data: e57_edit_xml(data, b'fileOffset="48"', b'fileOffset="99999999"'),
+    )
     _assert_refused("e57", path, "not a readable E57 file")
 
 
@@ -146,10 +166,9 @@ def test_npz_array_shape_beyond_the_member(samples, tmp_path):
 
 
 def test_npz_header_not_an_object(samples, tmp_path):
-    _assert_refused("npz", _npz_header_list(samples, tmp_path), "not a vilma-opt-capture file",
-                    cli=False)
-
-
+    _assert_refused(
+        "npz", _npz_header_list(samples, tmp_path), "not a vilma-opt-capture file", cli=False
+    )
 
 
 def test_npz_array_shape_beyond_the_member_cli(samples, tmp_path):

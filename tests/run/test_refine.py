@@ -21,14 +21,18 @@ from vilma_opt.run import refine_file, run_refine, scan_capture
 from vilma_opt.testing.analytic import Motion, analytic_capture, small_device
 
 DEVICE = small_device(601)
-SETS = [f"device.upright_down_channel_distance_m={DEVICE.upright_down_channel_distance_m}",
-        "device.beams_per_profile=601"]
+SETS = [
+    f"device.upright_down_channel_distance_m={DEVICE.upright_down_channel_distance_m}",
+    "device.beams_per_profile=601",
+]
 
 
 @pytest.fixture(scope="module")
 def rolling():
-    motion = Motion(knots=((0.0, 0.0), (0.3, 0.0), (0.8, 2 * math.pi * 0.9), (4.0, 2 * math.pi * 0.6)),
-                    mass_wobble=0.15)
+    motion = Motion(
+        knots=((0.0, 0.0), (0.3, 0.0), (0.8, 2 * math.pi * 0.9), (4.0, 2 * math.pi * 0.6)),
+        mass_wobble=0.15,
+    )
     return analytic_capture(motion, 4.0, device=DEVICE, noise_m=0.002, seed=4)
 
 
@@ -52,7 +56,9 @@ def test_native_source_reads_the_same_values_chunk_by_chunk(npz):
         b = int(min(whole.n_profiles, a + rng.integers(1, 90)))
         chunk = src.chunk(int(a), b)
         for name in ("range_m", "angle_rad", "intensity", "point_dt_s", "valid", "profile_t_s"):
-            np.testing.assert_array_equal(getattr(chunk, name), getattr(whole, name)[a:b], err_msg=name)
+            np.testing.assert_array_equal(
+                getattr(chunk, name), getattr(whole, name)[a:b], err_msg=name
+            )
 
 
 def test_native_source_refuses_compressed_and_truncated_files(tmp_path, npz):
@@ -77,17 +83,22 @@ def test_scan_with_spilled_candidates_equals_the_in_memory_scan(tmp_path, npz, r
     assert len(list(spill.iterdir())) == len(disk.candidates) > 1  # really spilled, in chunks
     for name in ("d_up_m", "d_down_m", "zenith_t_s", "valid_per_profile"):
         np.testing.assert_array_equal(getattr(mem, name), getattr(disk, name), err_msg=name)
-    assert mem.n_valid == rolling.capture.n_valid and mem.duration_s == pytest.approx(rolling.capture.duration_s)
+    assert mem.n_valid == rolling.capture.n_valid and mem.duration_s == pytest.approx(
+        rolling.capture.duration_s
+    )
     a = list(mem.candidates)
     b = list(disk.candidates)
     for name in ("profile", "t_s", "z_m", "straight"):
         np.testing.assert_array_equal(
-            np.concatenate([getattr(c, name) for c in a]), np.concatenate([getattr(c, name) for c in b])
+            np.concatenate([getattr(c, name) for c in a]),
+            np.concatenate([getattr(c, name) for c in b]),
         )
 
 
 @pytest.mark.parametrize("outlier", [True, False])
-def test_streamed_refine_equals_the_in_memory_pipeline(tmp_path, npz, rolling, monkeypatch, outlier):
+def test_streamed_refine_equals_the_in_memory_pipeline(
+    tmp_path, npz, rolling, monkeypatch, outlier
+):
     """refine_file on a native capture (read chunk by chunk, candidates spilled, cloud streamed
     to PLY/LAZ in small chunks) gives the in-memory run_refine's theta and cloud."""
     cfg = load_config(None, [*SETS, f"filter.outlier={str(outlier).lower()}"])
@@ -116,7 +127,9 @@ def test_results_do_not_depend_on_the_chunk_size(tmp_path, npz, monkeypatch):
         monkeypatch.setattr(pipeline_cloud, "CHUNK_PROFILES", chunk)
         refine_file(npz, tmp_path / f"c{chunk}", cfg)
         clouds.append(read_cloud(tmp_path / f"c{chunk}" / "cloud.ply"))
-    assert (tmp_path / "c33" / "theta.csv").read_text() == (tmp_path / "c400" / "theta.csv").read_text()
+    assert (tmp_path / "c33" / "theta.csv").read_text() == (
+        tmp_path / "c400" / "theta.csv"
+    ).read_text()
     np.testing.assert_array_equal(clouds[0].points_xyz, clouds[1].points_xyz)
 
 
@@ -124,8 +137,13 @@ def test_results_do_not_depend_on_the_chunk_size(tmp_path, npz, monkeypatch):
 def test_sin_filter_carries_its_score_across_chunks(score):
     rng = np.random.default_rng(3)
     n = 30_000
-    cloud = Cloud(points_xyz=rng.random((n, 3)), t_s=np.sort(rng.random(n) * 8), intensity=np.ones(n, np.float32),
-                  profile_index=np.arange(n), beam_index=np.zeros(n, np.int32))
+    cloud = Cloud(
+        points_xyz=rng.random((n, 3)),
+        t_s=np.sort(rng.random(n) * 8),
+        intensity=np.ones(n, np.float32),
+        profile_index=np.arange(n),
+        beam_index=np.zeros(n, np.int32),
+    )
     theta = ThetaSeries(t_s=np.linspace(0, 8, 50), theta_rad=np.linspace(0, 40, 50))
     whole = sin_theta_filter(cloud, theta, score=score)
     stream = SinThetaStream(theta, score=score)
@@ -139,9 +157,13 @@ def test_stream_writer_round_trips_and_aborts_cleanly(tmp_path, suffix):
     rng = np.random.default_rng(5)
 
     def chunk(n, t0):
-        return Cloud(points_xyz=rng.normal(0, 20, (n, 3)), t_s=t0 + np.arange(n) * 1e-5,
-                     intensity=rng.random(n).astype(np.float32), profile_index=np.arange(n) + 10**6,
-                     beam_index=rng.integers(0, 8534, n).astype(np.int32))
+        return Cloud(
+            points_xyz=rng.normal(0, 20, (n, 3)),
+            t_s=t0 + np.arange(n) * 1e-5,
+            intensity=rng.random(n).astype(np.float32),
+            profile_index=np.arange(n) + 10**6,
+            beam_index=rng.integers(0, 8534, n).astype(np.int32),
+        )
 
     parts = [chunk(1000, 0.0), chunk(0, 1.0), chunk(2345, 2.0)]
     path = tmp_path / f"c.{suffix}"
@@ -181,14 +203,31 @@ def test_reconstruct_command_streams_the_same_cloud(tmp_path, npz, rolling):
     from vilma_opt.io import write_theta
     from vilma_opt.reconstruct import reconstruct
 
-    theta = ThetaSeries(rolling.capture.zenith_t_s(), rolling.truth_at(rolling.capture.zenith_t_s()))
+    theta = ThetaSeries(
+        rolling.capture.zenith_t_s(), rolling.truth_at(rolling.capture.zenith_t_s())
+    )
     write_theta(tmp_path / "theta.csv", theta)
     theta = read_theta(tmp_path / "theta.csv")
     out = tmp_path / "rec"
     sets = [x for kv in SETS for x in ("--set", kv)]
-    result = CliRunner().invoke(app, ["reconstruct", str(npz), "--theta", str(tmp_path / "theta.csv"), "--out",
-                                      str(out), "--mode", "per-point", "--set", "output.cloud_formats=['ply']",
-                                      "--set", "reconstruct.chunk_profiles=45", *sets])
+    result = CliRunner().invoke(
+        app,
+        [
+            "reconstruct",
+            str(npz),
+            "--theta",
+            str(tmp_path / "theta.csv"),
+            "--out",
+            str(out),
+            "--mode",
+            "per-point",
+            "--set",
+            "output.cloud_formats=['ply']",
+            "--set",
+            "reconstruct.chunk_profiles=45",
+            *sets,
+        ],
+    )
     assert result.exit_code == 0, result.output
     cfg = load_config(None, SETS)
     whole = reconstruct(rolling.capture, theta, DEVICE, "per-point")

@@ -264,13 +264,16 @@ def test_gravity_restarts_the_wheel_when_the_brake_lets_go():
     cfg = config(*over)
     phase = math.pi / 2 - math.radians(40.0)  # the mass level with the axis, ahead of it
     t_b = brake_time_for_phase(
-        flat_floor(), cfg.device, cfg.simulate.motion, phase_rad=phase, duration_s=9.0,
-        brake_duration_s=1.0, earliest_s=1.0,
+        flat_floor(),
+        cfg.device,
+        cfg.simulate.motion,
+        phase_rad=phase,
+        duration_s=9.0,
+        brake_duration_s=1.0,
+        earliest_s=1.0,
     )
     assert t_b is not None
-    m, _ = motion_on(
-        flat_floor(), *over, f"simulate.motion.brake_times_s=[{t_b}]", duration_s=9.0
-    )
+    m, _ = motion_on(flat_floor(), *over, f"simulate.motion.brake_times_s=[{t_b}]", duration_s=9.0)
     s = m.state(np.array([t_b + 0.5, t_b + 0.99, t_b + 1.3]))
     assert s.rate_rad_s[0] == 0.0 and s.rate_rad_s[1] == 0.0
     assert s.theta_floor_rad[2] > s.theta_floor_rad[1] + 0.01  # rolled off before the push
@@ -290,13 +293,24 @@ def test_brake_time_for_phase_rests_the_wheel_with_the_floor_out_of_view():
     scene = carpark()
     hold = 1.5
     t_b = brake_time_for_phase(
-        scene.floor, cfg.device, cfg.simulate.motion, phase_rad=math.pi / 2, modulo_rad=math.pi,
-        duration_s=6.0, seed=0, brake_duration_s=hold, earliest_s=2.2,
+        scene.floor,
+        cfg.device,
+        cfg.simulate.motion,
+        phase_rad=math.pi / 2,
+        modulo_rad=math.pi,
+        duration_s=6.0,
+        seed=0,
+        brake_duration_s=hold,
+        earliest_s=2.2,
     )
     assert t_b is not None and 2.2 <= t_b <= 6.0 - hold
     sim_cfg = config(
-        *CLEAN, *SMALL_TLS, "simulate.duration_s=6.0", "device.beams_per_profile=400",
-        f"simulate.motion.brake_times_s=[{t_b}]", f"simulate.motion.brake_durations_s=[{hold}]",
+        *CLEAN,
+        *SMALL_TLS,
+        "simulate.duration_s=6.0",
+        "device.beams_per_profile=400",
+        f"simulate.motion.brake_times_s=[{t_b}]",
+        f"simulate.motion.brake_durations_s=[{hold}]",
     )
     sim = simulate(sim_cfg.simulate, sim_cfg.device, scene=scene)
     zen = sim.theta_floor_truth.t_s

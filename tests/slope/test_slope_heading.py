@@ -37,7 +37,9 @@ def test_zero_states_are_eq8():
     x, z = rng.uniform(-5, 5, n), rng.uniform(-5, 5, n)
     th = np.sort(rng.uniform(0, 60, n))
     st = np.zeros((n, 5))
-    got = world_points(x, dev.sensor_offset_m + z, th, st, dev.rolling_radius_m * th, dev.rolling_radius_m)
+    got = world_points(
+        x, dev.sensor_offset_m + z, th, st, dev.rolling_radius_m * th, dev.rolling_radius_m
+    )
     np.testing.assert_allclose(got, sensor_to_world(x, z, th, dev), atol=1e-12)
 
 
@@ -71,17 +73,31 @@ def _motion_on_sloped_floor():
     from vilma_opt.simulate.motion import simulate_motion
     from vilma_opt.simulate.scene import AnalyticFloor, HeightField
 
-    floor = AnalyticFloor(HeightField(grade=(0.01, 0.004), drains=((0.8, 4.0, 0.05, 3.0), (-0.8, 9.0, 0.05, 4.0))))
+    floor = AnalyticFloor(
+        HeightField(grade=(0.01, 0.004), drains=((0.8, 4.0, 0.05, 3.0), (-0.8, 9.0, 0.05, 4.0)))
+    )
     cfg = VilmaConfig()
-    motion = simulate_motion(floor, cfg.device, cfg.simulate.motion, duration_s=12.0, rng=np.random.default_rng([3, 0]))
+    motion = simulate_motion(
+        floor, cfg.device, cfg.simulate.motion, duration_s=12.0, rng=np.random.default_rng([3, 0])
+    )
     return motion, cfg.device
 
 
 def _truth_states(path, r0: float, step: float = 0.02) -> SlowStates:
     s = r0 * path.rolled_rad
     knots = np.arange(-0.5, s[-1], step)
-    vals = np.column_stack([np.interp(knots, s, v) for v in (
-        path.tilt_rad, path.roll_rad, path.heading_rad, path.contact_xyz[:, 0], path.contact_xyz[:, 2])])
+    vals = np.column_stack(
+        [
+            np.interp(knots, s, v)
+            for v in (
+                path.tilt_rad,
+                path.roll_rad,
+                path.heading_rad,
+                path.contact_xyz[:, 0],
+                path.contact_xyz[:, 2],
+            )
+        ]
+    )
     return SlowStates(float(knots[0]), step, vals, 0.0)
 
 
@@ -92,9 +108,15 @@ def test_model_poses_match_the_simulator():
     t = np.linspace(0.0, 12.0, 600)
     truth = motion.trajectory(t)
     assert np.ptp(motion.path.tilt_rad) > 0.02 and np.ptp(motion.path.roll_rad) > 0.01
-    model = SlopeHeadingModel.of(motion.theta_series(t, floor_relative=True), _truth_states(motion.path, dev.rolling_radius_m), dev)
+    model = SlopeHeadingModel.of(
+        motion.theta_series(t, floor_relative=True),
+        _truth_states(motion.path, dev.rolling_radius_m),
+        dev,
+    )
     traj = model.trajectory()
-    np.testing.assert_allclose(traj.positions_xyz, truth.positions_xyz, atol=2e-4)  # 2 cm knots: < 0.2 mm
+    np.testing.assert_allclose(
+        traj.positions_xyz, truth.positions_xyz, atol=2e-4
+    )  # 2 cm knots: < 0.2 mm
     dots = np.abs(np.einsum("ij,ij->i", traj.quat_xyzw, truth.quat_xyzw))
     assert np.degrees(2 * np.arccos(np.clip(dots, -1, 1))).max() < 0.01
 
@@ -129,13 +151,20 @@ def test_surface_observations_are_exact_on_the_analytic_corridor():
 def test_chunked_reconstruction_equals_whole():
     ac, dev = _corridor()
     grid = SlowStates.zeros(-2, 10, 0.25, 0.0)
-    model = SlopeHeadingModel.of(ac.truth(), grid.with_values(
-        np.tile([0.01, -0.005, 0.02, 0.0, 0.0], (grid.n_knots, 1))), dev)
+    model = SlopeHeadingModel.of(
+        ac.truth(),
+        grid.with_values(np.tile([0.01, -0.005, 0.02, 0.0, 0.0], (grid.n_knots, 1))),
+        dev,
+    )
     whole = place(ac.capture, model, chunk_profiles=10_000)
-    parts = [place(ac.capture.select_profiles(slice(a, a + 97)), model, first_profile=a)
-             for a in range(0, ac.capture.n_profiles, 97)]
+    parts = [
+        place(ac.capture.select_profiles(slice(a, a + 97)), model, first_profile=a)
+        for a in range(0, ac.capture.n_profiles, 97)
+    ]
     np.testing.assert_array_equal(np.concatenate([p.points_xyz for p in parts]), whole.points_xyz)
-    np.testing.assert_array_equal(np.concatenate([p.profile_index for p in parts]), whole.profile_index)
+    np.testing.assert_array_equal(
+        np.concatenate([p.profile_index for p in parts]), whole.profile_index
+    )
 
 
 # ---------------------------------------------------------------------------------- solver
@@ -164,6 +193,7 @@ def test_active_set_step_equals_the_casadi_qp():
     qp = _MonotoneQP(abs(H) + sp.eye(n, format="csr"), L)
     ref, ok = qp.solve(H, g, theta, np.full(n, 1e3))
     assert ok
+
     def model(d):
         return g @ d + 0.5 * d @ (H @ d)
 
@@ -180,12 +210,22 @@ def _ramp(slope_rad: float, tilt_sigma: float):
     from vilma_opt.testing.analytic import Motion
 
     dev = small_device(beams=1067)
-    motion = Motion(knots=((0.0, 0.0), (0.3, 0.0), (0.8, 5.0), (6.0, 3.0), (6.5, 5.0), (11.0, 2.0)), mass_wobble=0.2)
-    corridor = Corridor(slope_rad=slope_rad, start_wall_y_m=-3.0, end_wall_y_m=16.0, half_width_m=1.5)
+    motion = Motion(
+        knots=((0.0, 0.0), (0.3, 0.0), (0.8, 5.0), (6.0, 3.0), (6.5, 5.0), (11.0, 2.0)),
+        mass_wobble=0.2,
+    )
+    corridor = Corridor(
+        slope_rad=slope_rad, start_wall_y_m=-3.0, end_wall_y_m=16.0, half_width_m=1.5
+    )
     ac = analytic_capture(motion, 11.0, device=dev, corridor=corridor, noise_m=0.002)
     run = refine_source(ac.capture, VilmaConfig(device=dev))
-    res = refine_slope_heading(ac.capture, run.theta, dev, SlopeConfig(level_tilt_sigma_rad=tilt_sigma),
-                               start_upright=run.start_upright)
+    res = refine_slope_heading(
+        ac.capture,
+        run.theta,
+        dev,
+        SlopeConfig(level_tilt_sigma_rad=tilt_sigma),
+        start_upright=run.start_upright,
+    )
     return ac, run, res
 
 
@@ -196,7 +236,9 @@ def test_ramp_pitch_from_vertical_faces_when_the_ceiling_may_tilt():
     ac, run, res = _ramp(0.02, 0.05)
     s = _inside(res, 0.3)
     pitch = res.state("pitch", s)
-    assert abs(np.mean(pitch) - (-0.02)) < 0.001 and np.std(pitch) < 0.001  # floor frame rises: p = -slope
+    assert (
+        abs(np.mean(pitch) - (-0.02)) < 0.001 and np.std(pitch) < 0.001
+    )  # floor frame rises: p = -slope
     truth = ac.truth()
     assert _theta_rms(res.theta, truth) < 1.5 * _theta_rms(run.theta, truth) + 2e-4
     _, _, held = _ramp(0.02, 1e-4)
@@ -211,12 +253,19 @@ def test_without_a_ceiling_the_floor_and_faces_carry_it():
     from vilma_opt.run import refine_source
 
     dev = small_device(beams=601)
-    ac = analytic_capture(pushed_motion(), 7.0, device=dev, corridor=Corridor(ceiling_m=60.0), noise_m=0.002)
+    ac = analytic_capture(
+        pushed_motion(), 7.0, device=dev, corridor=Corridor(ceiling_m=60.0), noise_m=0.002
+    )
     run = refine_source(ac.capture, VilmaConfig(device=dev))
-    res = refine_slope_heading(ac.capture, run.theta, dev, SlopeConfig(), start_upright=run.start_upright)
+    res = refine_slope_heading(
+        ac.capture, run.theta, dev, SlopeConfig(), start_upright=run.start_upright
+    )
     assert res.status == "converged" and len(res.levels_m) == 0
     s = _inside(res, 0.3)
-    assert np.max(np.abs(res.state("pitch", s))) < 0.003 and np.max(np.abs(res.state("roll", s))) < 0.002
+    assert (
+        np.max(np.abs(res.state("pitch", s))) < 0.003
+        and np.max(np.abs(res.state("roll", s))) < 0.002
+    )
     assert np.max(np.abs(res.state("elevation", s))) < 0.003
     truth = ac.truth()
     assert _theta_rms(res.theta, truth) < 2.0 * _theta_rms(run.theta, truth)
@@ -231,10 +280,16 @@ DURATION_S = 16.0
 
 
 def _sim_config(*extra: str) -> VilmaConfig:
-    return load_config(None, [
-        f"simulate.duration_s={DURATION_S}", "device.beams_per_profile=1067",
-        "simulate.tls.stations=1", "simulate.tls.angular_step_deg=5.0", *extra,
-    ])
+    return load_config(
+        None,
+        [
+            f"simulate.duration_s={DURATION_S}",
+            "device.beams_per_profile=1067",
+            "simulate.tls.stations=1",
+            "simulate.tls.angular_step_deg=5.0",
+            *extra,
+        ],
+    )
 
 
 @functools.cache
@@ -243,21 +298,34 @@ def _case(kind: str):
     from vilma_opt.run import refine_source
     from vilma_opt.simulate import simulate
 
-    extra = {"sloped": ("simulate.floor_relief_scale=1.0",),
-             "flat": ("simulate.floor_relief_scale=0.0", "simulate.motion.heading_drift_m_per_10m=0.0")}[kind]
+    extra = {
+        "sloped": ("simulate.floor_relief_scale=1.0",),
+        "flat": ("simulate.floor_relief_scale=0.0", "simulate.motion.heading_drift_m_per_10m=0.0"),
+    }[kind]
     cfg = _sim_config(*extra)
     sim = simulate(cfg.simulate, cfg.device)
     run = refine_source(sim.capture, cfg)
-    res = refine_slope_heading(sim.capture, run.theta, cfg.device, cfg.slope, refine_config=cfg.refine,
-                               start_upright=run.start_upright)
+    res = refine_slope_heading(
+        sim.capture,
+        run.theta,
+        cfg.device,
+        cfg.slope,
+        refine_config=cfg.refine,
+        start_upright=run.start_upright,
+    )
     return sim, cfg, run, res
 
 
 def _truth_along(sim, res, name: str, s: np.ndarray) -> np.ndarray:
     path = sim.motion.path
     s_true = sim.motion.rolling_radius_m * path.rolled_rad
-    source = {"pitch": path.tilt_rad, "roll": path.roll_rad, "heading": path.heading_rad,
-              "lateral": path.contact_xyz[:, 0], "elevation": path.contact_xyz[:, 2]}[name]
+    source = {
+        "pitch": path.tilt_rad,
+        "roll": path.roll_rad,
+        "heading": path.heading_rad,
+        "lateral": path.contact_xyz[:, 0],
+        "elevation": path.contact_xyz[:, 2],
+    }[name]
     return np.interp(s, s_true, source)
 
 
@@ -311,7 +379,9 @@ def test_sloped_theta_better_than_one_dof_and_uncertainty_honest():
     s = _inside(res)
     err = np.abs(res.state("pitch", s) - _truth_along(sim, res, "pitch", s))
     sigma = res.state_sigma("pitch", s)
-    assert np.all(np.isfinite(sigma)) and np.percentile(err / sigma, 95) < 3.0  # never overconfident
+    assert (
+        np.all(np.isfinite(sigma)) and np.percentile(err / sigma, 95) < 3.0
+    )  # never overconfident
     assert np.median(sigma) < 0.003  # and informative
     # what each source contributed: the registration carries the heading, the ceiling the height
     assert res.contributions["registration"]["heading"] > 2.0
@@ -322,15 +392,28 @@ def test_windows_join_like_one_solve():
     """A long path is solved in overlapping windows (bounded memory); on this capture split into
     three, the joined solution equals the one-window solution within a fraction of the targets."""
     sim, cfg, run, res = _case("sloped")
-    windowed = refine_slope_heading(sim.capture, run.theta, cfg.device,
-                                    cfg.slope.model_copy(update={"window_m": 5.0, "window_overlap_m": 2.0}),
-                                    refine_config=cfg.refine, start_upright=run.start_upright)
+    windowed = refine_slope_heading(
+        sim.capture,
+        run.theta,
+        cfg.device,
+        cfg.slope.model_copy(update={"window_m": 5.0, "window_overlap_m": 2.0}),
+        refine_config=cfg.refine,
+        start_upright=run.start_upright,
+    )
     assert windowed.counts["windows"] >= 2
     s = _inside(res)
-    for name, bound in (("pitch", 5e-4), ("roll", 2e-4), ("heading", 5e-4), ("lateral", 0.003), ("elevation", 0.002)):
+    for name, bound in (
+        ("pitch", 5e-4),
+        ("roll", 2e-4),
+        ("heading", 5e-4),
+        ("lateral", 0.003),
+        ("elevation", 0.002),
+    ):
         d = windowed.state(name, s) - res.state(name, s)
         assert np.max(np.abs(d)) < bound, (name, np.max(np.abs(d)))
-    assert _theta_rms(windowed.theta, sim.theta_floor_truth) < 1.2 * _theta_rms(res.theta, sim.theta_floor_truth)
+    assert _theta_rms(windowed.theta, sim.theta_floor_truth) < 1.2 * _theta_rms(
+        res.theta, sim.theta_floor_truth
+    )
 
 
 def test_verticals_come_out_vertical():
@@ -348,7 +431,9 @@ def test_verticals_come_out_vertical():
         return t[np.isfinite(t)]
 
     slope_cloud = place(sim.capture, res, chunk_profiles=2048).points_xyz[sub]
-    one_dof = reconstruct_1dof(sim.capture, run.theta, cfg.device, ReconstructMode.PER_POINT).points_xyz[sub]
+    one_dof = reconstruct_1dof(
+        sim.capture, run.theta, cfg.device, ReconstructMode.PER_POINT
+    ).points_xyz[sub]
     t_slope, t_1dof = tilts(slope_cloud), tilts(one_dof)
     assert t_slope.size >= 4
     assert np.sqrt(np.mean(t_slope**2)) < _TARGET_TILT_DEG
@@ -380,7 +465,11 @@ def test_flat_straight_capture_not_worse_than_one_dof():
     ref = sim.truth_cloud.points_xyz[pick]
     e_slope = _rigid_residuals(place(sim.capture, res, chunk_profiles=2048).points_xyz[pick], ref)
     e_1dof = _rigid_residuals(
-        reconstruct_1dof(sim.capture, run.theta, cfg.device, ReconstructMode.PER_POINT).points_xyz[pick], ref)
+        reconstruct_1dof(sim.capture, run.theta, cfg.device, ReconstructMode.PER_POINT).points_xyz[
+            pick
+        ],
+        ref,
+    )
     # the flat, straight world is the 1-DoF model's own: it is exact there up to its theta; the
     # slope model adds its heading noise, which must stay well below the 2 mm range noise
     assert np.median(e_slope) <= np.median(e_1dof) + 0.001
@@ -395,13 +484,27 @@ def test_capture_ending_a_few_profiles_into_a_turn():
     from vilma_opt.run import refine_source
     from vilma_opt.simulate import simulate
 
-    cfg = load_config(None, ["simulate.duration_s=10.0", "device.beams_per_profile=1067", "simulate.seed=0",
-                             "simulate.floor_relief_scale=0.0", "simulate.tls.stations=1",
-                             "simulate.tls.angular_step_deg=5.0"])
+    cfg = load_config(
+        None,
+        [
+            "simulate.duration_s=10.0",
+            "device.beams_per_profile=1067",
+            "simulate.seed=0",
+            "simulate.floor_relief_scale=0.0",
+            "simulate.tls.stations=1",
+            "simulate.tls.angular_step_deg=5.0",
+        ],
+    )
     sim = simulate(cfg.simulate, cfg.device)
     run = refine_source(sim.capture, cfg)
-    res = refine_slope_heading(sim.capture, run.theta, cfg.device, cfg.slope, refine_config=cfg.refine,
-                               start_upright=run.start_upright)
+    res = refine_slope_heading(
+        sim.capture,
+        run.theta,
+        cfg.device,
+        cfg.slope,
+        refine_config=cfg.refine,
+        start_upright=run.start_upright,
+    )
     assert res.counts["partial_sweeps_left_out"] == 1
     truth = sim.theta_floor_truth
     e_1 = np.abs(run.theta.theta_rad - truth.interpolate(run.theta.t_s))
@@ -439,48 +542,104 @@ def test_cli_refine_model_slope_heading(tmp_path):
     ac = analytic_capture(pushed_motion(), 7.0, device=dev, corridor=corridor, noise_m=0.002)
     path = tmp_path / "capture.npz"
     write_capture(path, ac.capture)
-    sets = ["--set", f"device.upright_down_channel_distance_m={dev.upright_down_channel_distance_m}",
-            "--set", "device.beams_per_profile=601", "--set", "slope.level_tilt_sigma_rad=0.05",
-            "--set", "filter.enabled=false"]
+    sets = [
+        "--set",
+        f"device.upright_down_channel_distance_m={dev.upright_down_channel_distance_m}",
+        "--set",
+        "device.beams_per_profile=601",
+        "--set",
+        "slope.level_tilt_sigma_rad=0.05",
+        "--set",
+        "filter.enabled=false",
+    ]
     out = tmp_path / "out"
-    result = CliRunner().invoke(app, ["refine", str(path), "--out", str(out), "--model", "slope-heading", *sets])
+    result = CliRunner().invoke(
+        app, ["refine", str(path), "--out", str(out), "--model", "slope-heading", *sets]
+    )
     assert result.exit_code == 0, result.output
     assert "without registration" in result.output  # the summary says what each source brought
-    assert {"theta.csv", "trajectory.tum", "slope_states.csv", "slope.png", "cloud.laz", "report.json"} <= {
-        p.name for p in out.iterdir()}
+    assert {
+        "theta.csv",
+        "trajectory.tum",
+        "slope_states.csv",
+        "slope.png",
+        "cloud.laz",
+        "report.json",
+    } <= {p.name for p in out.iterdir()}
     report = json.loads((out / "report.json").read_text())
-    assert report["slope_heading"]["model"] == "slope-heading" and report["slope_heading"]["status"] == "converged"
+    assert (
+        report["slope_heading"]["model"] == "slope-heading"
+        and report["slope_heading"]["status"] == "converged"
+    )
     assert "slope" in report["seconds"]
     states = np.genfromtxt(out / "slope_states.csv", delimiter=",", names=True)
     lo, hi = ac.motion.theta(np.array([0.5, 6.5])) * dev.rolling_radius_m
     inside = (states["s"] > lo) & (states["s"] < hi)
-    assert abs(np.mean(states["pitch"][inside]) + 0.02) < 0.002  # the corridor's slope, from its end walls
+    assert (
+        abs(np.mean(states["pitch"][inside]) + 0.02) < 0.002
+    )  # the corridor's slope, from its end walls
     theta = read_theta(out / "theta.csv")
     assert np.sqrt(np.mean((theta.theta_rad - ac.truth_at(theta.t_s)) ** 2)) < 2e-3
     traj = read_trajectory(out / "trajectory.tum")
     assert len(traj) == len(theta)
     # the poses carry the pitch: the sensor's height follows the slope along y
-    assert np.polyfit(traj.positions_xyz[:, 1], traj.positions_xyz[:, 2], 1)[0] == pytest.approx(0.02, abs=0.003)
+    assert np.polyfit(traj.positions_xyz[:, 1], traj.positions_xyz[:, 2], 1)[0] == pytest.approx(
+        0.02, abs=0.003
+    )
     cloud = read_cloud(out / "cloud.ply")
     assert len(cloud) > 1000
     # slope_states.csv + theta.csv place the points again (reconstruct --states): the refine's
     # own cloud, point for point, to the CSVs' 9 significant digits
     rec = tmp_path / "rec"
-    result = CliRunner().invoke(app, ["reconstruct", str(path), "--theta", str(out / "theta.csv"), "--states",
-                                      str(out / "slope_states.csv"), "--out", str(rec), *sets])
+    result = CliRunner().invoke(
+        app,
+        [
+            "reconstruct",
+            str(path),
+            "--theta",
+            str(out / "theta.csv"),
+            "--states",
+            str(out / "slope_states.csv"),
+            "--out",
+            str(rec),
+            *sets,
+        ],
+    )
     assert result.exit_code == 0, result.output
     again = read_cloud(rec / "cloud.ply")
     assert len(again) == len(cloud)
     np.testing.assert_allclose(again.points_xyz, cloud.points_xyz, atol=2e-5)
-    np.testing.assert_allclose(read_trajectory(rec / "trajectory.tum").positions_xyz, traj.positions_xyz, atol=2e-5)
-    bad = CliRunner().invoke(app, ["refine", str(path), "--out", str(tmp_path / "x"), "--model", "helical", *sets])
+    np.testing.assert_allclose(
+        read_trajectory(rec / "trajectory.tum").positions_xyz, traj.positions_xyz, atol=2e-5
+    )
+    bad = CliRunner().invoke(
+        app, ["refine", str(path), "--out", str(tmp_path / "x"), "--model", "helical", *sets]
+    )
     assert bad.exit_code == 2 and "refine.model" in bad.output
-    backward = CliRunner().invoke(app, ["refine", str(path), "--out", str(tmp_path / "y"), "--model", "slope-heading",
-                                        "--set", "input.rolling_direction='backward'", *sets])
-    assert backward.exit_code == 2 and "forward" in backward.output and not (tmp_path / "y" / "report.json").exists()
+    backward = CliRunner().invoke(
+        app,
+        [
+            "refine",
+            str(path),
+            "--out",
+            str(tmp_path / "y"),
+            "--model",
+            "slope-heading",
+            "--set",
+            "input.rolling_direction='backward'",
+            *sets,
+        ],
+    )
+    assert (
+        backward.exit_code == 2
+        and "forward" in backward.output
+        and not (tmp_path / "y" / "report.json").exists()
+    )
 
 
-@pytest.mark.parametrize("damage", ["truncated", "nan", "other capture", "not uniform", "no header"])
+@pytest.mark.parametrize(
+    "damage", ["truncated", "nan", "other capture", "not uniform", "no header"]
+)
 def test_reconstruct_with_bad_states_is_one_line(tmp_path, damage):
     """A damaged or foreign slope_states.csv: one error line naming the file, nothing published."""
     from typer.testing import CliRunner
@@ -494,7 +653,9 @@ def test_reconstruct_with_bad_states_is_one_line(tmp_path, damage):
     truth = ac.truth()
     write_theta(tmp_path / "theta.csv", truth)
     grid = SlowStates.zeros(-2, 10, 0.25, 0.0)
-    lines = ["s,pitch,roll,heading,lateral,elevation"] + [f"{k:.6f},0,0,0,0,0" for k in grid.knots_m]
+    lines = ["s,pitch,roll,heading,lateral,elevation"] + [
+        f"{k:.6f},0,0,0,0,0" for k in grid.knots_m
+    ]
     if damage == "truncated":
         lines = lines[:2] + ["0.5,0,0"]
     elif damage == "nan":
@@ -508,9 +669,23 @@ def test_reconstruct_with_bad_states_is_one_line(tmp_path, damage):
     states = tmp_path / "slope_states.csv"
     states.write_text("\n".join(lines) + "\n")
     out = tmp_path / "out"
-    result = CliRunner().invoke(app, ["reconstruct", str(cap), "--theta", str(tmp_path / "theta.csv"), "--states",
-                                      str(states), "--out", str(out), "--set", "device.beams_per_profile=601",
-                                      "--set", f"device.upright_down_channel_distance_m={dev.upright_down_channel_distance_m}"])
+    result = CliRunner().invoke(
+        app,
+        [
+            "reconstruct",
+            str(cap),
+            "--theta",
+            str(tmp_path / "theta.csv"),
+            "--states",
+            str(states),
+            "--out",
+            str(out),
+            "--set",
+            "device.beams_per_profile=601",
+            "--set",
+            f"device.upright_down_channel_distance_m={dev.upright_down_channel_distance_m}",
+        ],
+    )
     assert result.exit_code == 2, result.output
     errors = [ln for ln in result.output.splitlines() if ln.startswith("vilma-opt: error:")]
     assert len(errors) == 1 and "slope_states.csv" in errors[0], result.output
@@ -528,21 +703,32 @@ def test_streamed_slope_heading_equals_the_in_memory_pipeline(tmp_path, monkeypa
     dev = small_device(beams=601)
     corridor = Corridor(slope_rad=0.02, start_wall_y_m=-3.0, end_wall_y_m=12.0, half_width_m=1.5)
     ac = analytic_capture(pushed_motion(), 7.0, device=dev, corridor=corridor, noise_m=0.002)
-    cfg = load_config(None, [f"device.upright_down_channel_distance_m={dev.upright_down_channel_distance_m}",
-                             "device.beams_per_profile=601", "slope.level_tilt_sigma_rad=0.05",
-                             "refine.model='slope-heading'", "output.cloud_formats=['ply']"])
+    cfg = load_config(
+        None,
+        [
+            f"device.upright_down_channel_distance_m={dev.upright_down_channel_distance_m}",
+            "device.beams_per_profile=601",
+            "slope.level_tilt_sigma_rad=0.05",
+            "refine.model='slope-heading'",
+            "output.cloud_formats=['ply']",
+        ],
+    )
     ref = run_refine(ac.capture, cfg)
     assert isinstance(ref.placement, SlopeHeadingResult)
     path = tmp_path / "capture.npz"
     write_capture(path, ac.capture)
     monkeypatch.setattr(pipeline_cloud, "CHUNK_PROFILES", 50)
     report = refine_file(path, tmp_path / "out", cfg)
-    np.testing.assert_allclose(read_theta(tmp_path / "out" / "theta.csv").theta_rad, ref.theta.theta_rad, atol=2e-9)
+    np.testing.assert_allclose(
+        read_theta(tmp_path / "out" / "theta.csv").theta_rad, ref.theta.theta_rad, atol=2e-9
+    )
     streamed = read_cloud(tmp_path / "out" / "cloud.ply")
     order_s = np.lexsort((streamed.beam_index, streamed.profile_index))
     order_m = np.lexsort((ref.cloud.beam_index, ref.cloud.profile_index))
     assert len(streamed) == len(ref.cloud) == report["cloud"]["points"]
-    np.testing.assert_allclose(streamed.points_xyz[order_s], ref.cloud.points_xyz[order_m], atol=1e-6)
+    np.testing.assert_allclose(
+        streamed.points_xyz[order_s], ref.cloud.points_xyz[order_m], atol=1e-6
+    )
 
 
 def test_demo_points_to_the_slope_heading_model(tmp_path):
@@ -557,11 +743,14 @@ def test_demo_points_to_the_slope_heading_model(tmp_path):
     from vilma_opt.io import read_theta
 
     out = tmp_path / "demo"
-    result = CliRunner().invoke(app, ["demo", "--out", str(out), "--duration", "8", "--beams", "267"],
-                                env={"COLUMNS": "400"})  # one line per table row
+    result = CliRunner().invoke(
+        app,
+        ["demo", "--out", str(out), "--duration", "8", "--beams", "267"],
+        env={"COLUMNS": "400"},
+    )  # one line per table row
     assert result.exit_code == 0, result.output
     line = next(ln for ln in result.output.splitlines() if "beyond the paper" in ln)
-    command = shlex.split(line[line.index("vilma-opt refine"):].strip(" │|"))
+    command = shlex.split(line[line.index("vilma-opt refine") :].strip(" │|"))
     again = CliRunner().invoke(app, command[1:])
     assert again.exit_code == 0, again.output
     truth = read_theta(out / "truth_theta_floor.csv")

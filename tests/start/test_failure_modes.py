@@ -22,13 +22,25 @@ from vilma_opt.model import ThetaSeries
 from vilma_opt.run import refine_source
 from vilma_opt.simulate import simulate
 
-CARPARK = ("simulate.scene='carpark'", "simulate.floor_relief_scale=0", "simulate.tls.stations=1",
-           "simulate.tls.angular_step_deg=5.0")
+CARPARK = (
+    "simulate.scene='carpark'",
+    "simulate.floor_relief_scale=0",
+    "simulate.tls.stations=1",
+    "simulate.tls.angular_step_deg=5.0",
+)
 
 
 def _sim(*sets: str, duration_s: float = 12.0, beams: int = 1500, seed: int = 0):
-    cfg = load_config(None, [*CARPARK, f"simulate.duration_s={duration_s}", f"device.beams_per_profile={beams}",
-                             f"simulate.seed={seed}", *sets])
+    cfg = load_config(
+        None,
+        [
+            *CARPARK,
+            f"simulate.duration_s={duration_s}",
+            f"device.beams_per_profile={beams}",
+            f"simulate.seed={seed}",
+            *sets,
+        ],
+    )
     return cfg, simulate(cfg.simulate, cfg.device)
 
 
@@ -83,7 +95,9 @@ def test_a_grossly_wrong_start_is_recovered(short_returns):
 def test_recovery_off_keeps_the_wrong_start():
     """The same wrong start with start.recovery_passes = 0 stays wrong where it was: the
     recovery is what the test above measures (a guard against a test that passes either way)."""
-    cfg, sim = _sim("simulate.sensor.short_return_probability=0.002", "start.recovery_passes=0", duration_s=8.0)
+    cfg, sim = _sim(
+        "simulate.sensor.short_return_probability=0.002", "start.recovery_passes=0", duration_s=8.0
+    )
     zenith = sim.capture.zenith_t_s()
     truth = sim.theta_floor_truth.interpolate(zenith)
     bad = ThetaSeries(t_s=zenith, theta_rad=truth + np.where((zenith > 3) & (zenith < 5), 1.5, 0.0))
@@ -99,8 +113,17 @@ def _brake_at_horizontal(cfg, duration_s: float):
     from vilma_opt.simulate.scene import load_floor
 
     floor, _ = load_floor("carpark", relief_scale=0.0)
-    t = brake_time_for_phase(floor, cfg.device, cfg.simulate.motion, phase_rad=math.pi / 2, duration_s=duration_s,
-                             brake_duration_s=2.0, earliest_s=3.0, modulo_rad=math.pi, seed=cfg.simulate.seed)
+    t = brake_time_for_phase(
+        floor,
+        cfg.device,
+        cfg.simulate.motion,
+        phase_rad=math.pi / 2,
+        duration_s=duration_s,
+        brake_duration_s=2.0,
+        earliest_s=3.0,
+        modulo_rad=math.pi,
+        seed=cfg.simulate.seed,
+    )
     assert t is not None
     return add_brake(cfg.simulate.motion, t, 2.0), t
 
@@ -140,7 +163,9 @@ def test_sloped_floor_with_short_returns_starts_right():
     """A sloped car park (the paper's drains, 5 cm) with 0.2 % short returns: the start and the
     1-DoF refine are never grossly wrong (no branch or turn lost: max error under 0.1 rad; the
     1-DoF model's own limit on a sloped floor is a few mrad RMS)."""
-    cfg, sim = _sim("simulate.sensor.short_return_probability=0.002", "simulate.floor_relief_scale=1.0")
+    cfg, sim = _sim(
+        "simulate.sensor.short_return_probability=0.002", "simulate.floor_relief_scale=1.0"
+    )
     run = refine_source(sim.capture, cfg)
     assert np.max(np.abs(_err(run.start.theta.theta_rad, sim))) < 0.1
     assert np.max(np.abs(_err(run.theta.theta_rad, sim))) < 0.1
@@ -157,8 +182,13 @@ def test_forty_seconds_past_three_pillar_rows():
     from vilma_opt.config import CompareConfig, ReconstructMode
     from vilma_opt.reconstruct import reconstruct
 
-    cfg, sim = _sim("simulate.sensor.short_return_probability=0.002", "simulate.motion.heading_drift_m_per_10m=0",
-                    duration_s=40.0, beams=2000, seed=3)
+    cfg, sim = _sim(
+        "simulate.sensor.short_return_probability=0.002",
+        "simulate.motion.heading_drift_m_per_10m=0",
+        duration_s=40.0,
+        beams=2000,
+        seed=3,
+    )
     run = refine_source(sim.capture, cfg)
     e = _err(run.theta.theta_rad, sim)
     assert _rms(e) <= 2e-3 and _p95(e) <= 5e-3, (_rms(e), _p95(e))
@@ -167,7 +197,9 @@ def test_forty_seconds_past_three_pillar_rows():
     pick = rng.random(len(cloud)) < 0.3
     xyz = cloud.points_xyz[pick]
     truth = sim.truth_cloud.points_xyz[rng.random(len(sim.truth_cloud)) < 0.3]
-    summary = compare_pillars(xyz[np.abs(xyz[:, 0]) < 5.0], truth[np.abs(truth[:, 0]) < 5.0], CompareConfig()).summary
+    summary = compare_pillars(
+        xyz[np.abs(xyz[:, 0]) < 5.0], truth[np.abs(truth[:, 0]) < 5.0], CompareConfig()
+    ).summary
     assert summary.n_pairs >= 3 and summary.rms_error_m < 0.01, summary
 
 
@@ -208,7 +240,9 @@ def test_slope_heading_result_that_loses_the_floor_is_not_used():
     from vilma_opt.simulate.scenarios import random_scenario
 
     cfg = random_scenario(1011, floor="sloped").config()
-    cfg = cfg.model_copy(update={"refine": cfg.refine.model_copy(update={"model": RefineModel.SLOPE_HEADING})})
+    cfg = cfg.model_copy(
+        update={"refine": cfg.refine.model_copy(update={"model": RefineModel.SLOPE_HEADING})}
+    )
     sim = simulate(cfg.simulate, cfg.device)
     run = refine_source(sim.capture, cfg)
     assert isinstance(run.placement, Eq8Placement) and "lost the floor lines" in run.model_note

@@ -89,16 +89,24 @@ def test_walls_and_faces_beside_the_track_are_no_floor_line():
     r = np.where(on_face, np.hypot(x_on_face, z_face), r_wall)
     r = np.where(r < 6.0, r, np.nan)
     r = np.broadcast_to(r, (n, b)) + np.random.default_rng(0).normal(0, 0.002, (n, b))
-    cap = Capture(profile_t_s=np.arange(n) / 95.0, angle_rad=np.broadcast_to(a, (n, b)),
-                  range_m=np.where(np.isfinite(r), r, np.nan), intensity=np.zeros((n, b), np.float32),
-                  valid=np.isfinite(r), point_dt_s=np.zeros((n, b), np.float32))
+    cap = Capture(
+        profile_t_s=np.arange(n) / 95.0,
+        angle_rad=np.broadcast_to(a, (n, b)),
+        range_m=np.where(np.isfinite(r), r, np.nan),
+        intensity=np.zeros((n, b), np.float32),
+        valid=np.isfinite(r),
+        point_dt_s=np.zeros((n, b), np.float32),
+    )
     lines = detect_floor_lines(cap, DEVICE)
     assert not (lines.table[..., COUNT] > 0).any()
     # the same line reaching in to the track (X from 0.6 m) is a floor line
     on_face = (a > 0) & (x_on_face > 0.6) & (x_on_face < 1.3) & (np.cos(a) < 0)
     r2 = np.where(on_face, np.hypot(x_on_face, z_face), np.nan)
-    cap2 = replace(cap, range_m=np.broadcast_to(np.nan_to_num(r2, nan=1.0), (n, b)),
-                   valid=np.broadcast_to(np.isfinite(r2), (n, b)))
+    cap2 = replace(
+        cap,
+        range_m=np.broadcast_to(np.nan_to_num(r2, nan=1.0), (n, b)),
+        valid=np.broadcast_to(np.isfinite(r2), (n, b)),
+    )
     assert (detect_floor_lines(cap2, DEVICE).table[..., COUNT] > 0).any()
 
 
@@ -139,7 +147,9 @@ def test_rests_near_a_vertical_are_not_held():
 # ----------------------------------------------------------------------- branch resolution
 
 
-def _synthetic_lines(theta: np.ndarray, t: np.ndarray, *, outliers: float, seed: int) -> BranchObservations:
+def _synthetic_lines(
+    theta: np.ndarray, t: np.ndarray, *, outliers: float, seed: int
+) -> BranchObservations:
     """cos(theta) per observation and, for ``outliers`` of them, a wrong nearer candidate."""
     rng = np.random.default_rng(seed)
     c = np.cos(theta)
@@ -154,8 +164,10 @@ def test_branch_and_turn_count_resolved_globally(theta0):
     """A monotone roll with a push, a stop and speeds 0.3-5 rad/s, from any start phase; 20 %
     of the observations carry a wrong (nearer) line; a 0.5 s gap without any floor: the
     turn count is exact and theta within 2 bins everywhere."""
-    motion = Motion(knots=((0.0, 0.3), (2.0, 5.0), (5.0, 1.0), (6.0, 0.0), (7.0, 0.0), (7.5, 3.0), (10.0, 2.0)),
-                    theta0_rad=theta0)
+    motion = Motion(
+        knots=((0.0, 0.3), (2.0, 5.0), (5.0, 1.0), (6.0, 0.0), (7.0, 0.0), (7.5, 3.0), (10.0, 2.0)),
+        theta0_rad=theta0,
+    )
     t = np.arange(0, 10, 1 / 190)  # two halves per profile
     t = t[(t < 4.0) | (t > 4.5)]
     obs = _synthetic_lines(motion.theta(t), t, outliers=0.2, seed=int(10 * abs(theta0)))
@@ -176,7 +188,9 @@ def test_branch_solution_is_monotone_and_windows_join():
     t = np.arange(0, 20, 1 / 190)
     obs = _synthetic_lines(motion.theta(t), t, outliers=0.1, seed=7)
     whole = solve_branch(obs, 0.0, 20.0, 95.0, options=BranchOptions(bins=360, window_steps=10_000))
-    parts = solve_branch(obs, 0.0, 20.0, 95.0, options=BranchOptions(bins=360, window_steps=300, overlap_steps=100))
+    parts = solve_branch(
+        obs, 0.0, 20.0, 95.0, options=BranchOptions(bins=360, window_steps=300, overlap_steps=100)
+    )
     assert np.all(np.diff(parts.theta_rad) >= 0)
     assert np.max(np.abs(whole.theta_rad - parts.theta_rad)) <= 2 * math.pi / 360 + 1e-12
 
@@ -189,9 +203,18 @@ def test_start_from_floor_lines_on_a_capture_with_short_returns(rolling):
     scanner = StartScanner(cap.n_beams, DEVICE, StartConfig())
     scanner.add(cap)
     zenith = cap.zenith_t_s()
-    bad = ThetaSeries(t_s=zenith, theta_rad=rolling.truth_at(zenith) + np.where(zenith > 2, 1.5, 0.0))
-    start = choose_start(scanner.finish(), zenith, cap.profile_t_s, DEVICE, StartConfig(),
-                         candidates={"paper": bad}, initial_zero=True)
+    bad = ThetaSeries(
+        t_s=zenith, theta_rad=rolling.truth_at(zenith) + np.where(zenith > 2, 1.5, 0.0)
+    )
+    start = choose_start(
+        scanner.finish(),
+        zenith,
+        cap.profile_t_s,
+        DEVICE,
+        StartConfig(),
+        candidates={"paper": bad},
+        initial_zero=True,
+    )
     assert start.method == "floor lines"
     assert start.scores["floor lines"] < start.scores["paper"]
     err = start.theta.theta_rad - rolling.truth_at(zenith)
@@ -225,7 +248,11 @@ def test_splice_and_mirror_keep_theta_monotone():
     assert np.allclose(out.theta_rad[before], theta.theta_rad[before])
     assert np.allclose(out.theta_rad[t > 3.2], theta.theta_rad[t > 3.2])
     # a rest at 0.1 rad past pi: its mirror rests 0.1 rad before
-    th = np.r_[np.linspace(2.9, math.pi + 0.1, 50), np.full(60, math.pi + 0.1), np.linspace(math.pi + 0.1, 3.6, 50)]
+    th = np.r_[
+        np.linspace(2.9, math.pi + 0.1, 50),
+        np.full(60, math.pi + 0.1),
+        np.linspace(math.pi + 0.1, 3.6, 50),
+    ]
     series = ThetaSeries(t_s=np.arange(th.size) / 95.0, theta_rad=th)
     [(a, b, v)] = vertical_rests(series)
     assert v == pytest.approx(math.pi)

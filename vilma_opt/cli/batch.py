@@ -39,14 +39,21 @@ def batch_command(
     out: OutOpt = Path("batch-out"),
     scheduler: Annotated[
         Optional[str],
-        typer.Option("--scheduler", help="Address of a running Dask scheduler (tcp://host:8786). "
-                     "Default: a local cluster, one worker process per core."),
+        typer.Option(
+            "--scheduler",
+            help="Address of a running Dask scheduler (tcp://host:8786). "
+            "Default: a local cluster, one worker process per core.",
+        ),
     ] = None,
     workers: Annotated[
         Optional[int],
-        typer.Option("--workers", min=1, help="Local cluster size (default: min(captures to run, cores))."),
+        typer.Option(
+            "--workers", min=1, help="Local cluster size (default: min(captures to run, cores))."
+        ),
     ] = None,
-    recursive: Annotated[bool, typer.Option("--recursive", "-r", help="Also search folders' subfolders.")] = False,
+    recursive: Annotated[
+        bool, typer.Option("--recursive", "-r", help="Also search folders' subfolders.")
+    ] = False,
     force: Annotated[bool, typer.Option("--force", help="Rerun captures already done.")] = False,
     config: ConfigOpt = None,
     set_: SetOpt = None,
@@ -76,14 +83,23 @@ def batch_command(
                 update(state["done"], state["total"])
 
             result = run_batch(
-                inputs, out, cfg, scheduler=scheduler, workers=workers, force=force, recursive=recursive,
-                on_plan=on_plan, on_result=on_result,
+                inputs,
+                out,
+                cfg,
+                scheduler=scheduler,
+                workers=workers,
+                force=force,
+                recursive=recursive,
+                on_plan=on_plan,
+                on_result=on_result,
                 log_level=logging.WARNING if verbose else logging.CRITICAL,
             )
     except KeyboardInterrupt as exc:
         err_console().print(
             f"vilma-opt: interrupted after {state['done']} of {state['total']} capture(s); finished ones "
-            "are published (skipped on the next run), the others left as they were", markup=False)
+            "are published (skipped on the next run), the others left as they were",
+            markup=False,
+        )
         raise typer.Exit(getattr(exc, "exit_code", 130)) from None
     _print_table(result.rows, f"batch {len(result.rows)} capture(s) -> {out}")
     console = err_console()
@@ -106,8 +122,15 @@ def _progress() -> Iterator[Callable[[int, int], None]]:
     """Captures done / total on stderr (silent when stderr is not a terminal)."""
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-    with Progress(TextColumn("[bold]batch: captures"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                  console=err_console(), disable=not sys.stderr.isatty(), transient=True) as bar:
+    with Progress(
+        TextColumn("[bold]batch: captures"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+        console=err_console(),
+        disable=not sys.stderr.isatty(),
+        transient=True,
+    ) as bar:
         task = bar.add_task("batch", total=None)
         yield lambda done, total: bar.update(task, completed=done, total=total)
 
@@ -121,20 +144,41 @@ def _print_table(rows: list[dict[str, Any]], title: str) -> None:
 
     reruns = any(r.get("reruns") for r in rows)
     table = Table(title=title, title_justify="left")
-    columns = [("capture", "left"), ("status", "left"), ("profiles", "right"), ("turns", "right"),
-               ("solver", "left"), ("sigma mrad", "right"), ("points", "right"), ("s", "right")]
+    columns = [
+        ("capture", "left"),
+        ("status", "left"),
+        ("profiles", "right"),
+        ("turns", "right"),
+        ("solver", "left"),
+        ("sigma mrad", "right"),
+        ("points", "right"),
+        ("s", "right"),
+    ]
     if reruns:
         columns.append(("reruns", "right"))
     for name, justify in columns:
         table.add_column(name, justify=justify, overflow="fold")
     for r in rows:
-        sigma = ("" if r.get("theta_sigma_median_mrad") is None
-                 else f"{r['theta_sigma_median_mrad']:.2f} / {r['theta_sigma_p95_mrad']:.2f}")
-        cells = [str(r["capture"]), r["status"], f(r.get("profiles"), "{:,}"), f(r.get("turns"), "{:.2f}"),
-                 f(r.get("solver_status")), sigma, f(r.get("points"), "{:,}"), f(r.get("seconds"), "{:.1f}")]
+        sigma = (
+            ""
+            if r.get("theta_sigma_median_mrad") is None
+            else f"{r['theta_sigma_median_mrad']:.2f} / {r['theta_sigma_p95_mrad']:.2f}"
+        )
+        cells = [
+            str(r["capture"]),
+            r["status"],
+            f(r.get("profiles"), "{:,}"),
+            f(r.get("turns"), "{:.2f}"),
+            f(r.get("solver_status")),
+            sigma,
+            f(r.get("points"), "{:,}"),
+            f(r.get("seconds"), "{:.1f}"),
+        ]
         if reruns:
             cells.append(f(r.get("reruns")))
         table.add_row(*cells)
     out_console().print(table)
     if any(r.get("theta_sigma_median_mrad") is not None for r in rows):
-        out_console().print("sigma: theta's standard deviation, median / p95 over the profiles", markup=False)
+        out_console().print(
+            "sigma: theta's standard deviation, median / p95 over the profiles", markup=False
+        )

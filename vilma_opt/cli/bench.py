@@ -26,8 +26,11 @@ def _checkout() -> Path:
     root = Path(package_init).resolve().parents[1]
     for needed in (root / "benchmarks" / "__init__.py", root / "benchmarks" / "run.py"):
         if not needed.is_file():
-            fail(needed, "not found: vilma-opt bench needs a source checkout of vilma-opt "
-                 "(clone the repository, then pip install -e '.[bench]')")
+            fail(
+                needed,
+                "not found: vilma-opt bench needs a source checkout of vilma-opt "
+                "(clone the repository, then pip install -e '.[bench]')",
+            )
     return root
 
 

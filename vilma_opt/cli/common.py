@@ -21,7 +21,9 @@ from ..errors import ConfigError, InputFileError, VilmaError
 
 ConfigOpt = Annotated[
     Optional[Path],
-    typer.Option("--config", "-c", help="TOML config (default: the paper's device, configs/vilma.toml)."),
+    typer.Option(
+        "--config", "-c", help="TOML config (default: the paper's device, configs/vilma.toml)."
+    ),
 ]
 SetOpt = Annotated[
     Optional[list[str]],
@@ -206,7 +208,9 @@ def print_summary(title: str, rows: Sequence[tuple[str, Any]]) -> None:
 
 
 @contextmanager
-def progress(description: str, total: float | None = None) -> Iterator[Callable[[float, float], None]]:
+def progress(
+    description: str, total: float | None = None
+) -> Iterator[Callable[[float, float], None]]:
     """A progress bar on stderr; yields ``update(done, total)`` for library callbacks.
 
     Silent when stderr is not a terminal (CI logs stay readable).

@@ -38,25 +38,39 @@ class BackendOpt(str, Enum):
 
 @guarded
 def compare_command(
-    cloud: Annotated[Optional[Path], typer.Argument(help="Cloud to judge (.las .laz .ply .e57 .pcd .xyz).")] = None,
+    cloud: Annotated[
+        Optional[Path], typer.Argument(help="Cloud to judge (.las .laz .ply .e57 .pcd .xyz).")
+    ] = None,
     reference: Annotated[
         Optional[Path],
-        typer.Option("--reference", "-r", help="Reference cloud (TLS); with --theta/--trajectory: the ground truth."),
+        typer.Option(
+            "--reference",
+            "-r",
+            help="Reference cloud (TLS); with --theta/--trajectory: the ground truth.",
+        ),
     ] = None,
     out: OutOpt = Path("compare-out"),
     backend: Annotated[
-        Optional[BackendOpt], typer.Option("--backend", help="Fine registration (default: compare.backend).")
+        Optional[BackendOpt],
+        typer.Option("--backend", help="Fine registration (default: compare.backend)."),
     ] = None,
     align_first_m: Annotated[
         Optional[float],
-        typer.Option("--align-first-m", help="Align only on cloud points with 0 <= y <= this (default: compare.align_first_m)."),
+        typer.Option(
+            "--align-first-m",
+            help="Align only on cloud points with 0 <= y <= this (default: compare.align_first_m).",
+        ),
     ] = None,
     initial_transform: Annotated[
         Optional[Path],
-        typer.Option("--initial-transform", help="4x4 text file, p_reference = T p_cloud; replaces coarse alignment."),
+        typer.Option(
+            "--initial-transform",
+            help="4x4 text file, p_reference = T p_cloud; replaces coarse alignment.",
+        ),
     ] = None,
     theta: Annotated[
-        Optional[tuple[Path, Path]], typer.Option("--theta", help="Two theta CSVs (e.g. heuristic, optimised).")
+        Optional[tuple[Path, Path]],
+        typer.Option("--theta", help="Two theta CSVs (e.g. heuristic, optimised)."),
     ] = None,
     trajectory: Annotated[
         Optional[tuple[Path, Path]], typer.Option("--trajectory", help="Two TUM trajectories.")
@@ -71,9 +85,13 @@ def compare_command(
     Writes metrics.json, report.md, report.html, PNG pictures and config.toml into OUT;
     nothing is published unless every step succeeds.
     """
-    modes = [m for m, given in (("cloud", cloud), ("theta", theta), ("trajectory", trajectory)) if given]
+    modes = [
+        m for m, given in (("cloud", cloud), ("theta", theta), ("trajectory", trajectory)) if given
+    ]
     if len(modes) != 1:
-        raise ConfigError("compare: give exactly one of CLOUD (with --reference), --theta A B or --trajectory A B")
+        raise ConfigError(
+            "compare: give exactly one of CLOUD (with --reference), --theta A B or --trajectory A B"
+        )
     cfg = resolve_config(config, set_)
     updates = {}
     if backend is not None:
@@ -98,12 +116,15 @@ def compare_command(
         _trajectories(trajectory, reference, out, cfg)
 
 
-def _clouds(cloud_path: Path, reference_path: Path, initial_path: Optional[Path], out: Path, cfg) -> None:
+def _clouds(
+    cloud_path: Path, reference_path: Path, initial_path: Optional[Path], out: Path, cfg
+) -> None:
     from ..run import compare_cloud_files
 
     with progress("comparing") as update:
-        run = compare_cloud_files(cloud_path, reference_path, out, cfg, initial_transform=initial_path,
-                                  progress=update)
+        run = compare_cloud_files(
+            cloud_path, reference_path, out, cfg, initial_transform=initial_path, progress=update
+        )
     _print_cloud_summary(cloud_path, reference_path, out, run.result, run.seconds)
 
 
@@ -115,28 +136,62 @@ def _print_cloud_summary(cloud_path, reference_path, out, r, seconds: dict) -> N
     reg = r.registration
     rows = [("points", f"{r.n_cloud:,} cloud, {r.n_reference:,} reference")]
     for b in reg.backends:
-        rows.append((f"registration {b.backend}", f"fitness {b.fitness:.3f}, residual {_mm(b.rmse_m)}, {b.seconds:.1f} s"))
+        rows.append(
+            (
+                f"registration {b.backend}",
+                f"fitness {b.fitness:.3f}, residual {_mm(b.rmse_m)}, {b.seconds:.1f} s",
+            )
+        )
     if reg.agreement is not None:
         a = reg.agreement
-        rows.append(("backends", f"{'agree' if a.agree else 'DISAGREE'}: {_mm(a.translation_m)}, {a.rotation_deg:.4f} deg apart"))
+        rows.append(
+            (
+                "backends",
+                f"{'agree' if a.agree else 'DISAGREE'}: {_mm(a.translation_m)}, {a.rotation_deg:.4f} deg apart",
+            )
+        )
     d = r.distances
-    rows.append(("C2C overlap mean / median / RMS / p95",
-                 f"{_mm(d.overlap.mean_m)} / {_mm(d.overlap.median_m)} / {_mm(d.overlap.rms_m)} / {_mm(d.overlap.p95_m)} "
-                 f"({100 * d.overlap_fraction:.1f} % within {d.overlap_distance_m:g} m)"))
+    rows.append(
+        (
+            "C2C overlap mean / median / RMS / p95",
+            f"{_mm(d.overlap.mean_m)} / {_mm(d.overlap.median_m)} / {_mm(d.overlap.rms_m)} / {_mm(d.overlap.p95_m)} "
+            f"({100 * d.overlap_fraction:.1f} % within {d.overlap_distance_m:g} m)",
+        )
+    )
     if r.m3c2.available and r.m3c2.stats is not None:
         s = r.m3c2.stats
-        rows.append(("M3C2 mean / median / RMS", f"{_mm(s.mean_m)} / {_mm(s.median_m)} / {_mm(s.rms_m)} ({s.n:,} core points)"))
+        rows.append(
+            (
+                "M3C2 mean / median / RMS",
+                f"{_mm(s.mean_m)} / {_mm(s.median_m)} / {_mm(s.rms_m)} ({s.n:,} core points)",
+            )
+        )
     else:
         rows.append(("M3C2", r.m3c2.message))
     ps = r.pillars.summary
     if ps.n_pairs:
-        rows.append(("pillar distances", f"{ps.n_pairs} pairs, ref {ps.reference_mean_m:.4f} m, error {_mm(ps.mean_error_m)} "
-                     f"+- {_mm(ps.sem_error_m)}, RMS {_mm(ps.rms_error_m)}, 1:{ps.ratio_n:.0f}"))
+        rows.append(
+            (
+                "pillar distances",
+                f"{ps.n_pairs} pairs, ref {ps.reference_mean_m:.4f} m, error {_mm(ps.mean_error_m)} "
+                f"+- {_mm(ps.sem_error_m)}, RMS {_mm(ps.rms_error_m)}, 1:{ps.ratio_n:.0f}",
+            )
+        )
     else:
-        rows.append(("pillar distances", f"no pair in both ({len(r.pillars.cloud.pillars)} / {len(r.pillars.reference.pillars)} pillars)"))
+        rows.append(
+            (
+                "pillar distances",
+                f"no pair in both ({len(r.pillars.cloud.pillars)} / {len(r.pillars.reference.pillars)} pillars)",
+            )
+        )
     ts = r.pillars.tilt_summary
     if ts.n_faces:
-        rows.append(("face tilt |cloud| / |ref|", f"{ts.cloud_mean_abs_deg:.3f} / {ts.reference_mean_abs_deg:.3f} deg ({ts.n_faces} faces)"))
+        rows.append(
+            (
+                "face tilt |cloud| / |ref|",
+                f"{ts.cloud_mean_abs_deg:.3f} / {ts.reference_mean_abs_deg:.3f} deg ({ts.n_faces} faces)",
+            )
+        )
     sm = r.drift.summary
     rows.append(("drift dx per 10 m / dz range", f"{_mm(sm.dx_per_10m_m)} / {_mm(sm.dz_range_m)}"))
     rows.append(("time", ", ".join(f"{k} {v:.1f} s" for k, v in {**seconds, **r.timing_s}.items())))
@@ -150,10 +205,20 @@ def _theta(paths, truth_path: Optional[Path], out: Path, cfg) -> None:
     rows = []
     if result.difference_rad is not None:
         d = result.difference_rad
-        rows.append((f"{result.names[1]} - {result.names[0]}", f"RMS {1e3 * d.rmse:.3f} mrad over {d.n:,} instants"))
+        rows.append(
+            (
+                f"{result.names[1]} - {result.names[0]}",
+                f"RMS {1e3 * d.rmse:.3f} mrad over {d.n:,} instants",
+            )
+        )
     for name, e in result.errors.items():
-        rows.append((f"{name} vs truth", f"RMS {1e3 * e.rms_rad:.3f} mrad ({_mm(e.rms_m)} rolled), final {1e3 * e.final_rad:.3f} mrad, "
-                     f"drift {_mm(e.drift_m.rmse)} per {e.delta_m:g} m"))
+        rows.append(
+            (
+                f"{name} vs truth",
+                f"RMS {1e3 * e.rms_rad:.3f} mrad ({_mm(e.rms_m)} rolled), final {1e3 * e.final_rad:.3f} mrad, "
+                f"drift {_mm(e.drift_m.rmse)} per {e.delta_m:g} m",
+            )
+        )
     print_summary(f"compare theta -> {out}", rows)
 
 
@@ -164,7 +229,17 @@ def _trajectories(paths, truth_path: Optional[Path], out: Path, cfg) -> None:
     rows = []
     if result.difference_m is not None:
         d = result.difference_m
-        rows.append((f"{result.names[1]} - {result.names[0]}", f"RMS {_mm(d.rmse)}, max {_mm(d.max)} over {d.n:,} stamps"))
+        rows.append(
+            (
+                f"{result.names[1]} - {result.names[0]}",
+                f"RMS {_mm(d.rmse)}, max {_mm(d.max)} over {d.n:,} stamps",
+            )
+        )
     for name, e in result.errors.items():
-        rows.append((f"{name} vs truth", f"APE RMSE {_mm(e.ape_m.rmse)}, max {_mm(e.ape_m.max)}; drift {_mm(e.drift_m.mean)} per {e.delta_m:g} m"))
+        rows.append(
+            (
+                f"{name} vs truth",
+                f"APE RMSE {_mm(e.ape_m.rmse)}, max {_mm(e.ape_m.max)}; drift {_mm(e.drift_m.mean)} per {e.delta_m:g} m",
+            )
+        )
     print_summary(f"compare trajectories -> {out}", rows)

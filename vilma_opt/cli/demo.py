@@ -28,8 +28,12 @@ from .common import (
 def demo_command(
     out: OutOpt = Path("demo"),
     duration: Annotated[float, typer.Option("--duration", help="Seconds to simulate.")] = 20.0,
-    beams: Annotated[int, typer.Option("--beams", help="Beams per profile (the Faro's is 8534).")] = 1067,
-    scene: Annotated[str, typer.Option("--scene", help="carpark, hallway, or a scene file.")] = "carpark",
+    beams: Annotated[
+        int, typer.Option("--beams", help="Beams per profile (the Faro's is 8534).")
+    ] = 1067,
+    scene: Annotated[
+        str, typer.Option("--scene", help="carpark, hallway, or a scene file.")
+    ] = "carpark",
     config: ConfigOpt = None,
     set_: SetOpt = None,
     verbose: VerboseOpt = False,
@@ -39,8 +43,12 @@ def demo_command(
 
     from ..run import demo
 
-    overrides = [*(set_ or []), f"simulate.scene={scene!r}", f"simulate.duration_s={duration}",
-                 f"device.beams_per_profile={beams}"]
+    overrides = [
+        *(set_ or []),
+        f"simulate.scene={scene!r}",
+        f"simulate.duration_s={duration}",
+        f"device.beams_per_profile={beams}",
+    ]
     cfg = resolve_config(config, overrides)
     with progress("simulating and refining") as update:
         result = demo(out, cfg, progress=lambda name, d, t: update(d, t))
@@ -56,16 +64,33 @@ def demo_command(
     print_summary(
         f"demo: {sim.scene.name}, {duration:g} s, {beams} beams -> {out}",
         [
-            ("capture", f"{sim.capture.n_profiles:,} profiles, {sim.distance_rolled_m:.1f} m rolled"),
-            ("paper's estimate vs truth", (errors(run.estimate.theta) if run.estimate is not None else "failed")
-             + " (channel minima: the sporadic short returns and rim returns the simulator makes break it)"),
+            (
+                "capture",
+                f"{sim.capture.n_profiles:,} profiles, {sim.distance_rolled_m:.1f} m rolled",
+            ),
+            (
+                "paper's estimate vs truth",
+                (errors(run.estimate.theta) if run.estimate is not None else "failed")
+                + " (channel minima: the sporadic short returns and rim returns the simulator makes break it)",
+            ),
             (f"start ({run.start.method}) vs truth", errors(run.start.theta)),
             ("refined vs truth", errors(run.theta)),
-            ("solver", f"{report['solver']}: {report['status']} ({run.refined.seconds['solve']:.2f} s)"),
+            (
+                "solver",
+                f"{report['solver']}: {report['status']} ({run.refined.seconds['solve']:.2f} s)",
+            ),
             ("cloud", f"{written['cloud']['points']:,} points in {out / 'refine'}"),
             ("next", f"vilma-opt info {out / 'refine' / 'cloud.laz'}"),
-            *([("beyond the paper", f"vilma-opt refine {out / 'capture.npz'} --out {out / 'slope'} --model "
-                                    f"slope-heading --set device.beams_per_profile={beams}")]
-              if cfg.refine.model.value == "theta" else []),
+            *(
+                [
+                    (
+                        "beyond the paper",
+                        f"vilma-opt refine {out / 'capture.npz'} --out {out / 'slope'} --model "
+                        f"slope-heading --set device.beams_per_profile={beams}",
+                    )
+                ]
+                if cfg.refine.model.value == "theta"
+                else []
+            ),
         ],
     )

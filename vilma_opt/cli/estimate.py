@@ -135,12 +135,24 @@ def reconstruct_command(
     if filter_ is not None:
         cfg = cfg.model_copy(update={"filter": cfg.filter.model_copy(update={"enabled": filter_})})
     with progress("reconstructing") as update:
-        run = reconstruct_file(capture, theta, out, cfg, mode=None if mode is None else ReconstructMode(mode.value),
-                               states_path=states, progress=update)
+        run = reconstruct_file(
+            capture,
+            theta,
+            out,
+            cfg,
+            mode=None if mode is None else ReconstructMode(mode.value),
+            states_path=states,
+            progress=update,
+        )
     report, used = run.report, run.config
     n_all = report["points"]
-    rows = [("points", f"{n_all:,}"), ("mode", used.reconstruct.mode.value
-                                        + (", slope-heading states" if states is not None else ""))]
+    rows = [
+        ("points", f"{n_all:,}"),
+        (
+            "mode",
+            used.reconstruct.mode.value + (", slope-heading states" if states is not None else ""),
+        ),
+    ]
     if used.filter.enabled:
         sin_kept, kept = report["sin_theta_kept"], report["outlier_kept"]
         rows += [

@@ -11,13 +11,18 @@ from .common import ConfigOpt, SetOpt, VerboseOpt, guarded, print_summary, resol
 
 AsOpt = Annotated[
     Optional[str],
-    typer.Option("--as", help="Read the file as a 'capture' or a 'cloud' (default: from the file)."),
+    typer.Option(
+        "--as", help="Read the file as a 'capture' or a 'cloud' (default: from the file)."
+    ),
 ]
 
 
 @guarded
 def info_command(
-    file: Annotated[Path, typer.Argument(help="Capture (.e57 .npz .bag ROS2) or cloud (.las .laz .ply .e57 ...).")],
+    file: Annotated[
+        Path,
+        typer.Argument(help="Capture (.e57 .npz .bag ROS2) or cloud (.las .laz .ply .e57 ...)."),
+    ],
     as_: AsOpt = None,
     config: ConfigOpt = None,
     set_: SetOpt = None,

@@ -24,8 +24,12 @@ def refine_command(
     capture: Annotated[Path, typer.Argument(help="Capture: .e57, .npz, ROS1 .bag or a ROS2 bag.")],
     out: OutOpt = Path("refine-out"),
     initial: Annotated[
-        Optional[Path], typer.Option("--initial", help="Start from this theta CSV (checked against the floor lines, and "
-                                     "restarted where it loses them) instead of the start found from the data.")
+        Optional[Path],
+        typer.Option(
+            "--initial",
+            help="Start from this theta CSV (checked against the floor lines, and "
+            "restarted where it loses them) instead of the start found from the data.",
+        ),
     ] = None,
     model: Annotated[
         Optional[str],
@@ -57,30 +61,69 @@ def refine_command(
     cfg = resolve_config(config, [*(set_ or []), *([f"refine.model={model!r}"] if model else [])])
     start = read_theta(initial) if initial else None
     with progress("refine") as update:
-        report = refine_file(capture, out, cfg, initial=start, progress=lambda name, d, t: update(d, t), plots=True)
-    cap, ref, est, st = report["capture"], report["refine"], report["initial_estimate"], report["start"]
+        report = refine_file(
+            capture, out, cfg, initial=start, progress=lambda name, d, t: update(d, t), plots=True
+        )
+    cap, ref, est, st = (
+        report["capture"],
+        report["refine"],
+        report["initial_estimate"],
+        report["start"],
+    )
     sigma = ref["theta_sigma_rad"]
     ambiguous = st.get("ambiguous", [])
     print_summary(
         f"refine {capture} -> {out}",
         [
-            ("profiles", f"{cap['profiles']:,} ({cap['duration_s']:.1f} s, {cap['beams']:,} beams)"),
+            (
+                "profiles",
+                f"{cap['profiles']:,} ({cap['duration_s']:.1f} s, {cap['beams']:,} beams)",
+            ),
             ("turns", f"{ref['turns']:.2f}"),
             ("solver", f"{ref['solver']}: {ref['status']}, {ref['iterations']} iterations"),
-            ("cost (data + jerk)", f"{ref['cost_terms']['data']:.1f} + {ref['cost_terms']['jerk']:.1f}"),
+            (
+                "cost (data + jerk)",
+                f"{ref['cost_terms']['data']:.1f} + {ref['cost_terms']['jerk']:.1f}",
+            ),
             ("profiles without floor", f"{ref['profiles_without_floor']:,}"),
             ("down-weighted observations", f"{ref['downweighted_observations']:,}"),
-            ("theta sigma (median / p95)", f"{1e3 * sigma['median']:.2f} / {1e3 * sigma['p95']:.2f} mrad"),
-            ("start", f"{st.get('method', '?')} ({st['phase']})"
-                      + ("; recovered " + ", ".join(f"{r['lost_s']:.2f} s" for r in st.get("recovery", [])
-                                                      if r.get("kind") == "lost floor lines" and r.get("kept"))
-                         if any(r.get("kept") and r.get("kind") == "lost floor lines" for r in st.get("recovery", []))
-                         else "")),
-            ("ambiguous stretches", "none" if not ambiguous else "; ".join(
-                f"{a['t_s'][0]:.1f}-{a['t_s'][1]:.1f} s {a['kind']} (+-{a['spread_mrad']:.0f} mrad)" for a in ambiguous[:4])
-             + (f" and {len(ambiguous) - 4} more" if len(ambiguous) > 4 else "")),
-            ("paper estimate", f"patched {est['patched_profiles']:,} profiles" if "error" not in est
-             else f"failed: {est['error']}"),
+            (
+                "theta sigma (median / p95)",
+                f"{1e3 * sigma['median']:.2f} / {1e3 * sigma['p95']:.2f} mrad",
+            ),
+            (
+                "start",
+                f"{st.get('method', '?')} ({st['phase']})"
+                + (
+                    "; recovered "
+                    + ", ".join(
+                        f"{r['lost_s']:.2f} s"
+                        for r in st.get("recovery", [])
+                        if r.get("kind") == "lost floor lines" and r.get("kept")
+                    )
+                    if any(
+                        r.get("kept") and r.get("kind") == "lost floor lines"
+                        for r in st.get("recovery", [])
+                    )
+                    else ""
+                ),
+            ),
+            (
+                "ambiguous stretches",
+                "none"
+                if not ambiguous
+                else "; ".join(
+                    f"{a['t_s'][0]:.1f}-{a['t_s'][1]:.1f} s {a['kind']} (+-{a['spread_mrad']:.0f} mrad)"
+                    for a in ambiguous[:4]
+                )
+                + (f" and {len(ambiguous) - 4} more" if len(ambiguous) > 4 else ""),
+            ),
+            (
+                "paper estimate",
+                f"patched {est['patched_profiles']:,} profiles"
+                if "error" not in est
+                else f"failed: {est['error']}",
+            ),
             *_slope_rows(report.get("slope_heading")),
             ("cloud points", f"{report['cloud']['points']:,}"),
             ("time", ", ".join(f"{k} {v:.2f} s" for k, v in report["seconds"].items())),
@@ -98,16 +141,24 @@ def _slope_rows(sh: dict | None) -> list[tuple[str, str]]:
 
     def rng(name: str, scale: float, unit: str) -> str:
         v = st[name]
-        return (f"{scale * v['min']:.1f} .. {scale * v['max']:.1f} {unit} "
-                f"(sigma {scale * v['sigma_median']:.2f})")
+        return (
+            f"{scale * v['min']:.1f} .. {scale * v['max']:.1f} {unit} "
+            f"(sigma {scale * v['sigma_median']:.2f})"
+        )
 
     return [
-        ("slope-heading", f"{sh['status']}, {sh['iterations']} iterations, levels "
-                          + ", ".join(f"{h:.3f} m" for h in sh["ceiling_levels_m"])),
+        (
+            "slope-heading",
+            f"{sh['status']}, {sh['iterations']} iterations, levels "
+            + ", ".join(f"{h:.3f} m" for h in sh["ceiling_levels_m"]),
+        ),
         ("pitch / roll", f"{rng('pitch', 1e3, 'mrad')} / {rng('roll', 1e3, 'mrad')}"),
         ("heading / lateral", f"{rng('heading', 1e3, 'mrad')} / {rng('lateral', 1e2, 'cm')}"),
         ("elevation", rng("elevation", 1e2, "cm")),
-        *[(f"without {src}", _growth(v)) for src, v in sh.get("contributions_sigma_growth_without_source", {}).items()],
+        *[
+            (f"without {src}", _growth(v))
+            for src, v in sh.get("contributions_sigma_growth_without_source", {}).items()
+        ],
     ]
 
 

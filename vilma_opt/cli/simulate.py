@@ -107,10 +107,17 @@ def simulate_command(
 
     cfg = resolve_config(config, _overrides(set_, scene, duration, seed, beams))
     with progress("simulating") as update:
-        run = simulate_folder(out, cfg, capture_formats=[c.value for c in capture_format or list(CaptureFormat)],
-                              cloud_formats=cloud_format, progress=update)
-    print_summary(f"simulated {run.simulation.scene.name} -> {out}", _summary_rows(run.simulation, run.seconds,
-                                                                                    run.files))
+        run = simulate_folder(
+            out,
+            cfg,
+            capture_formats=[c.value for c in capture_format or list(CaptureFormat)],
+            cloud_formats=cloud_format,
+            progress=update,
+        )
+    print_summary(
+        f"simulated {run.simulation.scene.name} -> {out}",
+        _summary_rows(run.simulation, run.seconds, run.files),
+    )
 
 
 def _summary_rows(sim: Any, seconds: dict[str, float], files: list[str]) -> list[tuple[str, str]]:

@@ -88,7 +88,9 @@ def compare_clouds(
     progress : called as ``progress(done, total)`` over the stages.
     """
     if len(cloud) < 100 or len(reference) < 100:
-        raise DataError(f"too few points to compare: {len(cloud)} in the cloud, {len(reference)} in the reference")
+        raise DataError(
+            f"too few points to compare: {len(cloud)} in the cloud, {len(reference)} in the reference"
+        )
     timing: dict[str, float] = {}
     report = progress or (lambda _d, _t: None)
     clock = time.perf_counter()
@@ -109,7 +111,9 @@ def compare_clouds(
     T = registration.T_cloud_reference
     ref_work = apply_transform(T, ref_work)
     lap("registration")
-    distances = cloud_to_cloud(xyz, apply_transform(T, reference.points_xyz), overlap_distance_m=config.overlap_distance_m)
+    distances = cloud_to_cloud(
+        xyz, apply_transform(T, reference.points_xyz), overlap_distance_m=config.overlap_distance_m
+    )
     lap("distances")
     m3c2 = m3c2_distances(cloud_work, ref_work, config)
     lap("m3c2")
@@ -118,7 +122,9 @@ def compare_clouds(
     start_y = config.align_first_m / 2 if config.align_first_m > 0 else None
     drift = drift_along_path(cloud_work, ref_work, config, start_y_m=start_y)
     lap("drift")
-    return Comparison(registration, distances, m3c2, pillars, drift, len(cloud), len(reference), timing)
+    return Comparison(
+        registration, distances, m3c2, pillars, drift, len(cloud), len(reference), timing
+    )
 
 
 def to_jsonable(obj: Any) -> Any:

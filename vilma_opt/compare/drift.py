@@ -70,7 +70,11 @@ class Drift:
 
 
 def drift_along_path(
-    cloud_xyz: np.ndarray, reference_xyz: np.ndarray, config: CompareConfig, *, start_y_m: float | None = None
+    cloud_xyz: np.ndarray,
+    reference_xyz: np.ndarray,
+    config: CompareConfig,
+    *,
+    start_y_m: float | None = None,
 ) -> Drift:
     """Local alignment of slices along y (both clouds in the cloud's frame).
 
@@ -94,7 +98,11 @@ def drift_along_path(
     first = int(np.argmin(np.abs(centres - start)))
     results: dict[int, tuple] = {}
     for direction in (range(first, len(centres)), range(first - 1, -1, -1)):
-        guess = results[first][0] if first in results and np.all(np.isfinite(results[first][0])) else np.zeros(4)
+        guess = (
+            results[first][0]
+            if first in results and np.all(np.isfinite(results[first][0]))
+            else np.zeros(4)
+        )
         for k in direction:
             a, b = np.searchsorted(y_sorted, [centres[k] - half, centres[k] + half])
             pts = cloud[order_y[a:b]]
@@ -141,7 +149,9 @@ def _align_slice(pts, y_c: float, reference, normals, tree, guess: np.ndarray):
 
 def _rotated(rel: np.ndarray, psi: float) -> np.ndarray:
     c, s = math.cos(psi), math.sin(psi)
-    return np.column_stack([c * rel[:, 0] - s * rel[:, 1], s * rel[:, 0] + c * rel[:, 1], rel[:, 2]])
+    return np.column_stack(
+        [c * rel[:, 0] - s * rel[:, 1], s * rel[:, 0] + c * rel[:, 1], rel[:, 2]]
+    )
 
 
 def _move(rel: np.ndarray, x: np.ndarray) -> np.ndarray:
@@ -157,8 +167,16 @@ def _assemble(centres: np.ndarray, results: dict, config: CompareConfig) -> Drif
     for k, (x, s, r, n) in results.items():
         p[k], sig[k], rms[k], count[k] = x, s, r, n
     profile = DriftProfile(
-        y_m=centres, dx_m=p[:, 0], dy_m=p[:, 1], dz_m=p[:, 2], heading_deg=np.degrees(p[:, 3]),
-        sigma_xyz_m=sig, rms_m=rms, n_points=count, slice_m=config.drift_slice_m, corridor_m=config.drift_corridor_m,
+        y_m=centres,
+        dx_m=p[:, 0],
+        dy_m=p[:, 1],
+        dz_m=p[:, 2],
+        heading_deg=np.degrees(p[:, 3]),
+        sigma_xyz_m=sig,
+        rms_m=rms,
+        n_points=count,
+        slice_m=config.drift_slice_m,
+        corridor_m=config.drift_corridor_m,
     )
     return Drift(profile, summarise(profile))
 
@@ -192,5 +210,16 @@ def summarise(profile: DriftProfile) -> DriftSummary:
 
 def _empty(config: CompareConfig) -> Drift:
     e = np.empty(0)
-    profile = DriftProfile(e, e, e, e, e, np.empty((0, 3)), e, np.empty(0, np.int64), config.drift_slice_m, config.drift_corridor_m)
+    profile = DriftProfile(
+        e,
+        e,
+        e,
+        e,
+        e,
+        np.empty((0, 3)),
+        e,
+        np.empty(0, np.int64),
+        config.drift_slice_m,
+        config.drift_corridor_m,
+    )
     return Drift(profile, summarise(profile))

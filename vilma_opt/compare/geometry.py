@@ -96,6 +96,10 @@ def crop_box(points_xyz: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarr
     """Boolean mask of the points inside the axis-aligned box [lo, hi]."""
     p = points_xyz
     return (
-        (p[:, 0] >= lo[0]) & (p[:, 0] <= hi[0]) & (p[:, 1] >= lo[1]) & (p[:, 1] <= hi[1])
-        & (p[:, 2] >= lo[2]) & (p[:, 2] <= hi[2])
+        (p[:, 0] >= lo[0])
+        & (p[:, 0] <= hi[0])
+        & (p[:, 1] >= lo[1])
+        & (p[:, 1] <= hi[1])
+        & (p[:, 2] >= lo[2])
+        & (p[:, 2] <= hi[2])
     )

@@ -51,8 +51,12 @@ class DistanceStats:
         if d.size == 0:
             return cls(0, *([math.nan] * 5))
         return cls(
-            int(d.size), float(d.mean()), float(np.median(d)), float(np.sqrt(np.mean(d**2))),
-            float(np.percentile(d, 95)), float(d.max()),
+            int(d.size),
+            float(d.mean()),
+            float(np.median(d)),
+            float(np.sqrt(np.mean(d**2))),
+            float(np.percentile(d, 95)),
+            float(d.max()),
         )
 
 
@@ -67,7 +71,9 @@ class CloudDistances:
     distance_m: np.ndarray = field(repr=False, metadata={"json": False})  # (N,) float32
 
 
-def cloud_to_cloud(cloud_xyz: np.ndarray, reference_xyz: np.ndarray, *, overlap_distance_m: float) -> CloudDistances:
+def cloud_to_cloud(
+    cloud_xyz: np.ndarray, reference_xyz: np.ndarray, *, overlap_distance_m: float
+) -> CloudDistances:
     """Exact nearest-neighbour distances from each cloud point to the reference (same frame)."""
     # balanced_tree=False builds several times faster on 10 M points and queries as fast.
     tree = cKDTree(reference_xyz, balanced_tree=False, compact_nodes=False)
@@ -100,8 +106,12 @@ class SignedStats:
         if d.size == 0:
             return cls(0, *([math.nan] * 5))
         return cls(
-            int(d.size), float(d.mean()), float(np.median(d)), float(d.std()),
-            float(np.sqrt(np.mean(d**2))), float(np.percentile(np.abs(d), 95)),
+            int(d.size),
+            float(d.mean()),
+            float(np.median(d)),
+            float(d.std()),
+            float(np.sqrt(np.mean(d**2))),
+            float(np.percentile(np.abs(d), 95)),
         )
 
 
@@ -122,7 +132,9 @@ class M3C2Distances:
     distance_m: np.ndarray | None = field(default=None, repr=False, metadata={"json": False})
 
 
-def m3c2_distances(cloud_xyz: np.ndarray, reference_xyz: np.ndarray, config: CompareConfig) -> M3C2Distances:
+def m3c2_distances(
+    cloud_xyz: np.ndarray, reference_xyz: np.ndarray, config: CompareConfig
+) -> M3C2Distances:
     """M3C2 from the reference (epoch 0) to the cloud (epoch 1), both in the cloud's frame."""
     if not config.m3c2:
         return M3C2Distances(False, "M3C2 turned off (compare.m3c2 = false)")
@@ -135,13 +147,19 @@ def m3c2_distances(cloud_xyz: np.ndarray, reference_xyz: np.ndarray, config: Com
     with _quiet_py4dgeo() as notes:
         epochs = (py4dgeo.Epoch(reference), py4dgeo.Epoch(cloud))
         normals = py4dgeo.M3C2(
-            epochs=epochs, corepoints=core, cyl_radius=config.m3c2_cylinder_radius_m,
-            normal_radii=list(config.m3c2_normal_radii_m), max_distance=config.m3c2_max_distance_m,
+            epochs=epochs,
+            corepoints=core,
+            cyl_radius=config.m3c2_cylinder_radius_m,
+            normal_radii=list(config.m3c2_normal_radii_m),
+            max_distance=config.m3c2_max_distance_m,
         ).directions()
         normals = _towards_path(core, np.array(normals, dtype=np.float64))
         algorithm = py4dgeo.M3C2(
-            epochs=epochs, corepoints=core, cyl_radius=config.m3c2_cylinder_radius_m,
-            corepoint_normals=normals, max_distance=config.m3c2_max_distance_m,
+            epochs=epochs,
+            corepoints=core,
+            cyl_radius=config.m3c2_cylinder_radius_m,
+            corepoint_normals=normals,
+            max_distance=config.m3c2_max_distance_m,
         )
         d, uncertainty = algorithm.run()
     d = np.asarray(d, dtype=np.float64)

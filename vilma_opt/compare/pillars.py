@@ -251,7 +251,11 @@ def _blobs(slice_xy: np.ndarray) -> list[np.ndarray]:
     point_label = labels[ij[:, 0], ij[:, 1]]
     order = np.argsort(point_label, kind="stable")
     bounds = np.searchsorted(point_label[order], np.arange(1, n + 2))
-    return [slice_xy[order[bounds[k] : bounds[k + 1]]] for k in range(n) if bounds[k + 1] - bounds[k] >= 20]
+    return [
+        slice_xy[order[bounds[k] : bounds[k + 1]]]
+        for k in range(n)
+        if bounds[k + 1] - bounds[k] >= 20
+    ]
 
 
 def _fit_rectangle(xy: np.ndarray) -> _Rect:
@@ -288,10 +292,18 @@ def _pillar(xy, rect: _Rect, points, h, tree, config: CompareConfig) -> Pillar |
             along = rect.axes[1 - axis]
             face = _face(xy, rect, normal, along, rect.half[axis], rect.half[1 - axis])
             if face is not None:
-                faces.append(_with_tilt(face, along, rect.half[1 - axis], rect.centre, points[near], h[near], config))
+                faces.append(
+                    _with_tilt(
+                        face, along, rect.half[1 - axis], rect.centre, points[near], h[near], config
+                    )
+                )
     if not faces:
         return None
-    return Pillar(tuple(map(float, rect.centre)), (float(2 * rect.half[0]), float(2 * rect.half[1])), tuple(faces))
+    return Pillar(
+        tuple(map(float, rect.centre)),
+        (float(2 * rect.half[0]), float(2 * rect.half[1])),
+        tuple(faces),
+    )
 
 
 def _reaches(points, h, rect: _Rect, config: CompareConfig) -> bool:
@@ -343,7 +355,9 @@ def _with_tilt(face: Face, along, half_a: float, centre, points, h, config: Comp
     return Face(**{**face.__dict__, "tilt_deg": tilt, "tilt_points": n})
 
 
-def _plane_tilt(points: np.ndarray, normal_xy: np.ndarray, *, min_span_m: float) -> tuple[float, int]:
+def _plane_tilt(
+    points: np.ndarray, normal_xy: np.ndarray, *, min_span_m: float
+) -> tuple[float, int]:
     """asin(n . z) of the plane through the points, n oriented like ``normal_xy``; twice, the
     second time without the points farther than 2 cm from the first plane."""
     for _ in range(2):
@@ -375,7 +389,9 @@ def _wall(xy, rect: _Rect, points, h, tree, config: CompareConfig) -> Wall | Non
     )
     radius = float(rect.half[long_axis]) + 0.5
     near = np.asarray(tree.query_ball_point(rect.centre, radius), dtype=np.int64)
-    face = _with_tilt(face, along, float(rect.half[long_axis]), rect.centre, points[near], h[near], config)
+    face = _with_tilt(
+        face, along, float(rect.half[long_axis]), rect.centre, points[near], h[near], config
+    )
     return Wall(tuple(map(float, rect.centre)), float(2 * rect.half[long_axis]), face)
 
 
@@ -405,7 +421,9 @@ def consecutive_spacings(
     return tuple(out)
 
 
-def face_distances(pillars: tuple[Pillar, ...], a: int, b: int, *, normal_xy=None) -> list[FaceDistance]:
+def face_distances(
+    pillars: tuple[Pillar, ...], a: int, b: int, *, normal_xy=None
+) -> list[FaceDistance]:
     """Distances between same-facing faces of pillars a and b that face along a -> b."""
     pa, pb = pillars[a], pillars[b]
     u = np.subtract(pb.centre_xy, pa.centre_xy)
@@ -423,11 +441,17 @@ def face_distances(pillars: tuple[Pillar, ...], a: int, b: int, *, normal_xy=Non
                 continue
             n = (na + nb) / np.linalg.norm(na + nb)
             d = abs(float(n @ np.subtract(fb.centre_xy, fa.centre_xy)))
-            out.append(FaceDistance(a, b, (float(na[0]), float(na[1])), d, math.hypot(fa.sigma_m, fb.sigma_m)))
+            out.append(
+                FaceDistance(
+                    a, b, (float(na[0]), float(na[1])), d, math.hypot(fa.sigma_m, fb.sigma_m)
+                )
+            )
     return out
 
 
-def compare_pillars(cloud_xyz: np.ndarray, reference_xyz: np.ndarray, config: CompareConfig) -> PillarComparison:
+def compare_pillars(
+    cloud_xyz: np.ndarray, reference_xyz: np.ndarray, config: CompareConfig
+) -> PillarComparison:
     """Pillar distances and face tilts of a cloud against a reference in the same frame."""
     cloud = detect_vertical_features(cloud_xyz, config)
     reference = detect_vertical_features(reference_xyz, config)
@@ -444,7 +468,11 @@ def compare_pillars(cloud_xyz: np.ndarray, reference_xyz: np.ndarray, config: Co
     for i, j in match.items():
         for fc in cloud.pillars[i].faces:
             for fr in reference.pillars[j].faces:
-                if np.dot(fc.normal_xy, fr.normal_xy) >= _SAME_DIRECTION_COS and math.isfinite(fc.tilt_deg) and math.isfinite(fr.tilt_deg):
+                if (
+                    np.dot(fc.normal_xy, fr.normal_xy) >= _SAME_DIRECTION_COS
+                    and math.isfinite(fc.tilt_deg)
+                    and math.isfinite(fr.tilt_deg)
+                ):
                     tilts.append(FaceTilt(i, j, fc.normal_xy, fc.tilt_deg, fr.tilt_deg))
     return PillarComparison(
         cloud=cloud,
@@ -457,7 +485,9 @@ def compare_pillars(cloud_xyz: np.ndarray, reference_xyz: np.ndarray, config: Co
     )
 
 
-def _match(cloud: tuple[Pillar, ...], reference: tuple[Pillar, ...], radius_m: float) -> dict[int, int]:
+def _match(
+    cloud: tuple[Pillar, ...], reference: tuple[Pillar, ...], radius_m: float
+) -> dict[int, int]:
     """Mutual nearest pillar centres closer than radius_m."""
     if not cloud or not reference:
         return {}
@@ -495,6 +525,9 @@ def _tilt_summary(tilts: list[FaceTilt]) -> TiltSummary:
     c = np.array([t.tilt_cloud_deg for t in tilts])
     r = np.array([t.tilt_reference_deg for t in tilts])
     return TiltSummary(
-        len(tilts), float(np.mean(np.abs(c))), float(np.mean(np.abs(r))),
-        float(np.sqrt(np.mean((c - r) ** 2))), float(np.max(np.abs(c - r))),
+        len(tilts),
+        float(np.mean(np.abs(c))),
+        float(np.mean(np.abs(r))),
+        float(np.sqrt(np.mean((c - r) ** 2))),
+        float(np.max(np.abs(c - r))),
     )

@@ -61,7 +61,9 @@ class CoarseResult:
 
     method: str  # "fpfh-ransac", "initial transform" or "identity"
     T_reference_cloud: np.ndarray
-    fitness: float  # upright voxels of the cloud within 1.5 voxels of the reference (NaN: not estimated)
+    fitness: (
+        float  # upright voxels of the cloud within 1.5 voxels of the reference (NaN: not estimated)
+    )
     rmse_m: float  # RMS distance of those (NaN when not estimated)
     seconds: float
 
@@ -116,7 +118,9 @@ def read_transform(path: str | Path) -> np.ndarray:
     except ValueError as exc:
         raise InputFileError(path, f"not a 4x4 matrix of numbers ({exc})") from None
     if T.shape != (4, 4):
-        raise InputFileError(path, f"expected 4 rows of 4 numbers (a 4x4 transform), got shape {T.shape}")
+        raise InputFileError(
+            path, f"expected 4 rows of 4 numbers (a 4x4 transform), got shape {T.shape}"
+        )
     R = T[:3, :3]
     if not np.allclose(T[3], [0, 0, 0, 1], atol=1e-9):
         raise InputFileError(path, "the last row of a rigid transform must be 0 0 0 1")
@@ -153,7 +157,9 @@ def register(
             f"only {len(source)} cloud points with 0 <= y <= {config.align_first_m} m to align on; "
             "raise compare.align_first_m or set it to 0 (align on the whole cloud)"
         )
-    target = _crop_to(source, reference_xyz, coarse.T_reference_cloud, margin_m=3 * config.icp_voxels_m[0] + 2.0)
+    target = _crop_to(
+        source, reference_xyz, coarse.T_reference_cloud, margin_m=3 * config.icp_voxels_m[0] + 2.0
+    )
     fine = _Fine(source, target, config)
     backends: list[BackendResult] = []
     names = {
@@ -169,7 +175,9 @@ def register(
         else:
             T, rounds = _kiss_icp(source, target, coarse.T_reference_cloud, config)
         fitness, rmse, n_pairs = fine.score(T)
-        backends.append(BackendResult(name, T, fitness, rmse, n_pairs, rounds, time.perf_counter() - start))
+        backends.append(
+            BackendResult(name, T, fitness, rmse, n_pairs, rounds, time.perf_counter() - start)
+        )
     agreement = None
     if len(backends) == 2:
         agreement = agreement_between(backends[0], backends[1], source.mean(axis=0), config)
@@ -184,24 +192,34 @@ def register(
     )
 
 
-def agreement_between(a: BackendResult, b: BackendResult, centre_xyz: np.ndarray, config: CompareConfig) -> Agreement:
+def agreement_between(
+    a: BackendResult, b: BackendResult, centre_xyz: np.ndarray, config: CompareConfig
+) -> Agreement:
     """Do two backends agree within ``disagree_translation_m`` (at ``centre_xyz``) and
     ``disagree_rotation_deg``?"""
     dt, dr = rigid_difference(a.T_reference_cloud, b.T_reference_cloud, centre_xyz)
-    return Agreement(dt, dr, dt <= config.disagree_translation_m and dr <= config.disagree_rotation_deg)
+    return Agreement(
+        dt, dr, dt <= config.disagree_translation_m and dr <= config.disagree_rotation_deg
+    )
 
 
-def _window(cloud_xyz: np.ndarray, config: CompareConfig) -> tuple[tuple[float, float], np.ndarray] | None:
+def _window(
+    cloud_xyz: np.ndarray, config: CompareConfig
+) -> tuple[tuple[float, float], np.ndarray] | None:
     if config.align_first_m <= 0:
         return None
     y = cloud_xyz[:, 1]
     return (0.0, config.align_first_m), (y >= 0.0) & (y <= config.align_first_m)
 
 
-def _crop_to(source: np.ndarray, reference: np.ndarray, T: np.ndarray, *, margin_m: float) -> np.ndarray:
+def _crop_to(
+    source: np.ndarray, reference: np.ndarray, T: np.ndarray, *, margin_m: float
+) -> np.ndarray:
     """The reference points near the source's box (mapped by T), for speed on big references."""
     lo, hi = source.min(axis=0), source.max(axis=0)
-    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+    corners = np.array(
+        [[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])]
+    )
     c = apply_transform(T, corners)
     mask = crop_box(reference, c.min(axis=0) - margin_m, c.max(axis=0) + margin_m)
     if np.count_nonzero(mask) < _MIN_POINTS:
@@ -212,7 +230,9 @@ def _crop_to(source: np.ndarray, reference: np.ndarray, T: np.ndarray, *, margin
     return reference[mask]
 
 
-def _coarse(cloud: np.ndarray, reference: np.ndarray, config: CompareConfig, initial: np.ndarray | None) -> CoarseResult:
+def _coarse(
+    cloud: np.ndarray, reference: np.ndarray, config: CompareConfig, initial: np.ndarray | None
+) -> CoarseResult:
     start = time.perf_counter()
     if initial is not None:
         return CoarseResult("initial transform", np.array(initial, float), math.nan, math.nan, 0.0)
@@ -230,16 +250,24 @@ def _coarse(cloud: np.ndarray, reference: np.ndarray, config: CompareConfig, ini
         pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2 * v, max_nn=30))
         upright = np.flatnonzero(np.abs(np.asarray(pcd.normals)[:, 2]) < _UPRIGHT_NZ)
         if upright.size < 10:
-            raise DataError("no walls or pillars to align on (only horizontal surfaces); give --initial-transform")
+            raise DataError(
+                "no walls or pillars to align on (only horizontal surfaces); give --initial-transform"
+            )
         pcd = pcd.select_by_index(upright)
-        fpfh = reg.compute_fpfh_feature(pcd, o3d.geometry.KDTreeSearchParamHybrid(radius=5 * v, max_nn=100))
+        fpfh = reg.compute_fpfh_feature(
+            pcd, o3d.geometry.KDTreeSearchParamHybrid(radius=5 * v, max_nn=100)
+        )
         clouds.append(np.asarray(pcd.points))
         features.append(np.asarray(fpfh.data).T)
-    T, fitness, rmse = _upright_ransac(clouds[0], clouds[1], features[0], features[1], 1.5 * v, config)
+    T, fitness, rmse = _upright_ransac(
+        clouds[0], clouds[1], features[0], features[1], 1.5 * v, config
+    )
     return CoarseResult("fpfh-ransac", T, fitness, rmse, time.perf_counter() - start)
 
 
-def _upright_ransac(src, tgt, f_src, f_tgt, inlier_m: float, config: CompareConfig) -> tuple[np.ndarray, float, float]:
+def _upright_ransac(
+    src, tgt, f_src, f_tgt, inlier_m: float, config: CompareConfig
+) -> tuple[np.ndarray, float, float]:
     """RANSAC on mutual FPFH matches for a rotation about z and a translation (4 DOF).
 
     Both clouds are taken as roughly upright (our world frame is, and so is a levelled TLS
@@ -262,7 +290,11 @@ def _upright_ransac(src, tgt, f_src, f_tgt, inlier_m: float, config: CompareConf
         a, b = rng.integers(0, n, size=(2, 2048))
         ds, dt = ps[b] - ps[a], pt[b] - pt[a]
         ls, lt = np.hypot(ds[:, 0], ds[:, 1]), np.hypot(dt[:, 0], dt[:, 1])
-        ok = (ls > 4 * inlier_m) & (np.abs(ls - lt) < 0.1 * ls) & (np.abs(ds[:, 2] - dt[:, 2]) < inlier_m)
+        ok = (
+            (ls > 4 * inlier_m)
+            & (np.abs(ls - lt) < 0.1 * ls)
+            & (np.abs(ds[:, 2] - dt[:, 2]) < inlier_m)
+        )
         done += a.size
         if not ok.any():
             continue
@@ -275,8 +307,18 @@ def _upright_ransac(src, tgt, f_src, f_tgt, inlier_m: float, config: CompareConf
         tz = mt[:, 2] - ms[:, 2]
         for start in range(0, yaw.size, 256):
             sl = slice(start, start + 256)
-            qx = c[sl, None] * ps[None, :, 0] - s_[sl, None] * ps[None, :, 1] + tx[sl, None] - pt[None, :, 0]
-            qy = s_[sl, None] * ps[None, :, 0] + c[sl, None] * ps[None, :, 1] + ty[sl, None] - pt[None, :, 1]
+            qx = (
+                c[sl, None] * ps[None, :, 0]
+                - s_[sl, None] * ps[None, :, 1]
+                + tx[sl, None]
+                - pt[None, :, 0]
+            )
+            qy = (
+                s_[sl, None] * ps[None, :, 0]
+                + c[sl, None] * ps[None, :, 1]
+                + ty[sl, None]
+                - pt[None, :, 1]
+            )
             qz = ps[None, :, 2] + tz[sl, None] - pt[None, :, 2]
             count = ((qx**2 + qy**2 + qz**2) < inlier_m**2).sum(axis=1)
             for k in np.argsort(count)[-4:]:
@@ -288,7 +330,9 @@ def _upright_ransac(src, tgt, f_src, f_tgt, inlier_m: float, config: CompareConf
         if w > 0:  # stop at the confidence: (1 - w^2)^k < 1 - confidence
             needed = math.log(1 - config.ransac_confidence) / math.log(max(1 - w * w, 1e-12))
     if best[1] is None:
-        raise DataError("coarse alignment found no consistent feature matches; give --initial-transform")
+        raise DataError(
+            "coarse alignment found no consistent feature matches; give --initial-transform"
+        )
     # Repeating structure (a pillar grid) gives many hypotheses nearly as many matches; the one
     # that brings most of the cloud onto the reference wins among the best few dozen.
     candidates.sort(key=lambda c: -c[0])
@@ -296,7 +340,11 @@ def _upright_ransac(src, tgt, f_src, f_tgt, inlier_m: float, config: CompareConf
     probe = src[random_subset(len(src), 20_000, config.seed)]
 
     def overlap(params: tuple) -> float:
-        d, _ = tree.query(apply_transform(_yaw_transform(*params), probe), distance_upper_bound=inlier_m, workers=-1)
+        d, _ = tree.query(
+            apply_transform(_yaw_transform(*params), probe),
+            distance_upper_bound=inlier_m,
+            workers=-1,
+        )
         return float(np.isfinite(d).mean())
 
     def settle(T: np.ndarray) -> np.ndarray:
@@ -330,8 +378,15 @@ def _upright_ransac(src, tgt, f_src, f_tgt, inlier_m: float, config: CompareConf
     return T, float(ok.mean()), float(np.sqrt(np.mean(d[ok] ** 2))) if ok.any() else math.nan
 
 
-def _correlation_hypotheses(src: np.ndarray, tgt: np.ndarray, inlier_m: float, *, tz: float,
-                            yaw_step_deg: float = 1.0, keep: int = 6) -> list[np.ndarray]:
+def _correlation_hypotheses(
+    src: np.ndarray,
+    tgt: np.ndarray,
+    inlier_m: float,
+    *,
+    tz: float,
+    yaw_step_deg: float = 1.0,
+    keep: int = 6,
+) -> list[np.ndarray]:
     """Upright hypotheses (yaw, x, y; z = ``tz``) from an exhaustive yaw search: for every yaw
     the source's upright points, as a 2-D occupancy grid, are cross-correlated with the
     target's (FFT: every translation at once), and the best translations over all yaws are kept,
@@ -373,8 +428,10 @@ def _correlation_hypotheses(src: np.ndarray, tgt: np.ndarray, inlier_m: float, *
         if len(out) >= keep:
             break
         T = _yaw_transform(yaw, tx, ty, tz)
-        if any(dt < 2 * cell and dr < 3 * yaw_step_deg
-               for dt, dr in (rigid_difference(T, U, np.r_[c_src, 0.0]) for U in out)):
+        if any(
+            dt < 2 * cell and dr < 3 * yaw_step_deg
+            for dt, dr in (rigid_difference(T, U, np.r_[c_src, 0.0]) for U in out)
+        ):
             continue
         out.append(T)
     return out
@@ -390,7 +447,9 @@ def _yaw_transform(yaw: float, tx: float, ty: float, tz: float) -> np.ndarray:
 def _fit_yaw(ps: np.ndarray, pt: np.ndarray) -> np.ndarray:
     cs, ct = ps.mean(axis=0), pt.mean(axis=0)
     a, b = ps[:, :2] - cs[:2], pt[:, :2] - ct[:2]
-    yaw = math.atan2(np.sum(a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]), np.sum(a[:, 0] * b[:, 0] + a[:, 1] * b[:, 1]))
+    yaw = math.atan2(
+        np.sum(a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]), np.sum(a[:, 0] * b[:, 0] + a[:, 1] * b[:, 1])
+    )
     T = _yaw_transform(yaw, 0.0, 0.0, 0.0)
     T[:3, 3] = ct - T[:3, :3] @ cs
     return T
@@ -409,7 +468,10 @@ def _open3d_icp(fine: _Fine, T0: np.ndarray, config: CompareConfig) -> tuple[np.
             tgt.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=3 * v, max_nn=30))
         src = src[random_subset(len(src), config.icp_max_points, config.seed + k)]
         result = reg.registration_icp(
-            o3d_cloud(src), tgt, 3 * v, T,
+            o3d_cloud(src),
+            tgt,
+            3 * v,
+            T,
             reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=v)),
             reg.ICPConvergenceCriteria(1e-7, 1e-7, config.icp_max_iterations),
         )
@@ -417,7 +479,9 @@ def _open3d_icp(fine: _Fine, T0: np.ndarray, config: CompareConfig) -> tuple[np.
     return T, len(config.icp_voxels_m)
 
 
-def _kiss_icp(source: np.ndarray, target: np.ndarray, T0: np.ndarray, config: CompareConfig) -> tuple[np.ndarray, int]:
+def _kiss_icp(
+    source: np.ndarray, target: np.ndarray, T0: np.ndarray, config: CompareConfig
+) -> tuple[np.ndarray, int]:
     from kiss_icp.pybind import kiss_icp_pybind as kp
     from kiss_icp.voxelization import voxel_down_sample
 
@@ -428,15 +492,23 @@ def _kiss_icp(source: np.ndarray, target: np.ndarray, T0: np.ndarray, config: Co
     # KISS's nearest-neighbour search looks in the 27 voxels around a point, so one map only
     # pulls in errors up to about a voxel; coarser maps first widen the basin.
     for v in config.kiss_voxels_m:
-        voxel_map = kp._VoxelHashMap(voxel_size=v, max_distance=1e9, max_points_per_voxel=config.kiss_max_points_per_voxel)
+        voxel_map = kp._VoxelHashMap(
+            voxel_size=v, max_distance=1e9, max_points_per_voxel=config.kiss_max_points_per_voxel
+        )
         # The map gets what KISS adds after a frame (0.5 voxel downsample), the ICP what it
         # registers (a further 1.5 voxel downsample), as in KissICP.voxelize.
-        voxel_map._add_points(kp._Vector3dVector(voxel_down_sample(np.array(target, np.float64), 0.5 * v)))
-        points = voxel_down_sample(voxel_down_sample(np.array(source, np.float64), 0.5 * v), 1.5 * v)
+        voxel_map._add_points(
+            kp._Vector3dVector(voxel_down_sample(np.array(target, np.float64), 0.5 * v))
+        )
+        points = voxel_down_sample(
+            voxel_down_sample(np.array(source, np.float64), 0.5 * v), 1.5 * v
+        )
         points = kp._Vector3dVector(points)
         # max_range turns a rotation into a model error, as KISS does with the sensor's range.
         threshold = kp._AdaptiveThreshold(
-            initial_threshold=config.kiss_initial_threshold_m, min_motion_th=config.kiss_min_motion_m, max_range=extent / 2
+            initial_threshold=config.kiss_initial_threshold_m,
+            min_motion_th=config.kiss_min_motion_m,
+            max_range=extent / 2,
         )
         for _ in range(config.kiss_max_rounds):
             total += 1
@@ -446,7 +518,10 @@ def _kiss_icp(source: np.ndarray, target: np.ndarray, T0: np.ndarray, config: Co
             threshold._update_model_deviation(deviation)
             T = T_new
             angle = math.radians(rotation_angle_deg(deviation[:3, :3]))
-            if np.linalg.norm(deviation[:3, 3]) + extent * math.sin(angle / 2) < config.kiss_min_motion_m:
+            if (
+                np.linalg.norm(deviation[:3, 3]) + extent * math.sin(angle / 2)
+                < config.kiss_min_motion_m
+            ):
                 break
     return T, total
 
@@ -462,7 +537,9 @@ class _Fine:
         self.normals = estimate_normals(self.target, 3 * v)
         self.tree = cKDTree(self.target)
         self.radius = config.evaluation_distance_m
-        self.probe = self.source[random_subset(len(self.source), config.icp_max_points, config.seed)]
+        self.probe = self.source[
+            random_subset(len(self.source), config.icp_max_points, config.seed)
+        ]
 
     def score(self, T: np.ndarray) -> tuple[float, float, int]:
         p = apply_transform(T, self.probe)

@@ -58,10 +58,14 @@ class Report:
             out += [f"<p>{e(p)}</p>" for p in s.paragraphs]
             for header, rows in s.tables:
                 out.append("<table><tr>" + "".join(f"<th>{e(h)}</th>" for h in header) + "</tr>")
-                out += ["<tr>" + "".join(f"<td>{e(str(c))}</td>" for c in r) + "</tr>" for r in rows]
+                out += [
+                    "<tr>" + "".join(f"<td>{e(str(c))}</td>" for c in r) + "</tr>" for r in rows
+                ]
                 out.append("</table>")
             for name, caption in s.images:
-                out.append(f"<figure><img src='{e(name)}' alt='{e(caption)}'><figcaption>{e(caption)}</figcaption></figure>")
+                out.append(
+                    f"<figure><img src='{e(name)}' alt='{e(caption)}'><figcaption>{e(caption)}</figcaption></figure>"
+                )
         out.append("</body></html>")
         return "\n".join(out)
 
@@ -78,27 +82,54 @@ def _deg(v: float | None, digits: int = 3) -> str:
     return "n/a" if v is None or not math.isfinite(v) else f"{v:.{digits}f} deg"
 
 
-def cloud_report(c: Comparison, *, cloud_name: str, reference_name: str, images: Mapping[str, str]) -> Report:
+def cloud_report(
+    c: Comparison, *, cloud_name: str, reference_name: str, images: Mapping[str, str]
+) -> Report:
     """Sections for a cloud-against-reference comparison; ``images`` maps a key to a file name."""
     r = c.registration
     reg = Section("Registration")
     reg.paragraphs.append(
-        f"Coarse: {r.coarse.method}" + (f" (fitness {r.coarse.fitness:.3f}, {r.coarse.seconds:.1f} s)." if math.isfinite(r.coarse.fitness) else ".")
-        + (f" Fine alignment on cloud points with {r.window_y_m[0]:g} <= y <= {r.window_y_m[1]:g} m ({r.n_window_points:,} points)."
-           if r.window_y_m else " Fine alignment on the whole cloud.")
+        f"Coarse: {r.coarse.method}"
+        + (
+            f" (fitness {r.coarse.fitness:.3f}, {r.coarse.seconds:.1f} s)."
+            if math.isfinite(r.coarse.fitness)
+            else "."
+        )
+        + (
+            f" Fine alignment on cloud points with {r.window_y_m[0]:g} <= y <= {r.window_y_m[1]:g} m ({r.n_window_points:,} points)."
+            if r.window_y_m
+            else " Fine alignment on the whole cloud."
+        )
         + f" Results below use {r.used_backend}. Fitness: share of cloud points with a reference point within the "
         "evaluation distance; residual: RMS point-to-plane distance of those pairs (one evaluator for both backends)."
     )
-    reg.tables.append((
-        ("backend", "fitness", "residual", "pairs", "rounds", "time"),
-        [(b.backend, f"{b.fitness:.4f}", _mm(b.rmse_m, 2), f"{b.n_pairs:,}", b.rounds, f"{b.seconds:.1f} s") for b in r.backends],
-    ))
+    reg.tables.append(
+        (
+            ("backend", "fitness", "residual", "pairs", "rounds", "time"),
+            [
+                (
+                    b.backend,
+                    f"{b.fitness:.4f}",
+                    _mm(b.rmse_m, 2),
+                    f"{b.n_pairs:,}",
+                    b.rounds,
+                    f"{b.seconds:.1f} s",
+                )
+                for b in r.backends
+            ],
+        )
+    )
     if r.agreement is not None:
         a = r.agreement
         verdict = "agree" if a.agree else "DISAGREE"
-        reg.paragraphs.append(f"The backends {verdict}: {_mm(a.translation_m, 2)} and {_deg(a.rotation_deg, 4)} apart at the aligned points' centre.")
+        reg.paragraphs.append(
+            f"The backends {verdict}: {_mm(a.translation_m, 2)} and {_deg(a.rotation_deg, 4)} apart at the aligned points' centre."
+        )
     T = r.T_reference_cloud
-    reg.paragraphs.append("T_reference_cloud (p_reference = T p_cloud): " + "; ".join(" ".join(f"{v:.6f}" for v in row) for row in T[:3]))
+    reg.paragraphs.append(
+        "T_reference_cloud (p_reference = T p_cloud): "
+        + "; ".join(" ".join(f"{v:.6f}" for v in row) for row in T[:3])
+    )
 
     d = c.distances
     dist = Section("Cloud-to-reference distances")
@@ -106,11 +137,23 @@ def cloud_report(c: Comparison, *, cloud_name: str, reference_name: str, images:
         f"C2C: exact nearest-neighbour distance from each of the {c.n_cloud:,} cloud points to the {c.n_reference:,} "
         f"reference points. Overlap: distances up to {d.overlap_distance_m:g} m ({100 * d.overlap_fraction:.1f} % of the points)."
     )
-    rows = [(name, f"{s.n:,}", _mm(s.mean_m), _mm(s.median_m), _mm(s.rms_m), _mm(s.p95_m)) for name, s in (("C2C, all", d.all), ("C2C, overlap", d.overlap))]
+    rows = [
+        (name, f"{s.n:,}", _mm(s.mean_m), _mm(s.median_m), _mm(s.rms_m), _mm(s.p95_m))
+        for name, s in (("C2C, all", d.all), ("C2C, overlap", d.overlap))
+    ]
     m = c.m3c2
     if m.available and m.stats is not None:
         s = m.stats
-        rows.append(("M3C2 (signed)", f"{s.n:,}", _mm(s.mean_m), _mm(s.median_m), _mm(s.rms_m), _mm(s.abs_p95_m) + " (|d|)"))
+        rows.append(
+            (
+                "M3C2 (signed)",
+                f"{s.n:,}",
+                _mm(s.mean_m),
+                _mm(s.median_m),
+                _mm(s.rms_m),
+                _mm(s.abs_p95_m) + " (|d|)",
+            )
+        )
         dist.paragraphs.append(
             f"M3C2 (py4dgeo) on core points one per {m.core_spacing_m:g} m voxel, cylinder radius {m.cylinder_radius_m:g} m, "
             f"normals from the reference at {', '.join(f'{x:g}' for x in m.normal_radii_m)} m, oriented to the path; "
@@ -120,7 +163,10 @@ def cloud_report(c: Comparison, *, cloud_name: str, reference_name: str, images:
     else:
         dist.paragraphs.append(m.message)
     dist.tables.append((("measure", "points", "mean", "median", "RMS", "95th pct"), rows))
-    for key, caption in (("histogram", "Distribution of cloud-to-reference distances"), ("distance_top", "Top view coloured by C2C distance")):
+    for key, caption in (
+        ("histogram", "Distribution of cloud-to-reference distances"),
+        ("distance_top", "Top view coloured by C2C distance"),
+    ):
         if key in images:
             dist.images.append((images[key], caption))
 
@@ -136,21 +182,37 @@ def cloud_report(c: Comparison, *, cloud_name: str, reference_name: str, images:
             f"{ps.n_pairs} pairs: reference {ps.reference_mean_m:.4f} m, cloud {ps.cloud_mean_m:.4f} m on average; error "
             f"{_mm(ps.mean_error_m)} +- {_mm(ps.sem_error_m)} (standard error), RMS {_mm(ps.rms_error_m)}: accuracy 1:{ps.ratio_n:.0f} of object size."
         )
-        pil.tables.append((
-            ("pair (cloud)", "face normal", "cloud", "reference", "error"),
-            [(f"{q.cloud.pillar_a}-{q.cloud.pillar_b}", f"({q.cloud.normal_xy[0]:+.2f}, {q.cloud.normal_xy[1]:+.2f})",
-              f"{q.cloud.distance_m:.4f} m", f"{q.distance_reference_m:.4f} m", _mm(q.error_m)) for q in p.pairs],
-        ))
+        pil.tables.append(
+            (
+                ("pair (cloud)", "face normal", "cloud", "reference", "error"),
+                [
+                    (
+                        f"{q.cloud.pillar_a}-{q.cloud.pillar_b}",
+                        f"({q.cloud.normal_xy[0]:+.2f}, {q.cloud.normal_xy[1]:+.2f})",
+                        f"{q.cloud.distance_m:.4f} m",
+                        f"{q.distance_reference_m:.4f} m",
+                        _mm(q.error_m),
+                    )
+                    for q in p.pairs
+                ],
+            )
+        )
     else:
         pil.paragraphs.append("No pillar pair was found in both clouds.")
     if p.reference_spacings:
         sp = [f.distance_m for f in p.reference_spacings]
-        pil.paragraphs.append(f"Reference alone: {len(sp)} consecutive face distances, {min(sp):.4f} .. {max(sp):.4f} m.")
+        pil.paragraphs.append(
+            f"Reference alone: {len(sp)} consecutive face distances, {min(sp):.4f} .. {max(sp):.4f} m."
+        )
     ts = p.tilt_summary
     pil.paragraphs.append(
         f"Tilt of pillar faces (asin(n.z), 0 = vertical), {ts.n_faces} faces matched: mean |tilt| cloud {_deg(ts.cloud_mean_abs_deg)}, "
         f"reference {_deg(ts.reference_mean_abs_deg)}; difference RMS {_deg(ts.difference_rms_deg)}, max {_deg(ts.difference_max_deg)}."
-        + (f" Walls in the cloud: {sum(math.isfinite(w.face.tilt_deg) for w in p.cloud.walls)} with a tilt fit." if p.cloud.walls else "")
+        + (
+            f" Walls in the cloud: {sum(math.isfinite(w.face.tilt_deg) for w in p.cloud.walls)} with a tilt fit."
+            if p.cloud.walls
+            else ""
+        )
     )
     if "pillars" in images:
         pil.images.append((images["pillars"], "Pillar-to-pillar distance errors"))
@@ -161,17 +223,27 @@ def cloud_report(c: Comparison, *, cloud_name: str, reference_name: str, images:
         f"Local alignment of {c.drift.profile.slice_m:g} m slices (|x| < {c.drift.profile.corridor_m:g} m) along y; "
         "d = reference minus cloud at the assumed path (x = 0)."
     )
-    dr.tables.append((("measure", "value"), [
-        ("y range", f"{sm.y_range_m[0]:.1f} .. {sm.y_range_m[1]:.1f} m"),
-        ("dx per 10 m (linear fit)", _m(sm.dx_per_10m_m)),
-        ("largest dx change within 10 m", _m(sm.dx_max_change_10m_m)),
-        ("largest |dx|", _m(sm.dx_max_abs_m)),
-        ("dz range (floor relief)", _m(sm.dz_range_m)),
-        ("dy end minus start", _m(sm.dy_end_m)),
-        ("heading change", _deg(sm.heading_change_deg, 2)),
-    ]))
-    for key, caption in (("overlay", "Reference (grey) and cloud (red) from above; assumed path black, traversed path green (cf. Fig. 5a)"),
-                         ("drift", "dx(y) and dz(y) along the path (cf. Fig. 5b)")):
+    dr.tables.append(
+        (
+            ("measure", "value"),
+            [
+                ("y range", f"{sm.y_range_m[0]:.1f} .. {sm.y_range_m[1]:.1f} m"),
+                ("dx per 10 m (linear fit)", _m(sm.dx_per_10m_m)),
+                ("largest dx change within 10 m", _m(sm.dx_max_change_10m_m)),
+                ("largest |dx|", _m(sm.dx_max_abs_m)),
+                ("dz range (floor relief)", _m(sm.dz_range_m)),
+                ("dy end minus start", _m(sm.dy_end_m)),
+                ("heading change", _deg(sm.heading_change_deg, 2)),
+            ],
+        )
+    )
+    for key, caption in (
+        (
+            "overlay",
+            "Reference (grey) and cloud (red) from above; assumed path black, traversed path green (cf. Fig. 5a)",
+        ),
+        ("drift", "dx(y) and dz(y) along the path (cf. Fig. 5b)"),
+    ):
         if key in images:
             dr.images.append((images[key], caption))
 
@@ -184,12 +256,33 @@ def theta_report(t: ThetaComparison, *, images: Mapping[str, str]) -> Report:
     s = Section("theta series")
     if t.difference_rad is not None:
         d = t.difference_rad
-        s.paragraphs.append(f"{t.names[1]} minus {t.names[0]}: RMS {1e3 * d.rmse:.3f} mrad, max |.| {1e3 * max(abs(d.min), abs(d.max)):.3f} mrad over {d.n:,} instants.")
+        s.paragraphs.append(
+            f"{t.names[1]} minus {t.names[0]}: RMS {1e3 * d.rmse:.3f} mrad, max |.| {1e3 * max(abs(d.min), abs(d.max)):.3f} mrad over {d.n:,} instants."
+        )
     if t.errors:
-        s.tables.append((("series", "RMS", "max |error|", "final", "RMS as distance", "drift per delta (RMS)"), [
-            (n, f"{1e3 * e.rms_rad:.3f} mrad", f"{1e3 * e.max_abs_rad:.3f} mrad", f"{1e3 * e.final_rad:.3f} mrad",
-             _mm(e.rms_m), _mm(e.drift_m.rmse) + f" per {e.delta_m:g} m") for n, e in t.errors.items()
-        ]))
+        s.tables.append(
+            (
+                (
+                    "series",
+                    "RMS",
+                    "max |error|",
+                    "final",
+                    "RMS as distance",
+                    "drift per delta (RMS)",
+                ),
+                [
+                    (
+                        n,
+                        f"{1e3 * e.rms_rad:.3f} mrad",
+                        f"{1e3 * e.max_abs_rad:.3f} mrad",
+                        f"{1e3 * e.final_rad:.3f} mrad",
+                        _mm(e.rms_m),
+                        _mm(e.drift_m.rmse) + f" per {e.delta_m:g} m",
+                    )
+                    for n, e in t.errors.items()
+                ],
+            )
+        )
     for key in ("theta", "theta_error"):
         if key in images:
             s.images.append((images[key], key.replace("_", " ")))
@@ -200,13 +293,30 @@ def trajectory_report(t: TrajectoryComparison, *, images: Mapping[str, str]) -> 
     s = Section("Trajectories")
     if t.difference_m is not None:
         d = t.difference_m
-        s.paragraphs.append(f"{t.names[1]} minus {t.names[0]}: position difference RMS {_mm(d.rmse)}, max {_mm(d.max)} over {d.n:,} stamps.")
+        s.paragraphs.append(
+            f"{t.names[1]} minus {t.names[0]}: position difference RMS {_mm(d.rmse)}, max {_mm(d.max)} over {d.n:,} stamps."
+        )
     if t.errors:
-        s.paragraphs.append("APE: translation, no alignment (evo_ape default); drift: RPE translation per delta metres (evo_rpe --delta D --delta_unit m).")
-        s.tables.append((("trajectory", "matched", "path", "APE RMSE", "APE max", "drift mean", "drift max"), [
-            (n, f"{e.n_matched:,}", _m(e.path_length_m, 2), _mm(e.ape_m.rmse), _mm(e.ape_m.max), _mm(e.drift_m.mean) + f" / {e.delta_m:g} m", _mm(e.drift_m.max))
-            for n, e in t.errors.items()
-        ]))
+        s.paragraphs.append(
+            "APE: translation, no alignment (evo_ape default); drift: RPE translation per delta metres (evo_rpe --delta D --delta_unit m)."
+        )
+        s.tables.append(
+            (
+                ("trajectory", "matched", "path", "APE RMSE", "APE max", "drift mean", "drift max"),
+                [
+                    (
+                        n,
+                        f"{e.n_matched:,}",
+                        _m(e.path_length_m, 2),
+                        _mm(e.ape_m.rmse),
+                        _mm(e.ape_m.max),
+                        _mm(e.drift_m.mean) + f" / {e.delta_m:g} m",
+                        _mm(e.drift_m.max),
+                    )
+                    for n, e in t.errors.items()
+                ],
+            )
+        )
     for key in ("trajectory", "ape"):
         if key in images:
             s.images.append((images[key], key))

@@ -48,12 +48,19 @@ class ErrorStats:
         if e.size == 0:
             return cls(0, *([math.nan] * 6))
         return cls(
-            int(e.size), float(np.sqrt(np.mean(e**2))), float(e.mean()), float(np.median(e)),
-            float(e.std()), float(e.min()), float(e.max()),
+            int(e.size),
+            float(np.sqrt(np.mean(e**2))),
+            float(e.mean()),
+            float(np.median(e)),
+            float(e.std()),
+            float(e.min()),
+            float(e.max()),
         )
 
 
-def associate(t_a: np.ndarray, t_b: np.ndarray, max_diff_s: float = MAX_TIME_DIFF_S) -> tuple[np.ndarray, np.ndarray]:
+def associate(
+    t_a: np.ndarray, t_b: np.ndarray, max_diff_s: float = MAX_TIME_DIFF_S
+) -> tuple[np.ndarray, np.ndarray]:
     """Indices (ia, ib) of matched stamps, as evo's nearest-time association does it."""
     swap = len(t_b) <= len(t_a)  # evo iterates over the second when neither is longer
     s1, s2 = (t_b, t_a) if swap else (t_a, t_b)
@@ -115,11 +122,15 @@ class TrajectoryErrors:
     ape_series_m: np.ndarray = field(repr=False, metadata={"json": False})
 
 
-def trajectory_errors(truth: Trajectory, estimate: Trajectory, *, delta_m: float) -> TrajectoryErrors:
+def trajectory_errors(
+    truth: Trajectory, estimate: Trajectory, *, delta_m: float
+) -> TrajectoryErrors:
     """APE and drift per ``delta_m`` of ``estimate`` against ``truth``."""
     i_ref, i_est = associate(truth.t_s, estimate.t_s)
     if i_ref.size < 2:
-        raise DataError("the trajectories share fewer than 2 stamps within 0.01 s; are they on the same clock?")
+        raise DataError(
+            "the trajectories share fewer than 2 stamps within 0.01 s; are they on the same clock?"
+        )
     Q, P = poses_se3(truth)[i_ref], poses_se3(estimate)[i_est]
     ape = np.linalg.norm(P[:, :3, 3] - Q[:, :3, 3], axis=1)
     rpe = []
@@ -128,8 +139,13 @@ def trajectory_errors(truth: Trajectory, estimate: Trajectory, *, delta_m: float
         rpe.append(float(np.linalg.norm(E[:3, 3])))
     length = float(np.linalg.norm(np.diff(P[:, :3, 3], axis=0), axis=1).sum())
     return TrajectoryErrors(
-        n_matched=int(i_ref.size), path_length_m=length, ape_m=ErrorStats.of(ape), drift_m=ErrorStats.of(np.array(rpe)),
-        delta_m=delta_m, t_s=estimate.t_s[i_est], ape_series_m=ape,
+        n_matched=int(i_ref.size),
+        path_length_m=length,
+        ape_m=ErrorStats.of(ape),
+        drift_m=ErrorStats.of(np.array(rpe)),
+        delta_m=delta_m,
+        t_s=estimate.t_s[i_est],
+        ape_series_m=ape,
     )
 
 
@@ -151,8 +167,14 @@ def compare_trajectories(
     if len(names) >= 2:
         a, b = estimates[names[0]], estimates[names[1]]
         ia, ib = associate(a.t_s, b.t_s)
-        difference = ErrorStats.of(np.linalg.norm(b.positions_xyz[ib] - a.positions_xyz[ia], axis=1))
-    errors = {} if truth is None else {n: trajectory_errors(truth, t, delta_m=delta_m) for n, t in estimates.items()}
+        difference = ErrorStats.of(
+            np.linalg.norm(b.positions_xyz[ib] - a.positions_xyz[ia], axis=1)
+        )
+    errors = (
+        {}
+        if truth is None
+        else {n: trajectory_errors(truth, t, delta_m=delta_m) for n, t in estimates.items()}
+    )
     return TrajectoryComparison(names, difference, errors)
 
 
@@ -171,7 +193,9 @@ class ThetaErrors:
     error_rad: np.ndarray = field(repr=False, metadata={"json": False})
 
 
-def theta_errors(truth: ThetaSeries, estimate: ThetaSeries, *, rolling_radius_m: float, delta_m: float) -> ThetaErrors:
+def theta_errors(
+    truth: ThetaSeries, estimate: ThetaSeries, *, rolling_radius_m: float, delta_m: float
+) -> ThetaErrors:
     inside = (truth.t_s >= estimate.t_s[0]) & (truth.t_s <= estimate.t_s[-1])
     if np.count_nonzero(inside) < 2:
         raise DataError("the theta series do not overlap in time; are they on the same clock?")
@@ -181,9 +205,15 @@ def theta_errors(truth: ThetaSeries, estimate: ThetaSeries, *, rolling_radius_m:
     pairs = path_pairs(np.column_stack([rolled, np.zeros((t.size, 2))]), delta_m)
     drift = np.array([rolling_radius_m * abs(e[j] - e[i]) for i, j in pairs])
     return ThetaErrors(
-        n=int(t.size), rms_rad=float(np.sqrt(np.mean(e**2))), max_abs_rad=float(np.abs(e).max()),
-        final_rad=float(e[-1]), rms_m=float(rolling_radius_m * np.sqrt(np.mean(e**2))),
-        drift_m=ErrorStats.of(drift), delta_m=delta_m, t_s=t, error_rad=e,
+        n=int(t.size),
+        rms_rad=float(np.sqrt(np.mean(e**2))),
+        max_abs_rad=float(np.abs(e).max()),
+        final_rad=float(e[-1]),
+        rms_m=float(rolling_radius_m * np.sqrt(np.mean(e**2))),
+        drift_m=ErrorStats.of(drift),
+        delta_m=delta_m,
+        t_s=t,
+        error_rad=e,
     )
 
 
@@ -195,16 +225,26 @@ class ThetaComparison:
 
 
 def compare_theta(
-    series: Mapping[str, ThetaSeries], truth: ThetaSeries | None = None, *, rolling_radius_m: float, delta_m: float = 10.0
+    series: Mapping[str, ThetaSeries],
+    truth: ThetaSeries | None = None,
+    *,
+    rolling_radius_m: float,
+    delta_m: float = 10.0,
 ) -> ThetaComparison:
     names = tuple(series)
     difference = None
     if len(names) >= 2:
         a, b = series[names[0]], series[names[1]]
         inside = (a.t_s >= b.t_s[0]) & (a.t_s <= b.t_s[-1])
-        difference = ErrorStats.of(np.interp(a.t_s[inside], b.t_s, b.theta_rad) - a.theta_rad[inside])
+        difference = ErrorStats.of(
+            np.interp(a.t_s[inside], b.t_s, b.theta_rad) - a.theta_rad[inside]
+        )
     errors = (
-        {} if truth is None
-        else {n: theta_errors(truth, s, rolling_radius_m=rolling_radius_m, delta_m=delta_m) for n, s in series.items()}
+        {}
+        if truth is None
+        else {
+            n: theta_errors(truth, s, rolling_radius_m=rolling_radius_m, delta_m=delta_m)
+            for n, s in series.items()
+        }
     )
     return ThetaComparison(names, difference, errors)

@@ -107,64 +107,116 @@ class CoarseAlignment(str, Enum):
 class CompareConfig(_Section):
     """``vilma-opt compare``: a cloud against a TLS reference (registration, metrics, drift)."""
 
-    backend: RegistrationBackend = Field(RegistrationBackend.OPEN3D, description="open3d, kiss-icp or both.")
+    backend: RegistrationBackend = Field(
+        RegistrationBackend.OPEN3D, description="open3d, kiss-icp or both."
+    )
     coarse: CoarseAlignment = Field(
-        CoarseAlignment.FPFH_RANSAC, description="Coarse alignment when no initial transform is given."
+        CoarseAlignment.FPFH_RANSAC,
+        description="Coarse alignment when no initial transform is given.",
     )
     coarse_voxel_m: float = Field(0.3, gt=0.01, le=5.0, description="Voxel for FPFH + RANSAC.")
-    ransac_max_iterations: int = Field(100_000, ge=100, le=100_000_000, description="RANSAC trials.")
-    ransac_confidence: float = Field(0.999, gt=0.0, lt=1.0, description="RANSAC stops at this confidence.")
+    ransac_max_iterations: int = Field(
+        100_000, ge=100, le=100_000_000, description="RANSAC trials."
+    )
+    ransac_confidence: float = Field(
+        0.999, gt=0.0, lt=1.0, description="RANSAC stops at this confidence."
+    )
     seed: int = Field(0, ge=0, description="Seed of RANSAC and of every random subset.")
     icp_voxels_m: tuple[float, ...] = Field(
-        (0.25, 0.1, 0.05), description="Open3D ICP scales, coarse to fine; correspondences within 3 voxels."
+        (0.25, 0.1, 0.05),
+        description="Open3D ICP scales, coarse to fine; correspondences within 3 voxels.",
     )
-    icp_max_iterations: int = Field(50, ge=1, le=10_000, description="Open3D ICP iterations per scale.")
+    icp_max_iterations: int = Field(
+        50, ge=1, le=10_000, description="Open3D ICP iterations per scale."
+    )
     icp_max_points: int = Field(
         400_000, ge=1000, description="Source points per ICP scale (a seeded random subset beyond)."
     )
     kiss_voxels_m: tuple[float, ...] = Field(
-        (0.25, 0.1), description="KISS-ICP voxel hash map sizes, coarse to fine (its search reaches ~1 voxel)."
+        (0.25, 0.1),
+        description="KISS-ICP voxel hash map sizes, coarse to fine (its search reaches ~1 voxel).",
     )
-    kiss_max_points_per_voxel: int = Field(20, ge=1, le=1000, description="KISS-ICP map points per voxel.")
+    kiss_max_points_per_voxel: int = Field(
+        20, ge=1, le=1000, description="KISS-ICP map points per voxel."
+    )
     kiss_initial_threshold_m: float = Field(
-        0.5, gt=0, le=50.0, description="KISS-ICP adaptive threshold before any model deviation is seen."
+        0.5,
+        gt=0,
+        le=50.0,
+        description="KISS-ICP adaptive threshold before any model deviation is seen.",
     )
     kiss_min_motion_m: float = Field(
         0.0005, gt=0, le=1.0, description="Rounds stop when a round moves the cloud less than this."
     )
-    kiss_max_rounds: int = Field(30, ge=1, le=1000, description="KISS-ICP registration rounds at most.")
+    kiss_max_rounds: int = Field(
+        30, ge=1, le=1000, description="KISS-ICP registration rounds at most."
+    )
     align_first_m: float = Field(
-        0.0, ge=0.0, le=10_000.0, description="Align on cloud points with 0 <= y <= this only; 0 = all."
+        0.0,
+        ge=0.0,
+        le=10_000.0,
+        description="Align on cloud points with 0 <= y <= this only; 0 = all.",
     )
     evaluation_distance_m: float = Field(
-        0.1, gt=0, le=10.0, description="Fitness and residuals of every backend: pairs closer than this."
+        0.1,
+        gt=0,
+        le=10.0,
+        description="Fitness and residuals of every backend: pairs closer than this.",
     )
     disagree_translation_m: float = Field(
-        0.005, gt=0, description="Backends disagree when their results differ more (at the cloud centre)."
+        0.005,
+        gt=0,
+        description="Backends disagree when their results differ more (at the cloud centre).",
     )
-    disagree_rotation_deg: float = Field(0.01, gt=0, le=180.0, description="... or differ more in rotation.")
+    disagree_rotation_deg: float = Field(
+        0.01, gt=0, le=180.0, description="... or differ more in rotation."
+    )
     overlap_distance_m: float = Field(
         0.5, gt=0, le=100.0, description="Cloud distances above this count as outside the overlap."
     )
-    m3c2: bool = Field(True, description="M3C2 distances with py4dgeo (skipped with a note if missing).")
-    m3c2_core_spacing_m: float = Field(0.5, gt=0.01, le=100.0, description="Core points: one per voxel.")
-    m3c2_cylinder_radius_m: float = Field(0.1, gt=0, le=10.0, description="M3C2 projection cylinder radius.")
+    m3c2: bool = Field(
+        True, description="M3C2 distances with py4dgeo (skipped with a note if missing)."
+    )
+    m3c2_core_spacing_m: float = Field(
+        0.5, gt=0.01, le=100.0, description="Core points: one per voxel."
+    )
+    m3c2_cylinder_radius_m: float = Field(
+        0.1, gt=0, le=10.0, description="M3C2 projection cylinder radius."
+    )
     m3c2_normal_radii_m: tuple[float, ...] = Field(
         (0.2, 0.4, 0.8), description="M3C2 multi-scale normal radii (from the reference)."
     )
-    m3c2_max_distance_m: float = Field(0.5, gt=0, le=100.0, description="M3C2 cylinder half length.")
-    pillar_slice_bottom_m: float = Field(0.05, ge=0.0, le=5.0, description="Slice bottom above the floor.")
-    pillar_slice_height_m: float = Field(0.25, gt=0.01, le=5.0, description="Slice height (paper: 25 cm).")
-    pillar_min_size_m: float = Field(0.25, gt=0.0, description="Pillar cross-section sides at least this.")
+    m3c2_max_distance_m: float = Field(
+        0.5, gt=0, le=100.0, description="M3C2 cylinder half length."
+    )
+    pillar_slice_bottom_m: float = Field(
+        0.05, ge=0.0, le=5.0, description="Slice bottom above the floor."
+    )
+    pillar_slice_height_m: float = Field(
+        0.25, gt=0.01, le=5.0, description="Slice height (paper: 25 cm)."
+    )
+    pillar_min_size_m: float = Field(
+        0.25, gt=0.0, description="Pillar cross-section sides at least this."
+    )
     pillar_max_size_m: float = Field(2.0, gt=0.0, description="... and at most this.")
     pillar_min_height_m: float = Field(
-        1.8, gt=0.0, le=50.0, description="A pillar's faces reach this height above the floor (cars do not)."
+        1.8,
+        gt=0.0,
+        le=50.0,
+        description="A pillar's faces reach this height above the floor (cars do not).",
     )
     pillar_match_m: float = Field(
-        1.0, gt=0.0, le=20.0, description="Cloud and reference pillars closer than this are the same."
+        1.0,
+        gt=0.0,
+        le=20.0,
+        description="Cloud and reference pillars closer than this are the same.",
     )
-    tilt_top_m: float = Field(2.0, gt=0.1, le=50.0, description="Faces fitted for tilt up to this height.")
-    drift_slice_m: float = Field(2.0, gt=0.1, le=100.0, description="Length of a drift slice along y.")
+    tilt_top_m: float = Field(
+        2.0, gt=0.1, le=50.0, description="Faces fitted for tilt up to this height."
+    )
+    drift_slice_m: float = Field(
+        2.0, gt=0.1, le=100.0, description="Length of a drift slice along y."
+    )
     drift_step_m: float = Field(1.0, gt=0.05, le=100.0, description="Step between drift slices.")
     drift_corridor_m: float = Field(
         8.0, gt=0.1, le=1000.0, description="Drift slices use points with |x| under this."

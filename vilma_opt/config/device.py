@@ -88,7 +88,9 @@ class DeviceConfig(_Section):
     @classmethod
     def _channel_in_degrees(cls, v: float) -> float:
         if 0.0 < v < 1.0:
-            raise ValueError(f"a channel of {v} deg is implausibly narrow (it looks like radians; give degrees)")
+            raise ValueError(
+                f"a channel of {v} deg is implausibly narrow (it looks like radians; give degrees)"
+            )
         return v
 
     @field_validator("beams_per_profile")
@@ -110,7 +112,9 @@ class DeviceConfig(_Section):
         if not 0.0 < self.up_channel_width_deg <= self.field_of_view_deg:
             raise ValueError("up_channel_width_deg must be positive and inside the field of view")
         if not 0.0 < self.down_channel_width_deg <= half:
-            raise ValueError("down_channel_width_deg must be positive and at most half the field of view")
+            raise ValueError(
+                "down_channel_width_deg must be positive and at most half the field of view"
+            )
         if not 0.0 <= self.min_range_m < self.max_range_m:
             raise ValueError("need 0 <= min_range_m < max_range_m")
         return self

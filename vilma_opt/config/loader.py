@@ -44,7 +44,9 @@ def _one_line(err: ValidationError) -> str:
     return f"{loc}: {msg}{more}"
 
 
-def load_config(path: str | Path | None = None, overrides: list[str] | tuple[str, ...] = ()) -> VilmaConfig:
+def load_config(
+    path: str | Path | None = None, overrides: list[str] | tuple[str, ...] = ()
+) -> VilmaConfig:
     """Read a TOML config (or the defaults when ``path`` is None) and apply ``--set`` overrides."""
     data: dict[str, Any] = {}
     where = "defaults"
@@ -57,7 +59,9 @@ def load_config(path: str | Path | None = None, overrides: list[str] | tuple[str
         except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
             raise ConfigError(f"{path}: not valid TOML ({exc})") from None
         except OSError as exc:  # a folder, no permission, ...
-            raise ConfigError(f"{path}: cannot read the config file ({exc.strerror or exc})") from None
+            raise ConfigError(
+                f"{path}: cannot read the config file ({exc.strerror or exc})"
+            ) from None
     for text in overrides:
         keys, value = parse_override(text)
         _apply(data, keys, value)

@@ -20,7 +20,9 @@ class SlipEventConfig(_Section):
 
     start_s: float = Field(ge=0.0, description="When the slip starts, seconds.")
     duration_s: float = Field(gt=0.0, le=10.0, description="How long it lasts, seconds.")
-    kind: SlipKind = Field(SlipKind.SKID, description="skid (moves, no turn) or spin (turns, no move).")
+    kind: SlipKind = Field(
+        SlipKind.SKID, description="skid (moves, no turn) or spin (turns, no move)."
+    )
 
 
 class SimMotionConfig(_Section):
@@ -30,7 +32,9 @@ class SimMotionConfig(_Section):
     inertia_ratio: float = Field(
         0.45, description="I / (M R0^2) of the balanced part about the axis (0.5 = uniform disc)."
     )
-    imbalance_mass_kg: float = Field(0.4, description="Off-centre mass (paper Fig. 6); 0 = balanced.")
+    imbalance_mass_kg: float = Field(
+        0.4, description="Off-centre mass (paper Fig. 6); 0 = balanced."
+    )
     imbalance_radius_m: float = Field(0.15, description="Its distance from the axis.")
     imbalance_angle_deg: float = Field(
         40.0, description="Its direction from the scanner zenith, in the sense theta grows."
@@ -40,7 +44,8 @@ class SimMotionConfig(_Section):
     )
     viscous_drag_N_s_per_m: float = Field(0.2, description="Speed-proportional drag force per m/s.")
     start_theta_deg: float = Field(
-        0.0, description="Phase at t = 0, from the floor normal; the wheel starts R0*theta along the path."
+        0.0,
+        description="Phase at t = 0, from the floor normal; the wheel starts R0*theta along the path.",
     )
     push_times_s: tuple[float, ...] = Field(
         (0.5, 6.5, 12.5, 18.5, 24.5), description="Start of each manual push, seconds."
@@ -51,14 +56,16 @@ class SimMotionConfig(_Section):
     )
     push_duration_s: float = Field(0.4, description="Length of each push's force pulse.")
     heading_drift_m_per_10m: float = Field(
-        0.1, description="Lateral drift of the rolling direction within 10 m (paper: 0.1 m); 0 = straight."
+        0.1,
+        description="Lateral drift of the rolling direction within 10 m (paper: 0.1 m); 0 = straight.",
     )
     cross_slope_steering_per_m: float = Field(
         0.1, description="Heading change per metre per radian of cross slope (turns downhill)."
     )
     slips: tuple[SlipEventConfig, ...] = Field((), description="Slip events; none by default.")
     brake_times_s: tuple[float, ...] = Field(
-        (), description="Start of each brake (the wheel is stopped and held), seconds; none by default."
+        (),
+        description="Start of each brake (the wheel is stopped and held), seconds; none by default.",
     )
     brake_durations_s: tuple[float, ...] = Field(
         (1.0,), description="How long each brake acts (one value applies to all), seconds."
@@ -107,7 +114,9 @@ class SimMotionConfig(_Section):
     @classmethod
     def _crr(cls, v: float) -> float:
         if not 0.0 <= v <= 0.5:
-            raise ValueError(f"rolling_resistance {v} must lie in [0, 0.5] (a coefficient, not newtons)")
+            raise ValueError(
+                f"rolling_resistance {v} must lie in [0, 0.5] (a coefficient, not newtons)"
+            )
         return v
 
     @field_validator("push_duration_s")
@@ -149,48 +158,84 @@ class SimMotionConfig(_Section):
 class SimSensorConfig(_Section):
     """The simulated scanner's measurement errors (Faro Focus 3D class by default)."""
 
-    range_noise_m: float = Field(0.002, ge=0.0, le=1.0, description="Gaussian range noise, one sigma.")
+    range_noise_m: float = Field(
+        0.002, ge=0.0, le=1.0, description="Gaussian range noise, one sigma."
+    )
     max_incidence_deg: float = Field(
         88.0, gt=0.0, le=90.0, description="Returns hitting more obliquely than this are lost."
     )
     beam_divergence_mrad: float = Field(
-        0.19, ge=0.0, le=50.0, description="Beam divergence; spreads oblique returns along the beam."
+        0.19,
+        ge=0.0,
+        le=50.0,
+        description="Beam divergence; spreads oblique returns along the beam.",
     )
     dropout_probability: float = Field(0.001, ge=0.0, le=1.0, description="Random lost returns.")
     mixed_pixel_probability: float = Field(
         0.3, ge=0.0, le=1.0, description="Chance that a beam at a depth edge returns a mixed range."
     )
-    edge_jump_m: float = Field(0.1, gt=0.0, description="Range step between neighbours that is an edge.")
-    intensity_noise: float = Field(0.02, ge=0.0, le=1.0, description="Gaussian intensity noise (0..1 scale).")
+    edge_jump_m: float = Field(
+        0.1, gt=0.0, description="Range step between neighbours that is an edge."
+    )
+    intensity_noise: float = Field(
+        0.02, ge=0.0, le=1.0, description="Gaussian intensity noise (0..1 scale)."
+    )
     short_return_probability: float = Field(
-        0.002, ge=0.0, le=0.2, description="Chance that a valid return comes back short (dust, mixed pixels)."
+        0.002,
+        ge=0.0,
+        le=0.2,
+        description="Chance that a valid return comes back short (dust, mixed pixels).",
     )
     short_return_min_fraction: float = Field(
-        0.3, ge=0.0, lt=1.0, description="A short return lies at a uniform fraction in [this, 1) of its range."
+        0.3,
+        ge=0.0,
+        lt=1.0,
+        description="A short return lies at a uniform fraction in [this, 1) of its range.",
     )
     long_return_probability: float = Field(
         0.001, ge=0.0, le=0.2, description="Chance that a valid return comes back long (multipath)."
     )
     long_return_max_factor: float = Field(
-        3.0, gt=1.0, le=100.0, description="A long return is its range times a uniform factor in (1, this]."
+        3.0,
+        gt=1.0,
+        le=100.0,
+        description="A long return is its range times a uniform factor in (1, this].",
     )
     dropout_burst_probability: float = Field(
-        0.02, ge=0.0, le=1.0, description="Chance per profile that a burst of lost returns starts in it."
+        0.02,
+        ge=0.0,
+        le=1.0,
+        description="Chance per profile that a burst of lost returns starts in it.",
     )
     dropout_burst_deg: float = Field(
-        5.0, gt=0.0, le=360.0, description="Mean angular length of a burst (exponentially distributed)."
+        5.0,
+        gt=0.0,
+        le=360.0,
+        description="Mean angular length of a burst (exponentially distributed).",
     )
     rim_return_probability: float = Field(
-        0.05, ge=0.0, le=1.0, description="Chance that a beam next to the dead angle returns from the wheel's disc."
+        0.05,
+        ge=0.0,
+        le=1.0,
+        description="Chance that a beam next to the dead angle returns from the wheel's disc.",
     )
     rim_band_deg: float = Field(
-        2.0, ge=0.0, le=180.0, description="Beams this close to either edge of the dead angle can see a disc."
+        2.0,
+        ge=0.0,
+        le=180.0,
+        description="Beams this close to either edge of the dead angle can see a disc.",
     )
     rim_half_width_m: float = Field(
-        0.16, gt=0.0, le=5.0, description="Lateral distance of the discs from the scan plane's centre."
+        0.16,
+        gt=0.0,
+        le=5.0,
+        description="Lateral distance of the discs from the scan plane's centre.",
     )
     profile_time_jitter_s: float = Field(
-        2e-5, ge=0.0, le=1e-3, description="Gaussian error of each profile's real start against k / rate."
+        2e-5,
+        ge=0.0,
+        le=1e-3,
+        description="Gaussian error of each profile's real start against k / rate.",
     )
 
 
@@ -200,15 +245,21 @@ class SimTlsConfig(_Section):
     stations: int = Field(8, ge=1, le=100, description="Tripod stations (the paper used 8).")
     angular_step_deg: float = Field(0.25, description="Azimuth and elevation step of each scan.")
     height_m: float = Field(1.5, gt=0.0, le=10.0, description="Scanner height above the floor.")
-    lateral_offset_m: float = Field(0.5, ge=0.0, le=20.0, description="Stations alternate this far left/right.")
-    range_noise_m: float = Field(0.001, ge=0.0, le=1.0, description="Gaussian range noise, one sigma.")
+    lateral_offset_m: float = Field(
+        0.5, ge=0.0, le=20.0, description="Stations alternate this far left/right."
+    )
+    range_noise_m: float = Field(
+        0.001, ge=0.0, le=1.0, description="Gaussian range noise, one sigma."
+    )
     min_range_m: float = Field(0.6, ge=0.0, description="Shorter returns are dropped.")
     max_range_m: float = Field(120.0, gt=0.0, description="Longer returns are dropped.")
     offset_xyz_m: tuple[float, float, float] = Field(
         (12.0, -5.0, 1.5), description="World origin in the TLS frame, metres."
     )
     yaw_deg: float = Field(35.0, description="Rotation of the TLS frame about z.")
-    tilt_deg: float = Field(0.2, ge=-10.0, le=10.0, description="Small tilt about x (levelling error).")
+    tilt_deg: float = Field(
+        0.2, ge=-10.0, le=10.0, description="Small tilt about x (levelling error)."
+    )
 
     @field_validator("angular_step_deg")
     @classmethod
@@ -233,7 +284,9 @@ class SimulateConfig(_Section):
     floor_relief_scale: float = Field(
         1.0, ge=0.0, le=10.0, description="Scales the scene's floor slopes and drains; 0 = flat."
     )
-    truth_rate_hz: float = Field(1000.0, description="Rate of the full-rate truth theta and trajectory.")
+    truth_rate_hz: float = Field(
+        1000.0, description="Rate of the full-rate truth theta and trajectory."
+    )
     cloud_formats: tuple[CloudFormat, ...] = Field(
         (CloudFormat.PLY,),
         description="Formats of truth_cloud and tls_reference (PLY writes fastest; add laz for a compact copy).",

@@ -35,7 +35,10 @@ class EstimateConfig(_Section):
         description="minimum (the paper, literally) or percentile (robust to sporadic short returns).",
     )
     channel_percentile: float = Field(
-        5.0, gt=0.0, lt=50.0, description="channel_statistic = percentile: which percentile of the channel's ranges."
+        5.0,
+        gt=0.0,
+        lt=50.0,
+        description="channel_statistic = percentile: which percentile of the channel's ranges.",
     )
 
     no_floor_distance_m: float = Field(
@@ -78,23 +81,48 @@ class StartConfig(_Section):
         StartMethod.AUTO,
         description="auto (floor lines and the paper's estimates, the best fit), floor-lines, or paper.",
     )
-    floor_max_range_m: float = Field(5.0, gt=0.5, le=50.0, description="Floor lines: returns farther are not used.")
-    floor_lateral_m: float = Field(2.5, gt=0.2, le=50.0, description="Floor lines: |X| of the returns used.")
+    floor_max_range_m: float = Field(
+        5.0, gt=0.5, le=50.0, description="Floor lines: returns farther are not used."
+    )
+    floor_lateral_m: float = Field(
+        2.5, gt=0.2, le=50.0, description="Floor lines: |X| of the returns used."
+    )
     floor_window_m: float = Field(
-        0.03, gt=0.001, le=0.5, description="Floor lines: width of the |height| windows that vote for a line."
+        0.03,
+        gt=0.001,
+        le=0.5,
+        description="Floor lines: width of the |height| windows that vote for a line.",
     )
     floor_flatness_m: float = Field(
-        0.003, gt=0.0, le=0.5, description="Floor lines: how far the floor under the wheel departs from the line."
+        0.003,
+        gt=0.0,
+        le=0.5,
+        description="Floor lines: how far the floor under the wheel departs from the line.",
     )
-    branch_bins: int = Field(360, ge=90, le=4096, description="Global branch resolution: angle bins per turn.")
-    branch_step_profiles: int = Field(4, ge=1, le=100, description="Global branch resolution: profiles per step.")
-    max_speed_rad_s: float = Field(9.0, gt=0.5, le=100.0, description="Fastest turning the start considers.")
-    rests: bool = Field(True, description="Hold theta where consecutive profiles repeat (rests), in the start and refine.")
+    branch_bins: int = Field(
+        360, ge=90, le=4096, description="Global branch resolution: angle bins per turn."
+    )
+    branch_step_profiles: int = Field(
+        4, ge=1, le=100, description="Global branch resolution: profiles per step."
+    )
+    max_speed_rad_s: float = Field(
+        9.0, gt=0.5, le=100.0, description="Fastest turning the start considers."
+    )
+    rests: bool = Field(
+        True,
+        description="Hold theta where consecutive profiles repeat (rests), in the start and refine.",
+    )
     rest_sigma_rad: float = Field(
-        1e-4, gt=0.0, le=0.1, description="Refine: theta change between two profiles of a rest, one sigma."
+        1e-4,
+        gt=0.0,
+        le=0.1,
+        description="Refine: theta change between two profiles of a rest, one sigma.",
     )
     recovery_passes: int = Field(
-        2, ge=0, le=10, description="Refine again from the start where the solution disagrees with the floor lines."
+        2,
+        ge=0,
+        le=10,
+        description="Refine again from the start where the solution disagrees with the floor lines.",
     )
 
 
@@ -119,7 +147,9 @@ class RefineModel(str, Enum):
     """The trajectory model ``vilma-opt refine`` fits (``--model``)."""
 
     THETA = "theta"  # the paper's: theta(t) on a flat floor, rolling straight (Eq. 5 and 8)
-    SLOPE_HEADING = "slope-heading"  # theta plus floor pitch and roll, heading, drift, elevation ([slope])
+    SLOPE_HEADING = (
+        "slope-heading"  # theta plus floor pitch and roll, heading, drift, elevation ([slope])
+    )
 
 
 class RefineConfig(_Section):
@@ -135,10 +165,16 @@ class RefineConfig(_Section):
         DataLoss.CAUCHY,
         description="Robust loss on floor residuals (Cauchy: a bonnet or drain loses its pull).",
     )
-    data_robust_delta: float = Field(3.0, gt=0, description="Robust-loss corner, in residual sigmas.")
-    floor_flatness_m: float = Field(0.001, gt=0, description="How far the floor departs from a plane.")
+    data_robust_delta: float = Field(
+        3.0, gt=0, description="Robust-loss corner, in residual sigmas."
+    )
+    floor_flatness_m: float = Field(
+        0.001, gt=0, description="How far the floor departs from a plane."
+    )
     range_noise_m: float = Field(0.002, gt=0, description="Range noise floor for the floor fits.")
-    floor_gate_m: float = Field(0.10, gt=0, description="Floor candidates: |height| under the guess.")
+    floor_gate_m: float = Field(
+        0.10, gt=0, description="Floor candidates: |height| under the guess."
+    )
     floor_gate_refined_m: float = Field(
         0.03, gt=0, description="The same gate once theta is refined (outer iterations 2+)."
     )
@@ -151,7 +187,9 @@ class RefineConfig(_Section):
     solver: RefineSolver = Field(RefineSolver.GAUSS_NEWTON, description="gauss-newton or ipopt.")
     allow_backwards: bool = Field(False, description="Drop the monotonic constraint.")
     min_turns: float = Field(
-        1.0, ge=0, description="Fewer turns than this is an error (the phase is never tracked round)."
+        1.0,
+        ge=0,
+        description="Fewer turns than this is an error (the phase is never tracked round).",
     )
     start_anchor_sigma_rad: float = Field(
         0.002,
@@ -163,7 +201,9 @@ class RefineConfig(_Section):
         ),
     )
     window_profiles: int = Field(30000, ge=100, description="Profiles per solver window.")
-    window_overlap_profiles: int = Field(1500, ge=10, description="Overlap on each side of a window.")
+    window_overlap_profiles: int = Field(
+        1500, ge=10, description="Overlap on each side of a window."
+    )
     weak_sigma_rad: float = Field(
         0.005,
         gt=0,
@@ -182,7 +222,9 @@ class SlopeSource(str, Enum):
     """What the slope-heading model may observe (``vilma-opt refine --model slope-heading``)."""
 
     FLOOR = "floor"  # the floor line near the wheel: theta relative to the floor
-    CEILING = "ceiling"  # horizontal surfaces above (a ceiling, beam soffits): world theta, roll, height
+    CEILING = (
+        "ceiling"  # horizontal surfaces above (a ceiling, beam soffits): world theta, roll, height
+    )
     VERTICALS = "verticals"  # planar vertical faces (pillars, walls) stay vertical: pitch and roll
     REGISTRATION = "registration"  # per-turn sweeps registered point-to-plane: heading, drift, all
 
@@ -196,67 +238,146 @@ class SlopeConfig(_Section):
         (SlopeSource.FLOOR, SlopeSource.CEILING, SlopeSource.VERTICALS, SlopeSource.REGISTRATION),
         description="Observation sources used; the floor is always needed.",
     )
-    knot_step_m: float = Field(0.25, gt=0.01, le=10.0, description="Knot spacing of the slow states along s.")
-    outer_iterations: int = Field(4, ge=1, le=20, description="Re-associations (levels, pairs) and solves.")
+    knot_step_m: float = Field(
+        0.25, gt=0.01, le=10.0, description="Knot spacing of the slow states along s."
+    )
+    outer_iterations: int = Field(
+        4, ge=1, le=20, description="Re-associations (levels, pairs) and solves."
+    )
     max_iterations: int = Field(30, ge=1, le=1000, description="Gauss-Newton steps per solve.")
-    robust_delta: float = Field(3.0, gt=0, description="Cauchy corner of every data term, in sigmas.")
-    range_noise_m: float = Field(0.002, gt=0, le=0.1, description="Range noise floor of the surface fits.")
-    surface_beam_step_deg: float = Field(0.28, gt=0, le=10.0, description="Floor/ceiling candidates: one per this angle.")
-    floor_gate_m: float = Field(0.05, gt=0, le=1.0, description="Floor returns: |height| under the 1-DoF theta.")
-    floor_max_range_m: float = Field(1.5, gt=0, le=20.0, description="Floor returns farther are not used.")
+    robust_delta: float = Field(
+        3.0, gt=0, description="Cauchy corner of every data term, in sigmas."
+    )
+    range_noise_m: float = Field(
+        0.002, gt=0, le=0.1, description="Range noise floor of the surface fits."
+    )
+    surface_beam_step_deg: float = Field(
+        0.28, gt=0, le=10.0, description="Floor/ceiling candidates: one per this angle."
+    )
+    floor_gate_m: float = Field(
+        0.05, gt=0, le=1.0, description="Floor returns: |height| under the 1-DoF theta."
+    )
+    floor_max_range_m: float = Field(
+        1.5, gt=0, le=20.0, description="Floor returns farther are not used."
+    )
     floor_max_lateral_m: float = Field(
         1.5, gt=0, le=20.0, description="Floor returns farther sideways are not used."
     )
-    floor_flatness_m: float = Field(0.002, gt=0, le=0.1, description="Floor shape the model does not follow.")
-    ceiling_min_height_m: float = Field(1.9, gt=0, le=50.0, description="Ceiling returns: this high above the contact.")
-    ceiling_max_range_m: float = Field(6.0, gt=0, le=100.0, description="Ceiling returns farther are not used.")
-    ceiling_clip_m: float = Field(0.2, gt=0, le=5.0, description="First clip of a ceiling line about its median.")
-    ceiling_flatness_m: float = Field(0.003, gt=0, le=0.1, description="How far a ceiling level departs from a plane.")
-    level_min_share: float = Field(
-        0.05, gt=0, le=1.0, description="A horizontal level needs this share of the ceiling observations."
+    floor_flatness_m: float = Field(
+        0.002, gt=0, le=0.1, description="Floor shape the model does not follow."
     )
-    level_gate_m: float = Field(0.02, gt=0, le=1.0, description="Ceiling observations this close join a level.")
+    ceiling_min_height_m: float = Field(
+        1.9, gt=0, le=50.0, description="Ceiling returns: this high above the contact."
+    )
+    ceiling_max_range_m: float = Field(
+        6.0, gt=0, le=100.0, description="Ceiling returns farther are not used."
+    )
+    ceiling_clip_m: float = Field(
+        0.2, gt=0, le=5.0, description="First clip of a ceiling line about its median."
+    )
+    ceiling_flatness_m: float = Field(
+        0.003, gt=0, le=0.1, description="How far a ceiling level departs from a plane."
+    )
+    level_min_share: float = Field(
+        0.05,
+        gt=0,
+        le=1.0,
+        description="A horizontal level needs this share of the ceiling observations.",
+    )
+    level_gate_m: float = Field(
+        0.02, gt=0, le=1.0, description="Ceiling observations this close join a level."
+    )
     level_tilt_sigma_rad: float = Field(
-        1e-4, gt=0, le=1.0,
+        1e-4,
+        gt=0,
+        le=1.0,
         description="Prior on a level's tilt: ~0 holds ceilings level; ~0.05 for ramps (vertical faces decide).",
     )
-    min_surface_points: int = Field(15, ge=3, le=10_000, description="Fewest returns of one surface line.")
+    min_surface_points: int = Field(
+        15, ge=3, le=10_000, description="Fewest returns of one surface line."
+    )
     max_line_spread_m: float = Field(
-        0.006, gt=0, le=1.0, description="Surface lines whose returns scatter more are left out (two levels)."
+        0.006,
+        gt=0,
+        le=1.0,
+        description="Surface lines whose returns scatter more are left out (two levels).",
     )
     sweep_turns: float = Field(1.0, gt=0.1, le=10.0, description="Turns of the wheel per sweep.")
-    sweep_beam_step_deg: float = Field(0.5, gt=0, le=10.0, description="Sweep samples: one beam per this angle.")
-    sweep_min_range_m: float = Field(0.6, ge=0, le=100.0, description="Sweep returns nearer are not used.")
-    sweep_max_range_m: float = Field(15.0, gt=0, le=500.0, description="Sweep returns farther are not used.")
-    sweep_voxel_m: float = Field(0.15, gt=0.01, le=5.0, description="Sweep subsample: one return per voxel.")
-    sweep_max_points: int = Field(8000, ge=100, le=1_000_000, description="Most samples kept per sweep.")
-    registration_lags: tuple[int, ...] = Field((1, 2), description="Register sweep k with sweeps k + lag.")
-    registration_gates_m: tuple[float, ...] = Field(
-        (0.3, 0.15, 0.08, 0.05), description="Pair distance gate per outer iteration (last one repeats)."
+    sweep_beam_step_deg: float = Field(
+        0.5, gt=0, le=10.0, description="Sweep samples: one beam per this angle."
     )
-    registration_max_pairs: int = Field(1500, ge=10, le=1_000_000, description="Point pairs per sweep pair.")
+    sweep_min_range_m: float = Field(
+        0.6, ge=0, le=100.0, description="Sweep returns nearer are not used."
+    )
+    sweep_max_range_m: float = Field(
+        15.0, gt=0, le=500.0, description="Sweep returns farther are not used."
+    )
+    sweep_voxel_m: float = Field(
+        0.15, gt=0.01, le=5.0, description="Sweep subsample: one return per voxel."
+    )
+    sweep_max_points: int = Field(
+        8000, ge=100, le=1_000_000, description="Most samples kept per sweep."
+    )
+    registration_lags: tuple[int, ...] = Field(
+        (1, 2), description="Register sweep k with sweeps k + lag."
+    )
+    registration_gates_m: tuple[float, ...] = Field(
+        (0.3, 0.15, 0.08, 0.05),
+        description="Pair distance gate per outer iteration (last one repeats).",
+    )
+    registration_max_pairs: int = Field(
+        1500, ge=10, le=1_000_000, description="Point pairs per sweep pair."
+    )
     registration_sigma_m: float = Field(
-        0.03, gt=0, le=1.0, description="Point-to-plane residual scale (pairs of one surface err together)."
+        0.03,
+        gt=0,
+        le=1.0,
+        description="Point-to-plane residual scale (pairs of one surface err together).",
     )
     max_incidence_deg: float = Field(
-        70.0, gt=0, le=90.0, description="Pairs: returns hitting their surface more obliquely are left out."
+        70.0,
+        gt=0,
+        le=90.0,
+        description="Pairs: returns hitting their surface more obliquely are left out.",
     )
-    vertical_max_tilt_deg: float = Field(4.0, gt=0, le=45.0, description="Faces this near vertical are priors.")
-    vertical_min_height_m: float = Field(0.3, gt=0, le=10.0, description="Paired face points differ this in height.")
+    vertical_max_tilt_deg: float = Field(
+        4.0, gt=0, le=45.0, description="Faces this near vertical are priors."
+    )
+    vertical_min_height_m: float = Field(
+        0.3, gt=0, le=10.0, description="Paired face points differ this in height."
+    )
     vertical_max_dtheta_rad: float = Field(
-        0.5, gt=0, le=7.0, description="Face pairs: both returns seen within this turn (tilt, not drift)."
+        0.5,
+        gt=0,
+        le=7.0,
+        description="Face pairs: both returns seen within this turn (tilt, not drift).",
     )
     vertical_max_pairs: int = Field(1500, ge=10, le=1_000_000, description="Face pairs per sweep.")
     vertical_sigma_m: float = Field(0.015, gt=0, le=1.0, description="Face-pair residual scale.")
-    pitch_curvature_sigma: float = Field(0.05, gt=0, description="Prior: pitch's second derivative, rad/m^2.")
-    roll_curvature_sigma: float = Field(0.05, gt=0, description="Prior: roll's second derivative, rad/m^2.")
-    heading_curvature_sigma: float = Field(0.01, gt=0, description="Prior: heading's second derivative, rad/m^2.")
-    absolute_sigma_rad: float = Field(0.2, gt=0, description="Weak prior on pitch and roll where nothing sees them.")
-    kinematic_sigma_m: float = Field(1e-5, gt=0, le=0.01, description="Tie of lateral and elevation to the angles.")
-    window_m: float = Field(
-        30.0, ge=5.0, le=100_000.0, description="Longer paths are solved in windows this long (bounded memory)."
+    pitch_curvature_sigma: float = Field(
+        0.05, gt=0, description="Prior: pitch's second derivative, rad/m^2."
     )
-    window_overlap_m: float = Field(8.0, ge=1.0, le=1000.0, description="Overlap on each side of a window.")
+    roll_curvature_sigma: float = Field(
+        0.05, gt=0, description="Prior: roll's second derivative, rad/m^2."
+    )
+    heading_curvature_sigma: float = Field(
+        0.01, gt=0, description="Prior: heading's second derivative, rad/m^2."
+    )
+    absolute_sigma_rad: float = Field(
+        0.2, gt=0, description="Weak prior on pitch and roll where nothing sees them."
+    )
+    kinematic_sigma_m: float = Field(
+        1e-5, gt=0, le=0.01, description="Tie of lateral and elevation to the angles."
+    )
+    window_m: float = Field(
+        30.0,
+        ge=5.0,
+        le=100_000.0,
+        description="Longer paths are solved in windows this long (bounded memory).",
+    )
+    window_overlap_m: float = Field(
+        8.0, ge=1.0, le=1000.0, description="Overlap on each side of a window."
+    )
 
     @field_validator("registration_lags")
     @classmethod

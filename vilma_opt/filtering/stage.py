@@ -98,17 +98,25 @@ class InMemoryOutlier:
             return
         c = self.config
         self.result = statistical_outlier_filter(
-            cloud, method=c.outlier_method, neighbors=c.outlier_neighbors,
-            std_multiplier=c.outlier_std_multiplier, beam_window=c.grid_beam_window,
-            profile_window=c.grid_profile_window, cross_beams=c.grid_cross_beams,
+            cloud,
+            method=c.outlier_method,
+            neighbors=c.outlier_neighbors,
+            std_multiplier=c.outlier_std_multiplier,
+            beam_window=c.grid_beam_window,
+            profile_window=c.grid_profile_window,
+            cross_beams=c.grid_cross_beams,
         )
         yield cloud.select(self.result.keep)
 
     def stats(self) -> dict[str, Any]:
         if self.result is None:
             return {}
-        return {"method": self.result.method.value, "threshold_m": self.result.threshold_m,
-                "kept": int(self.result.keep.sum()), "tiled": False}
+        return {
+            "method": self.result.method.value,
+            "threshold_m": self.result.threshold_m,
+            "kept": int(self.result.keep.sum()),
+            "tiled": False,
+        }
 
 
 def outlier_stage(config: FilterConfig, work_dir: Path | None) -> OutlierStage | None:

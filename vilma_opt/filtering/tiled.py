@@ -619,6 +619,5 @@ class TiledOutlierFilter:
             stat[rows[mine], 1] = std[mine]
             stat.tofile(path)
 
-
     def _note_rss(self) -> None:
         self._stats.peak_rss_bytes = max(self._stats.peak_rss_bytes, rss_bytes())

@@ -57,9 +57,7 @@ FORMATS: dict[str, Format] = {
     ".pts": Format.PTS,
 }
 CAPTURE_FORMATS = frozenset({Format.NATIVE, Format.E57, Format.BAG})
-CLOUD_FORMATS = frozenset(
-    {Format.LAS, Format.PLY, Format.E57, Format.PCD, Format.XYZ, Format.PTS}
-)
+CLOUD_FORMATS = frozenset({Format.LAS, Format.PLY, Format.E57, Format.PCD, Format.XYZ, Format.PTS})
 CAPTURE_SUFFIXES = frozenset(s for s, f in FORMATS.items() if f in CAPTURE_FORMATS)
 CLOUD_SUFFIXES = frozenset(s for s, f in FORMATS.items() if f in CLOUD_FORMATS)
 
@@ -198,8 +196,9 @@ def write_cloud(path: str | Path, cloud: Cloud, options: OutputConfig | None = N
         raise OutputError(f"{path}: cannot write a cloud as {suffix}; use .las .laz .ply .pcd .e57")
 
 
-def convert(source: str | Path, target: str | Path, config: VilmaConfig,
-            kind: FileKind | None = None) -> Capture | Cloud:
+def convert(
+    source: str | Path, target: str | Path, config: VilmaConfig, kind: FileKind | None = None
+) -> Capture | Cloud:
     """``source`` rewritten as ``target`` in the format its suffix names (``vilma-opt convert``):
     captures stay captures and clouds stay clouds (``kind``: which one ``source`` is; default:
     :func:`guess_kind`). Returns what was converted."""

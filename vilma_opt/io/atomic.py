@@ -61,12 +61,16 @@ ORPHAN_AFTER_S = 3600.0
 OWNER_FILE = ".vilma-owner.json"
 STAGING_PREFIX = ".staging-"
 _REPORT_NAME = "report.json"
-_PARTIAL = re.compile(r"^\..+\.(?P<pid>\d+)-(?P<machine>[0-9a-f]{8})-[0-9a-f]{6}\.partial(\.[^.]*)?$")
+_PARTIAL = re.compile(
+    r"^\..+\.(?P<pid>\d+)-(?P<machine>[0-9a-f]{8})-[0-9a-f]{6}\.partial(\.[^.]*)?$"
+)
 _OLD_PARTIAL = re.compile(r"^\..+\.[0-9a-f]{8}\.partial(\.[^.]*)?$")
 
 _published = 0
 _published_lock = threading.Lock()
-_local = threading.local()  # per thread: depth of publishing sections, callbacks deferred to their end
+_local = (
+    threading.local()
+)  # per thread: depth of publishing sections, callbacks deferred to their end
 
 
 def publish_count() -> int:
@@ -102,7 +106,9 @@ def atomic_path(target: str | Path) -> Iterator[Path]:
     try:
         target.parent.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
-        raise OutputError(f"{target.parent}: cannot create output folder ({exc.strerror})") from None
+        raise OutputError(
+            f"{target.parent}: cannot create output folder ({exc.strerror})"
+        ) from None
     _remove_stale_partials(target)
     # Keep the target's suffix: libE57 and laspy pick the format from it.
     token = f"{os.getpid()}-{machine_tag()}-{uuid.uuid4().hex[:6]}"
@@ -134,7 +140,9 @@ def write_json(
     error, not the non-standard ``NaN`` token). ``final_newline=False`` keeps the bytes of the
     files written so before (estimate.json, reconstruct.json, metrics.json).
     """
-    text = json.dumps(data, indent=2, default=default, allow_nan=allow_nan) + ("\n" if final_newline else "")
+    text = json.dumps(data, indent=2, default=default, allow_nan=allow_nan) + (
+        "\n" if final_newline else ""
+    )
     with atomic_path(target) as tmp:
         tmp.write_text(text, encoding="utf-8")
 
@@ -160,7 +168,9 @@ class StagedOutputDir:
         try:
             self.out_dir.mkdir(parents=True, exist_ok=True)
         except OSError as exc:
-            raise OutputError(f"{self.out_dir}: cannot create output folder ({exc.strerror})") from None
+            raise OutputError(
+                f"{self.out_dir}: cannot create output folder ({exc.strerror})"
+            ) from None
         self.removed_stale: list[Path] = remove_stale(self.out_dir)
         self._stage: Path | None = None  # created on entering (or by the first path())
         self._names: list[str] = []
@@ -294,7 +304,11 @@ def _remove_stale_partials(target: Path) -> None:
     with contextlib.suppress(OSError):
         for entry in os.scandir(target.parent):
             name = entry.name
-            if name.startswith(head) and name.endswith(tail) and entry.is_file(follow_symlinks=False):
+            if (
+                name.startswith(head)
+                and name.endswith(tail)
+                and entry.is_file(follow_symlinks=False)
+            ):
                 with contextlib.suppress(OSError):
                     if _partial_is_stale(name, entry.stat(follow_symlinks=False).st_mtime, now):
                         os.unlink(entry.path)
@@ -471,4 +485,3 @@ def _fsync_dir(path: Path) -> None:
             os.fsync(fd)
         finally:
             os.close(fd)
-

@@ -119,8 +119,9 @@ def _open_bag(path: Path):
         reader.open()
     except Exception as exc:  # rosbags raises many kinds (struct, sqlite, yaml, ...) on bad files
         hint = " (read as a bare storage file: no metadata.yaml beside it)" if bare else ""
-        raise InputFileError(path, f"cannot open the bag, corrupt or truncated{hint}: "
-                             f"{_describe(exc)}") from None
+        raise InputFileError(
+            path, f"cannot open the bag, corrupt or truncated{hint}: {_describe(exc)}"
+        ) from None
     try:
         yield reader
     finally:
@@ -215,8 +216,17 @@ def _read_scans(path: Path, reader, connections: list) -> _Scans:
         m = min(n, len(msg.intensities))
         grid.intensities[k, :m] = msg.intensities[:m]
         stamps.append(stamp)
-        fields.append((msg.angle_min, msg.angle_increment, msg.time_increment, msg.scan_time,
-                       msg.range_min, msg.range_max, n))
+        fields.append(
+            (
+                msg.angle_min,
+                msg.angle_increment,
+                msg.time_increment,
+                msg.scan_time,
+                msg.range_min,
+                msg.range_max,
+                n,
+            )
+        )
     if grid is None:
         raise InputFileError(path, f"no LaserScan messages on topic {connections[0].topic}")
     table = np.array(fields, dtype=np.float64)
@@ -521,15 +531,21 @@ def _stamps_and_steps(path: Path, capture: Capture) -> tuple[np.ndarray, np.ndar
 
 def _messages_to_write(rows: _ScanRows, typestore, frame_id: str, ros1: bool):
     types = typestore.types
-    scan, header, time = (types[LASERSCAN], types["std_msgs/msg/Header"],
-                          types["builtin_interfaces/msg/Time"])
+    scan, header, time = (
+        types[LASERSCAN],
+        types["std_msgs/msg/Header"],
+        types["builtin_interfaces/msg/Time"],
+    )
     serialize = typestore.serialize_ros1 if ros1 else typestore.serialize_cdr
     n_beams = rows.ranges.shape[1]
     empty = np.zeros(0, np.float32)
     for p, stamp in enumerate(rows.stamp_ns.tolist()):
         sec, nsec = divmod(stamp, 1_000_000_000)
-        head = (header(seq=p, stamp=time(sec=sec, nanosec=nsec), frame_id=frame_id) if ros1
-                else header(stamp=time(sec=sec, nanosec=nsec), frame_id=frame_id))
+        head = (
+            header(seq=p, stamp=time(sec=sec, nanosec=nsec), frame_id=frame_id)
+            if ros1
+            else header(stamp=time(sec=sec, nanosec=nsec), frame_id=frame_id)
+        )
         msg = scan(
             header=head,
             angle_min=rows.angle_min,

@@ -125,8 +125,12 @@ class CloudStreamWriter:
 
     @staticmethod
     def _ply_header(count: int) -> bytes:
-        lines = ["ply", "format binary_little_endian 1.0", "comment Created by vilma-opt",
-                 f"element vertex {count:0{_COUNT_WIDTH}d}"]
+        lines = [
+            "ply",
+            "format binary_little_endian 1.0",
+            "comment Created by vilma-opt",
+            f"element vertex {count:0{_COUNT_WIDTH}d}",
+        ]
         lines += [f"property {ptype} {name}" for name, ptype, _ in _PLY_PROPERTIES]
         return ("\n".join(lines) + "\nend_header\n").encode("ascii")
 
@@ -167,7 +171,11 @@ class CloudStreamWriter:
             else:
                 from . import write_cloud
 
-                cloud = Cloud.concatenate(self._parts) if self._parts else Cloud.from_points(np.zeros((0, 3)))
+                cloud = (
+                    Cloud.concatenate(self._parts)
+                    if self._parts
+                    else Cloud.from_points(np.zeros((0, 3)))
+                )
                 self._parts = []
                 write_cloud(self.path, cloud)
         except OSError as exc:

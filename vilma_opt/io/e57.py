@@ -135,8 +135,12 @@ def _fill_grid(
         for chunk in map(first_returns, chunks):
             profile = chunk["columnIndex"] - grid.col_min
             beam = chunk["rowIndex"] - grid.row_min
-            if (profile.min() < 0 or profile.max() >= grid.n_profiles or beam.min() < 0
-                    or beam.max() >= grid.n_beams):
+            if (
+                profile.min() < 0
+                or profile.max() >= grid.n_profiles
+                or beam.min() < 0
+                or beam.max() >= grid.n_beams
+            ):
                 raise _OutsideBounds
             sink.put(profile * grid.n_beams + beam, to_beams(local_points(chunk, scan)))
     return sink
@@ -244,11 +248,13 @@ def _pose(path: Path, scan: Scan) -> tuple[np.ndarray, np.ndarray]:
 
 def _quat_wxyz_to_matrix(q: np.ndarray) -> np.ndarray:
     w, x, y, z = q
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-    ])
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
 
 
 def read_e57_capture(path: Path, device: DeviceConfig, options: InputConfig) -> Capture:
@@ -349,14 +355,20 @@ class _CloudSink:
 
     def cloud(self) -> Cloud:
         n = self.n
-        return Cloud(self.xyz[:n], self.t_s[:n], self.intensity[:n], self.profile_index[:n],
-                     self.beam_index[:n])
+        return Cloud(
+            self.xyz[:n],
+            self.t_s[:n],
+            self.intensity[:n],
+            self.profile_index[:n],
+            self.beam_index[:n],
+        )
 
 
 def _read_cloud_scan(path: Path, imf: libe57.ImageFile, scan: Scan, sink: _CloudSink) -> None:
-    ours = scan.string("description") == CLOUD_DESCRIPTION and {
-        PROFILE_INDEX_FIELD, BEAM_INDEX_FIELD
-    } <= scan.fields
+    ours = (
+        scan.string("description") == CLOUD_DESCRIPTION
+        and {PROFILE_INDEX_FIELD, BEAM_INDEX_FIELD} <= scan.fields
+    )
     names = point_fields(scan) + ([PROFILE_INDEX_FIELD, BEAM_INDEX_FIELD] if ours else [])
     rotation, translation = _pose(path, scan)
     identity = np.array_equal(rotation, np.eye(3)) and not translation.any()

@@ -151,9 +151,7 @@ def open_chunks(
         yield chunks
 
 
-def chunk_iter(
-    path: Path, imf: libe57.ImageFile, scan: Scan, names: list[str]
-) -> Iterator[dict]:
+def chunk_iter(path: Path, imf: libe57.ImageFile, scan: Scan, names: list[str]) -> Iterator[dict]:
     capacity = max(1, min(CHUNK_POINTS, scan.n_points))
     arrays = {name: np.empty(capacity, _DTYPES.get(name, np.float64)) for name in names}
     buffers = libe57.VectorSourceDestBuffer()
@@ -189,8 +187,14 @@ class Points:
 
 
 def point_fields(scan: Scan, *extra: str) -> list[str]:
-    optional = (scan.state_field, "intensity", "isIntensityInvalid", "timeStamp",
-                "isTimeStampInvalid", *extra)
+    optional = (
+        scan.state_field,
+        "intensity",
+        "isIntensityInvalid",
+        "timeStamp",
+        "isTimeStampInvalid",
+        *extra,
+    )
     return [*scan.coords, *(n for n in optional if n is not None and n in scan.fields)]
 
 
@@ -364,9 +368,7 @@ def check_increasing(path: Path, profile_t_s: np.ndarray, grid: Grid, structured
         )
 
 
-def check_beams(
-    path: Path, sink: BeamSink, grid: Grid, options: InputConfig, scan: Scan
-) -> None:
+def check_beams(path: Path, sink: BeamSink, grid: Grid, options: InputConfig, scan: Scan) -> None:
     if sink.n_bad:
         raise InputFileError(
             path,

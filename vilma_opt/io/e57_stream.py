@@ -214,7 +214,11 @@ class _Survey:
     def _add_times(self, col: np.ndarray, row: np.ndarray, t: np.ndarray) -> None:
         if self._pending is not None:
             pc, pr, pt = self._pending
-            col, row, t = np.concatenate([pc, col]), np.concatenate([pr, row]), np.concatenate([pt, t])
+            col, row, t = (
+                np.concatenate([pc, col]),
+                np.concatenate([pr, row]),
+                np.concatenate([pt, t]),
+            )
         # the last record of each (col, row) cell is the one the grid keeps
         order = np.lexsort((np.arange(col.size), row, col))
         c, r, tt = col[order], row[order], t[order]
@@ -246,8 +250,12 @@ class _Survey:
         if grid is not None and plausible_grid(grid, scan.n_points):
             c_lo, r_lo = self.first_lo
             c_hi, r_hi = self.first_hi
-            if (c_lo >= grid.col_min and c_hi < grid.col_min + grid.n_profiles
-                    and r_lo >= grid.row_min and r_hi < grid.row_min + grid.n_beams):
+            if (
+                c_lo >= grid.col_min
+                and c_hi < grid.col_min + grid.n_profiles
+                and r_lo >= grid.row_min
+                and r_hi < grid.row_min + grid.n_beams
+            ):
                 return grid
         lo, hi = self.all_lo, self.all_hi
         grid = Grid(lo[0], hi[0] - lo[0] + 1, lo[1], hi[1] - lo[1] + 1)
@@ -272,8 +280,16 @@ class _Survey:
 class E57Source:
     """A structured, profile-ordered E57 scan read chunk by chunk (see the module docstring)."""
 
-    def __init__(self, path: Path, scan_index: int, grid: Grid, profile_t_s: np.ndarray,
-                 t0: np.ndarray | None, device: DeviceConfig, meta: dict):
+    def __init__(
+        self,
+        path: Path,
+        scan_index: int,
+        grid: Grid,
+        profile_t_s: np.ndarray,
+        t0: np.ndarray | None,
+        device: DeviceConfig,
+        meta: dict,
+    ):
         self.path = path
         self.source = str(path)
         self.meta = meta
@@ -394,8 +410,11 @@ def open_e57_source(path: str | Path, device: DeviceConfig, options: InputConfig
             with_time = "timeStamp" in scan.fields
             survey = _Survey(with_time, options.e57_max_out_of_plane_m)
             # intensity plays no part in the checks: not decoded in this pass
-            names = [n for n in ["columnIndex", "rowIndex", *point_fields(scan, "returnIndex")]
-                     if n not in ("intensity", "isIntensityInvalid")]
+            names = [
+                n
+                for n in ["columnIndex", "rowIndex", *point_fields(scan, "returnIndex")]
+                if n not in ("intensity", "isIntensityInvalid")
+            ]
             iterator = chunk_iter(path, imf, scan, names)
             try:
                 for chunk in iterator:
@@ -436,7 +455,11 @@ def open_e57_source(path: str | Path, device: DeviceConfig, options: InputConfig
                 profile_t_s = t0
         else:
             profile_t_s = nominal_times(Grid(0, grid.n_profiles, 0, 1), device)[0]
-    if profile_t_s.size == 0 or not np.all(np.isfinite(profile_t_s)) or np.any(np.diff(profile_t_s) <= 0):
+    if (
+        profile_t_s.size == 0
+        or not np.all(np.isfinite(profile_t_s))
+        or np.any(np.diff(profile_t_s) <= 0)
+    ):
         return whole()  # let the whole read report it
     return E57Source(path, index, grid, profile_t_s, t0, device, meta)
 

@@ -44,7 +44,9 @@ def write_las_cloud(path: Path, cloud: Cloud, *, scale_m: float = 1e-4) -> None:
         lo = np.floor(cloud.points_xyz.min(axis=0))
         span = cloud.points_xyz.max(axis=0) - lo
         if np.any(span / scale_m >= 2**31 - 1):
-            raise OutputError(f"{path}: cloud spans {span.max():.0f} m, too large for scale {scale_m} m")
+            raise OutputError(
+                f"{path}: cloud spans {span.max():.0f} m, too large for scale {scale_m} m"
+            )
     else:
         lo = np.zeros(3)
     header.offsets = lo
@@ -105,18 +107,21 @@ def _check_las_layout(path: Path) -> None:
             format_id, record_length, count = struct.unpack_from("<BHI", head, 104)
             if header_size < _HEADER_SIZES[minor] or len(head) < _HEADER_SIZES[minor]:
                 raise InputFileError(
-                    path, f"LAS {major}.{minor} header of {header_size} bytes is too short"
-                    f" (needs {_HEADER_SIZES[minor]}; truncated or corrupt)"
+                    path,
+                    f"LAS {major}.{minor} header of {header_size} bytes is too short"
+                    f" (needs {_HEADER_SIZES[minor]}; truncated or corrupt)",
                 )
             if not header_size <= offset <= size:
                 raise InputFileError(
-                    path, f"point data would start at byte {offset}, outside the header and the "
-                    f"file's {size} bytes (truncated or corrupt)"
+                    path,
+                    f"point data would start at byte {offset}, outside the header and the "
+                    f"file's {size} bytes (truncated or corrupt)",
                 )
             if n_vlrs * _VLR_HEADER > offset - header_size:
                 raise InputFileError(
-                    path, f"the header announces {n_vlrs} VLRs, more than fit in the "
-                    f"{offset - header_size} bytes before the point data (corrupt)"
+                    path,
+                    f"the header announces {n_vlrs} VLRs, more than fit in the "
+                    f"{offset - header_size} bytes before the point data (corrupt)",
                 )
             base = format_id & 0x3F
             compressed = bool(format_id & 0xC0)
@@ -128,14 +133,16 @@ def _check_las_layout(path: Path) -> None:
                 first_evlr, n_evlrs, count = struct.unpack_from("<QIQ", head, 235)
                 if n_evlrs and (first_evlr > size or n_evlrs * _EVLR_HEADER > size - first_evlr):
                     raise InputFileError(
-                        path, f"the header announces {n_evlrs} extended VLRs at byte {first_evlr},"
-                        f" more than the file's {size} bytes hold (truncated or corrupt)"
+                        path,
+                        f"the header announces {n_evlrs} extended VLRs at byte {first_evlr},"
+                        f" more than the file's {size} bytes hold (truncated or corrupt)",
                     )
             if not compressed:
                 if count * record_length > size - offset:
                     raise InputFileError(
-                        path, f"the header announces {count} points of {record_length} bytes but "
-                        f"only {size - offset} bytes of point data follow (truncated?)"
+                        path,
+                        f"the header announces {count} points of {record_length} bytes but "
+                        f"only {size - offset} bytes of point data follow (truncated?)",
                     )
                 return
             fh.seek(header_size)
@@ -145,8 +152,9 @@ def _check_las_layout(path: Path) -> None:
         raise InputFileError(path, f"cannot read the file ({exc.strerror or exc})") from None
 
 
-def _check_laz_chunks(path: Path, fh, vlrs: bytes, n_vlrs: int, offset: int, size: int,
-                      count: int) -> None:
+def _check_laz_chunks(
+    path: Path, fh, vlrs: bytes, n_vlrs: int, offset: int, size: int, count: int
+) -> None:
     import struct
 
     chunk_size, compressor, pos = None, None, 0
@@ -173,20 +181,24 @@ def _check_laz_chunks(path: Path, fh, vlrs: bytes, n_vlrs: int, offset: int, siz
         table = struct.unpack("<q", fh.read(8))[0]
     if not offset + 8 <= table <= size - 8:
         raise InputFileError(
-            path, f"the LAZ chunk table would be at byte {table}, outside the file's {size} "
-            "bytes (truncated or corrupt)"
+            path,
+            f"the LAZ chunk table would be at byte {table}, outside the file's {size} "
+            "bytes (truncated or corrupt)",
         )
     fh.seek(table)
     _, n_chunks = struct.unpack("<II", fh.read(8))
     data_bytes = table - offset - 8
     # Every chunk takes at least one byte; all but the last hold chunk_size points.
     fixed = chunk_size not in (None, 0, _VARIABLE_CHUNKS)
-    if n_chunks == 0 or n_chunks > data_bytes or (
-        fixed and not (n_chunks - 1) * chunk_size < count <= n_chunks * chunk_size
+    if (
+        n_chunks == 0
+        or n_chunks > data_bytes
+        or (fixed and not (n_chunks - 1) * chunk_size < count <= n_chunks * chunk_size)
     ):
         raise InputFileError(
-            path, f"the LAZ chunk table lists {n_chunks} chunks for {count} points in "
-            f"{data_bytes} bytes of compressed data (truncated or corrupt)"
+            path,
+            f"the LAZ chunk table lists {n_chunks} chunks for {count} points in "
+            f"{data_bytes} bytes of compressed data (truncated or corrupt)",
         )
 
 
@@ -224,17 +236,20 @@ def _decompress_laz(path: Path, header) -> bytearray:
         got, surplus, code, message = _decompress_spawned(path, buffer)
     if code < 0:
         raise InputFileError(
-            path, f"the LAZ decoder crashed (signal {-code}) on the compressed points: the file is "
-            "corrupt"
+            path,
+            f"the LAZ decoder crashed (signal {-code}) on the compressed points: the file is "
+            "corrupt",
         )
     if code != 0:
         raise InputFileError(
-            path, f"not a readable LAZ file (truncated or corrupt?): {message or f'exit code {code}'}"
+            path,
+            f"not a readable LAZ file (truncated or corrupt?): {message or f'exit code {code}'}",
         )
     if got != expected or surplus:
         raise InputFileError(
-            path, f"decompressing gave {got} bytes of points, the header announces {expected} "
-            "(truncated or corrupt)"
+            path,
+            f"decompressing gave {got} bytes of points, the header announces {expected} "
+            "(truncated or corrupt)",
         )
     return buffer
 
@@ -276,7 +291,7 @@ def _decompress_forked(path: Path, buffer: bytearray) -> tuple[int, bool, int, s
                 for chunk in reader.chunk_iterator(500_000):
                     view = memoryview(chunk.array.tobytes())
                     while view:
-                        view = view[os.write(data_w, view):]
+                        view = view[os.write(data_w, view) :]
         except BaseException as exc:  # noqa: BLE001 - reported to the parent
             code = 3
             try:
@@ -307,7 +322,10 @@ def _decompress_spawned(path: Path, buffer: bytearray) -> tuple[int, bool, int, 
     with tempfile.TemporaryFile() as errors:
         proc = subprocess.Popen(
             [sys.executable, "-c", _LAZ_CHILD, str(path)],
-            stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=errors, env=env,
+            stdin=subprocess.DEVNULL,
+            stdout=subprocess.PIPE,
+            stderr=errors,
+            env=env,
         )
         try:
             got, surplus = _fill(proc.stdout.fileno(), buffer)
@@ -379,7 +397,9 @@ def read_las_cloud(path: Path) -> Cloud:
     except DataError as exc:
         raise InputFileError(path, str(exc)) from None
     except (ValueError, EOFError, TypeError, KeyError, OverflowError) as exc:
-        raise InputFileError(path, f"point data is truncated or corrupt: {_describe(exc)}") from None
+        raise InputFileError(
+            path, f"point data is truncated or corrupt: {_describe(exc)}"
+        ) from None
 
 
 def _describe(exc: BaseException) -> str:

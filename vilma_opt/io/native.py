@@ -41,8 +41,12 @@ _ARRAYS = ("profile_t_s", "angle_rad", "range_m", "intensity", "valid", "point_d
 
 def write_native_capture(path: Path, capture: Capture) -> None:
     header = json.dumps(
-        {"format": FORMAT, "version": VERSION, "source": capture.source,
-         "meta": _jsonable(capture.meta)}
+        {
+            "format": FORMAT,
+            "version": VERSION,
+            "source": capture.source,
+            "meta": _jsonable(capture.meta),
+        }
     )
     with atomic_path(path) as tmp:
         with open(tmp, "wb") as fh:
@@ -101,8 +105,18 @@ def read_native_capture(path: Path) -> Capture:
             arrays = {name: npz[name] for name in _ARRAYS}
     except InputFileError:
         raise
-    except (zipfile.BadZipFile, zipfile.LargeZipFile, EOFError, ValueError, TypeError, OSError,
-            KeyError, NotImplementedError, RuntimeError, json.JSONDecodeError) as exc:
+    except (
+        zipfile.BadZipFile,
+        zipfile.LargeZipFile,
+        EOFError,
+        ValueError,
+        TypeError,
+        OSError,
+        KeyError,
+        NotImplementedError,
+        RuntimeError,
+        json.JSONDecodeError,
+    ) as exc:
         text = " ".join(str(exc).split())[:200]
         raise InputFileError(
             path, f"not a readable .npz capture (truncated or corrupt?): {text}"
@@ -146,7 +160,9 @@ class NativeSource:
         try:
             parts = {name: np.array(self._arrays[name][start:stop]) for name in self._BEAM_ARRAYS}
             return Capture(
-                profile_t_s=self.profile_t_s[start:stop], **parts, source=self.source,
+                profile_t_s=self.profile_t_s[start:stop],
+                **parts,
+                source=self.source,
                 meta=self.meta,
             )
         except DataError as exc:
@@ -188,8 +204,18 @@ def open_native_source(path: str | Path) -> NativeSource:
             }
     except InputFileError:
         raise
-    except (zipfile.BadZipFile, EOFError, ValueError, OSError, KeyError, TypeError, AttributeError,
-            SyntaxError, tokenize.TokenError, json.JSONDecodeError) as exc:
+    except (
+        zipfile.BadZipFile,
+        EOFError,
+        ValueError,
+        OSError,
+        KeyError,
+        TypeError,
+        AttributeError,
+        SyntaxError,
+        tokenize.TokenError,
+        json.JSONDecodeError,
+    ) as exc:
         # (np.lib.format parses .npy headers with ast/tokenize: a damaged one raises those)
         raise InputFileError(
             path, f"not a readable .npz capture (truncated or corrupt?): {exc}"
@@ -262,7 +288,9 @@ class _Member:
         count = max(stop - start, 0) * self._row
         with open(self.path, "rb") as fh:
             data = np.fromfile(
-                fh, dtype=self.dtype, count=count,
+                fh,
+                dtype=self.dtype,
+                count=count,
                 offset=self.offset + start * self._row * self.dtype.itemsize,
             )
         if data.size != count:

@@ -78,7 +78,9 @@ def read_o3d_cloud(path: Path) -> Cloud:
 
 def _fields_to_cloud(path: Path, fields: dict[str, np.ndarray]) -> Cloud:
     if not {"x", "y", "z"} <= set(fields):
-        raise InputFileError(path, f"no x, y, z fields (it has: {', '.join(sorted(fields)) or 'none'})")
+        raise InputFileError(
+            path, f"no x, y, z fields (it has: {', '.join(sorted(fields)) or 'none'})"
+        )
     n = fields["x"].shape[0]
     if n == 0:
         raise InputFileError(path, "the cloud holds no points")
@@ -105,9 +107,22 @@ def _fields_to_cloud(path: Path, fields: dict[str, np.ndarray]) -> Cloud:
 
 _MAX_HEADER_LINES = 10_000
 _PLY_TYPES = {
-    "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "i2", "int16": "i2",
-    "ushort": "u2", "uint16": "u2", "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
-    "float": "f4", "float32": "f4", "double": "f8", "float64": "f8",
+    "char": "i1",
+    "int8": "i1",
+    "uchar": "u1",
+    "uint8": "u1",
+    "short": "i2",
+    "int16": "i2",
+    "ushort": "u2",
+    "uint16": "u2",
+    "int": "i4",
+    "int32": "i4",
+    "uint": "u4",
+    "uint32": "u4",
+    "float": "f4",
+    "float32": "f4",
+    "double": "f8",
+    "float64": "f8",
 }
 
 
@@ -135,7 +150,9 @@ def _count(path: Path, text: str, what: str) -> int:
     try:
         value = int(text)
     except ValueError:
-        raise InputFileError(path, f"{what} {text!r} is not a whole number (corrupt header)") from None
+        raise InputFileError(
+            path, f"{what} {text!r} is not a whole number (corrupt header)"
+        ) from None
     if value < 0:
         raise InputFileError(path, f"{what} {value} is negative (corrupt header)")
     return value
@@ -167,8 +184,14 @@ def _read_ply(path: Path) -> dict[str, np.ndarray]:
                 elements.append((words[1], _count(path, words[2], f"element {words[1]} count"), []))
             elif key == "property" and elements and len(words) == 3 and words[1] in _PLY_TYPES:
                 elements[-1][2].append((words[2], _PLY_TYPES[words[1]]))
-            elif (key == "property" and elements and len(words) == 5 and words[1] == "list"
-                  and words[2] in _PLY_TYPES and words[3] in _PLY_TYPES):
+            elif (
+                key == "property"
+                and elements
+                and len(words) == 5
+                and words[1] == "list"
+                and words[2] in _PLY_TYPES
+                and words[3] in _PLY_TYPES
+            ):
                 elements[-1][2].append((words[4], None))
             else:
                 raise InputFileError(path, f"unreadable PLY header line {' '.join(words)!r}")
@@ -180,7 +203,9 @@ def _read_ply(path: Path) -> dict[str, np.ndarray]:
             raise InputFileError(path, "the PLY file has no vertex element")
         k = names.index("vertex")
         _, count, props = elements[k]
-        if any(t is None for _, t in props) or any(t is None for e in elements[:k] for _, t in e[2]):
+        if any(t is None for _, t in props) or any(
+            t is None for e in elements[:k] for _, t in e[2]
+        ):
             raise InputFileError(
                 path, "PLY list properties in or before the vertex element are not supported"
             )
@@ -190,14 +215,17 @@ def _read_ply(path: Path) -> dict[str, np.ndarray]:
             return _ply_ascii(path, fh, elements[:k], count, props)
         endian = order[fmt]
         dtype = np.dtype([(n, endian + t) for n, t in props])
-        skip = sum(c * np.dtype([(n, endian + t) for n, t in p]).itemsize for _, c, p in elements[:k])
+        skip = sum(
+            c * np.dtype([(n, endian + t) for n, t in p]).itemsize for _, c, p in elements[:k]
+        )
         need = skip + count * dtype.itemsize
         have = _remaining(fh)
         later = k < len(elements) - 1
         if have < need or (have > need and not later):
             raise InputFileError(
-                path, f"the header announces {count} vertices of {dtype.itemsize} bytes, "
-                f"the file holds {have - skip} bytes of them ({'truncated' if have < need else 'corrupt'}?)"
+                path,
+                f"the header announces {count} vertices of {dtype.itemsize} bytes, "
+                f"the file holds {have - skip} bytes of them ({'truncated' if have < need else 'corrupt'}?)",
             )
         fh.seek(skip, 1)
         data = np.fromfile(fh, dtype=dtype, count=count)
@@ -224,22 +252,39 @@ def _text_rows(path: Path, fh, count: int, width: int) -> np.ndarray:
             warnings.simplefilter("ignore")
             rows = np.loadtxt(fh, ndmin=2, max_rows=count, dtype=np.float64)
     except (ValueError, UnicodeDecodeError) as exc:
-        raise InputFileError(path, f"unreadable point line: {' '.join(str(exc).split())[:200]}") from None
+        raise InputFileError(
+            path, f"unreadable point line: {' '.join(str(exc).split())[:200]}"
+        ) from None
     if rows.shape != (count, width):
         raise InputFileError(
-            path, f"the header announces {count} points of {width} values, the file holds "
-            f"{rows.shape[0]} lines of {rows.shape[1] if rows.ndim == 2 else 0} (truncated or corrupt)"
+            path,
+            f"the header announces {count} points of {width} values, the file holds "
+            f"{rows.shape[0]} lines of {rows.shape[1] if rows.ndim == 2 else 0} (truncated or corrupt)",
         )
     return rows
 
 
-_PCD_TYPES = {("I", 1): "i1", ("I", 2): "i2", ("I", 4): "i4", ("I", 8): "i8", ("U", 1): "u1",
-              ("U", 2): "u2", ("U", 4): "u4", ("U", 8): "u8", ("F", 4): "f4", ("F", 8): "f8"}
+_PCD_TYPES = {
+    ("I", 1): "i1",
+    ("I", 2): "i2",
+    ("I", 4): "i4",
+    ("I", 8): "i8",
+    ("U", 1): "u1",
+    ("U", 2): "u2",
+    ("U", 4): "u4",
+    ("U", 8): "u8",
+    ("F", 4): "f4",
+    ("F", 8): "f8",
+}
 
 
 def _read_pcd(path: Path) -> dict[str, np.ndarray]:
     with open(path, "rb") as fh:
-        lines = [w for w in _header_lines(path, fh, fh.readline(65536), "DATA") if not w[0].startswith("#")]
+        lines = [
+            w
+            for w in _header_lines(path, fh, fh.readline(65536), "DATA")
+            if not w[0].startswith("#")
+        ]
         head = {w[0].upper(): w[1:] for w in lines}
         if "FIELDS" not in head or "DATA" not in head or not head["DATA"]:
             raise InputFileError(path, "not a PCD file (no FIELDS or DATA line)")
@@ -256,7 +301,9 @@ def _read_pcd(path: Path) -> dict[str, np.ndarray]:
             key = (kind.upper(), _count(path, size, f"SIZE of {name}"))
             n = _count(path, count, f"COUNT of {name}")
             if key not in _PCD_TYPES or n == 0:
-                raise InputFileError(path, f"PCD field {name} has unknown type {kind}{size} x {count}")
+                raise InputFileError(
+                    path, f"PCD field {name} has unknown type {kind}{size} x {count}"
+                )
             fields.append((name, _PCD_TYPES[key], n))
         width = _count(path, (head.get("WIDTH") or ["-1"])[0], "WIDTH")
         height = _count(path, (head.get("HEIGHT") or ["1"])[0], "HEIGHT")
@@ -272,8 +319,9 @@ def _read_pcd(path: Path) -> dict[str, np.ndarray]:
             need = points * dtype.itemsize
             if have != need:
                 raise InputFileError(
-                    path, f"the header announces {points} points of {dtype.itemsize} bytes, the "
-                    f"file holds {have} bytes of them ({'truncated' if have < need else 'corrupt'}?)"
+                    path,
+                    f"the header announces {points} points of {dtype.itemsize} bytes, the "
+                    f"file holds {have} bytes of them ({'truncated' if have < need else 'corrupt'}?)",
                 )
             data = np.fromfile(fh, dtype=dtype, count=points)
             if data.shape[0] != points:
@@ -294,8 +342,9 @@ def _read_pcd(path: Path) -> dict[str, np.ndarray]:
             packed, unpacked = struct.unpack("<II", fh.read(8))
             if unpacked != points * dtype.itemsize or packed > have - 8:
                 raise InputFileError(
-                    path, f"compressed PCD data of {packed} bytes (file holds {have - 8}) for "
-                    f"{unpacked} bytes, the header needs {points * dtype.itemsize} (truncated or corrupt)"
+                    path,
+                    f"compressed PCD data of {packed} bytes (file holds {have - 8}) for "
+                    f"{unpacked} bytes, the header needs {points * dtype.itemsize} (truncated or corrupt)",
                 )
             return _read_with_open3d(path, points)
         raise InputFileError(path, f"unknown PCD DATA kind {data_kind!r}")
@@ -308,13 +357,17 @@ def _read_with_open3d(path: Path, points: int | None) -> dict[str, np.ndarray]:
     try:
         pcd = o3d.t.io.read_point_cloud(str(path))
     except RuntimeError as exc:
-        raise InputFileError(path, f"not a readable point cloud: {' '.join(str(exc).split())[:200]}") from None
+        raise InputFileError(
+            path, f"not a readable point cloud: {' '.join(str(exc).split())[:200]}"
+        ) from None
     if pcd.is_empty() or "positions" not in pcd.point:
         raise InputFileError(path, "not a readable point cloud, or it holds no points")
     fields = {name: pcd.point[name].numpy() for name in pcd.point}
     xyz = fields.pop("positions")
     if points is not None and xyz.shape[0] != points:
-        raise InputFileError(path, f"read {xyz.shape[0]} of the {points} points the header announces")
+        raise InputFileError(
+            path, f"read {xyz.shape[0]} of the {points} points the header announces"
+        )
     fields.update(x=xyz[:, 0], y=xyz[:, 1], z=xyz[:, 2])
     return fields
 
@@ -332,7 +385,9 @@ def _read_xyz(path: Path) -> Cloud:
     try:
         data = np.loadtxt(path, ndmin=2, comments=("#", "//"))
     except (ValueError, OSError) as exc:
-        raise InputFileError(path, f"not a whitespace-separated x y z [intensity] file: {exc}") from None
+        raise InputFileError(
+            path, f"not a whitespace-separated x y z [intensity] file: {exc}"
+        ) from None
     if data.size == 0:
         raise InputFileError(path, "the cloud holds no points")
     if data.shape[1] < 3:

@@ -32,15 +32,20 @@ def read_tum_trajectory(path: Path) -> Trajectory:
     rows = _load_rows(path, delimiter=None, what="TUM trajectory (t tx ty tz qx qy qz qw)")
     if rows.shape[1] != 8:
         raise InputFileError(
-            path, f"a TUM trajectory line has 8 numbers (t tx ty tz qx qy qz qw), found {rows.shape[1]}"
+            path,
+            f"a TUM trajectory line has 8 numbers (t tx ty tz qx qy qz qw), found {rows.shape[1]}",
         )
     quat = rows[:, 4:8]
     norms = np.linalg.norm(quat, axis=1)
     if np.any(np.abs(norms - 1.0) > 1e-3):
         k = int(np.argmax(np.abs(norms - 1.0)))
-        raise InputFileError(path, f"quaternion on data line {k + 1} is not unit length ({norms[k]:.4f})")
+        raise InputFileError(
+            path, f"quaternion on data line {k + 1} is not unit length ({norms[k]:.4f})"
+        )
     try:
-        return Trajectory(t_s=rows[:, 0], positions_xyz=rows[:, 1:4], quat_xyzw=quat / norms[:, None])
+        return Trajectory(
+            t_s=rows[:, 0], positions_xyz=rows[:, 1:4], quat_xyzw=quat / norms[:, None]
+        )
     except DataError as exc:
         raise InputFileError(path, str(exc)) from None
 
@@ -48,7 +53,9 @@ def read_tum_trajectory(path: Path) -> Trajectory:
 def write_theta_csv(path: Path, theta: ThetaSeries) -> None:
     buf = io.StringIO()
     buf.write("t,theta\n")
-    np.savetxt(buf, np.column_stack([theta.t_s, theta.theta_rad]), fmt=("%.9f", "%.12f"), delimiter=",")
+    np.savetxt(
+        buf, np.column_stack([theta.t_s, theta.theta_rad]), fmt=("%.9f", "%.12f"), delimiter=","
+    )
     with atomic_path(path) as tmp:
         tmp.write_text(buf.getvalue(), encoding="utf-8")
 
@@ -61,7 +68,9 @@ def read_theta_csv(path: Path) -> ThetaSeries:
         raise InputFileError(path, f"cannot read theta CSV: {exc}") from None
     names = [h.strip().lower() for h in header.strip().split(",")]
     if names[:2] != ["t", "theta"]:
-        raise InputFileError(path, f"a theta CSV starts with the header 't,theta', found {header.strip()!r}")
+        raise InputFileError(
+            path, f"a theta CSV starts with the header 't,theta', found {header.strip()!r}"
+        )
     rows = _load_rows(path, delimiter=",", what="theta CSV", skip_header=True)
     if rows.shape[1] != len(names):
         raise InputFileError(path, f"header has {len(names)} columns, rows have {rows.shape[1]}")
@@ -72,11 +81,15 @@ def read_theta_csv(path: Path) -> ThetaSeries:
         raise InputFileError(path, str(exc)) from None
 
 
-def _load_rows(path: Path, *, delimiter: str | None, what: str, skip_header: bool = False) -> np.ndarray:
+def _load_rows(
+    path: Path, *, delimiter: str | None, what: str, skip_header: bool = False
+) -> np.ndarray:
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", UserWarning)  # "input contained no data": checked below
-            rows = np.loadtxt(path, delimiter=delimiter, comments="#", ndmin=2, skiprows=int(skip_header))
+            rows = np.loadtxt(
+                path, delimiter=delimiter, comments="#", ndmin=2, skiprows=int(skip_header)
+            )
     except FileNotFoundError:
         raise InputFileError(path, "file not found") from None
     except (ValueError, OSError, UnicodeDecodeError) as exc:

@@ -292,8 +292,12 @@ def refine_from_candidates(
         solution = _solve_windowed(tau, obs, guess, device, pass_config, anchor, rests, blind)
         seconds["solve"] += time.perf_counter() - t0
         history.append(
-            {"observations": len(obs), "status": solution.status, "iterations": solution.iterations,
-             "cost": solution.cost}
+            {
+                "observations": len(obs),
+                "status": solution.status,
+                "iterations": solution.iterations,
+                "cost": solution.cost,
+            }
         )
         guess = ThetaSeries(t_s=tau, theta_rad=solution.theta_rad)
         if progress:

@@ -135,15 +135,24 @@ def floor_candidates(
             straight = np.abs(zn - zp) < 0.5 * ds + noise  # False where a neighbour is missing
         parts.append(
             FloorCandidates(
-                profile=p + start + first_profile, right=a[p, b] >= 0, t_s=t[p, b], z_m=z[p, b],
-                t_prev_s=t[p, b - step], t_next_s=t[p, b + step], z_prev_m=zp, z_next_m=zn,
-                ds_m=np.where(np.isfinite(ds), ds, np.inf), straight=straight,
+                profile=p + start + first_profile,
+                right=a[p, b] >= 0,
+                t_s=t[p, b],
+                z_m=z[p, b],
+                t_prev_s=t[p, b - step],
+                t_next_s=t[p, b + step],
+                z_prev_m=zp,
+                z_next_m=zn,
+                ds_m=np.where(np.isfinite(ds), ds, np.inf),
+                straight=straight,
                 order=np.zeros(0, np.int64),
             )
         )
     fields = [f for f in FloorCandidates.__dataclass_fields__ if f != "order"]
     merged = {k: np.concatenate([getattr(c, k) for c in parts]) for k in fields}
-    merged["order"] = _half_z_order(merged["profile"] - first_profile, merged["right"], merged["z_m"])
+    merged["order"] = _half_z_order(
+        merged["profile"] - first_profile, merged["right"], merged["z_m"]
+    )
     return FloorCandidates(**merged)
 
 
@@ -172,13 +181,17 @@ class CandidateStore:
 
     def add(self, candidates: FloorCandidates) -> None:
         self.n_candidates += len(candidates)
-        self.nbytes += sum(getattr(candidates, k).nbytes for k in FloorCandidates.__dataclass_fields__)
+        self.nbytes += sum(
+            getattr(candidates, k).nbytes for k in FloorCandidates.__dataclass_fields__
+        )
         if self.spill_dir is None:
             self._parts.append(candidates)
             return
         path = self.spill_dir / f"floor_candidates_{len(self._parts):06d}.npz"
         with open(path, "wb") as fh:
-            np.savez(fh, **{k: getattr(candidates, k) for k in FloorCandidates.__dataclass_fields__})
+            np.savez(
+                fh, **{k: getattr(candidates, k) for k in FloorCandidates.__dataclass_fields__}
+            )
         self._parts.append(path)
 
     def __len__(self) -> int:
@@ -198,7 +211,11 @@ class CandidateStore:
             keep = (part.profile >= lo) & (part.profile < hi)
             if not keep.any():
                 continue
-            fields = {k: getattr(part, k)[keep] for k in FloorCandidates.__dataclass_fields__ if k != "order"}
+            fields = {
+                k: getattr(part, k)[keep]
+                for k in FloorCandidates.__dataclass_fields__
+                if k != "order"
+            }
             fields["order"] = _half_z_order(fields["profile"] - lo, fields["right"], fields["z_m"])
             out.add(FloorCandidates(**fields))
         return out
@@ -209,7 +226,9 @@ class CandidateStore:
                 yield part
             else:
                 with np.load(part) as npz:
-                    yield FloorCandidates(**{k: npz[k] for k in FloorCandidates.__dataclass_fields__})
+                    yield FloorCandidates(
+                        **{k: npz[k] for k in FloorCandidates.__dataclass_fields__}
+                    )
 
 
 def observe_all(
@@ -217,8 +236,10 @@ def observe_all(
 ) -> FloorObservations:
     """:func:`observe_floor` over every chunk of ``store``, in profile order."""
     parts = [observe_floor(c, theta, device, opt) for c in store]
-    return FloorObservations.concatenate(parts) if parts else observe_floor(
-        _NO_CANDIDATES, theta, device, opt
+    return (
+        FloorObservations.concatenate(parts)
+        if parts
+        else observe_floor(_NO_CANDIDATES, theta, device, opt)
     )
 
 
@@ -293,6 +314,15 @@ def _beam_step(angles: np.ndarray, *, degrees: float) -> int:
 
 
 _NO_CANDIDATES = FloorCandidates(
-    **{k: np.zeros(0, np.int64 if k in ("profile", "order") else bool if k in ("right", "straight") else np.float64)
-       for k in FloorCandidates.__dataclass_fields__}
+    **{
+        k: np.zeros(
+            0,
+            np.int64
+            if k in ("profile", "order")
+            else bool
+            if k in ("right", "straight")
+            else np.float64,
+        )
+        for k in FloorCandidates.__dataclass_fields__
+    }
 )

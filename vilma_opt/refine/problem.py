@@ -157,8 +157,9 @@ class Problem:
             out[b] = np.where(active, -np.sign(c) * np.sin(th_m[b]), 0.0) / self.obs_scale_m[b]
         return out
 
-    def normal_bands(self, theta: np.ndarray, W: sp.csr_matrix, data_weight: np.ndarray,
-                     jerk_weight: np.ndarray) -> np.ndarray:
+    def normal_bands(
+        self, theta: np.ndarray, W: sp.csr_matrix, data_weight: np.ndarray, jerk_weight: np.ndarray
+    ) -> np.ndarray:
         """The Gauss-Newton matrix with these robust weights, in upper banded storage."""
         dr = self.data_slope(theta, W)
         jerk_coef = (

@@ -114,8 +114,13 @@ class _StepQP:
         scale = 1.0 / max(float(np.mean(H.diagonal())), 1e-300)
         d1 = np.diff(theta) if self.constrained else np.zeros(0)
         out = self.solver(
-            h=ca.DM(self.h_sp, data * scale), g=g * scale, a=self.a_dm, lba=-d1,
-            uba=np.full(d1.size, np.inf), lbx=-radius, ubx=radius,
+            h=ca.DM(self.h_sp, data * scale),
+            g=g * scale,
+            a=self.a_dm,
+            lba=-d1,
+            uba=np.full(d1.size, np.inf),
+            lbx=-radius,
+            ubx=radius,
         )
         return np.asarray(out["x"]).ravel(), bool(self.solver.stats().get("success", False))
 
@@ -136,7 +141,9 @@ def _total(problem: Problem, theta: np.ndarray, W, D3) -> tuple[float, float, fl
     return d + j, d, j
 
 
-def solve_gauss_newton(problem: Problem, theta0: np.ndarray, options: SolverOptions = SolverOptions()) -> Solution:
+def solve_gauss_newton(
+    problem: Problem, theta0: np.ndarray, options: SolverOptions = SolverOptions()
+) -> Solution:
     """Robust Gauss-Newton / IRLS with one monotone-constrained sparse QP per iteration."""
     start = time.perf_counter()
     W, D3 = problem.interp_matrix(), problem.jerk_matrix()
@@ -184,7 +191,11 @@ def solve_gauss_newton(problem: Problem, theta0: np.ndarray, options: SolverOpti
                 status = "failed"
                 break
         trial, (t_cost, t_d, t_j), accepted = backtrack(
-            lambda x: _total(problem, x, W, D3), theta, step, cost, float(g @ step),
+            lambda x: _total(problem, x, W, D3),
+            theta,
+            step,
+            cost,
+            float(g @ step),
             monotone=None if problem.allow_backwards else theta.size,
         )
         if not accepted:
@@ -214,7 +225,9 @@ def solve_gauss_newton(problem: Problem, theta0: np.ndarray, options: SolverOpti
     )
 
 
-def solve_reference(problem: Problem, theta0: np.ndarray, *, tol: float = 1e-12, max_iter: int = 3000) -> Solution:
+def solve_reference(
+    problem: Problem, theta0: np.ndarray, *, tol: float = 1e-12, max_iter: int = 3000
+) -> Solution:
     """IPOPT on the exact problem (slow; for verification and small captures)."""
     import casadi as ca
 
@@ -222,17 +235,28 @@ def solve_reference(problem: Problem, theta0: np.ndarray, *, tol: float = 1e-12,
     W, D3 = problem.interp_matrix(), problem.jerk_matrix()
     n, m, k = problem.n, W.shape[0], D3.shape[0]
     th = ca.MX.sym("theta", n)
-    x_parts, x0_parts, lbx, ubx = [th], [np.asarray(theta0, float)], [-np.inf * np.ones(n)], [np.inf * np.ones(n)]
+    x_parts, x0_parts, lbx, ubx = (
+        [th],
+        [np.asarray(theta0, float)],
+        [-np.inf * np.ones(n)],
+        [np.inf * np.ones(n)],
+    )
     g_parts, lbg, ubg = [], [], []
 
     th_m = _ca_sparse(W) @ th
-    u = (problem.r0_m + problem.obs_a_m * ca.cos(th_m) - problem.obs_b_m * ca.sin(th_m)) / problem.obs_scale_m
+    u = (
+        problem.r0_m + problem.obs_a_m * ca.cos(th_m) - problem.obs_b_m * ca.sin(th_m)
+    ) / problem.obs_scale_m
     if problem.obs_blind is not None and problem.obs_blind.any():
         hinge = ca.fmax(ca.fabs(ca.cos(th_m)) - problem.obs_a_m, 0) / problem.obs_scale_m
         u = ca.if_else(ca.DM(problem.obs_blind.astype(float)), hinge, u)
-    f_data = _ca_loss(problem.data_loss, u, problem.data_delta, m, x_parts, x0_parts, lbx, ubx, g_parts, lbg, ubg)
+    f_data = _ca_loss(
+        problem.data_loss, u, problem.data_delta, m, x_parts, x0_parts, lbx, ubx, g_parts, lbg, ubg
+    )
     e = (_ca_sparse(D3) @ th) / problem.sigma_jerk
-    f_jerk = _ca_loss(problem.jerk_loss, e, problem.jerk_delta, k, x_parts, x0_parts, lbx, ubx, g_parts, lbg, ubg)
+    f_jerk = _ca_loss(
+        problem.jerk_loss, e, problem.jerk_delta, k, x_parts, x0_parts, lbx, ubx, g_parts, lbg, ubg
+    )
     if not problem.allow_backwards:
         g_parts.append(_ca_sparse(first_difference_matrix(n)) @ th)
         lbg.append(np.zeros(n - 1))
@@ -243,7 +267,9 @@ def solve_reference(problem: Problem, theta0: np.ndarray, *, tol: float = 1e-12,
         f_anchor = 0.5 * (_ca_sparse(problem.anchor_row()) @ th - value / sigma) ** 2
     if problem.rest_pairs is not None and problem.rest_pairs.size:
         k = problem.rest_pairs
-        f_anchor = f_anchor + 0.5 * ca.sumsqr((th[(k + 1).tolist()] - th[k.tolist()]) / problem.rest_sigma)
+        f_anchor = f_anchor + 0.5 * ca.sumsqr(
+            (th[(k + 1).tolist()] - th[k.tolist()]) / problem.rest_sigma
+        )
     x = ca.vertcat(*x_parts)
     g = ca.vertcat(*g_parts) if g_parts else ca.MX(0, 1)
     nlp = {"x": x, "f": f_data + f_jerk + f_anchor, "g": g}
@@ -264,8 +290,13 @@ def solve_reference(problem: Problem, theta0: np.ndarray, *, tol: float = 1e-12,
     solver = ca.nlpsol("refine_reference", "ipopt", nlp, opts)
     # Start the slacks where they are tight, so the start is feasible.
     x0 = np.concatenate(x0_parts)
-    res = solver(x0=x0, lbx=np.concatenate(lbx), ubx=np.concatenate(ubx),
-                 lbg=np.concatenate(lbg) if lbg else [], ubg=np.concatenate(ubg) if ubg else [])
+    res = solver(
+        x0=x0,
+        lbx=np.concatenate(lbx),
+        ubx=np.concatenate(ubx),
+        lbg=np.concatenate(lbg) if lbg else [],
+        ubg=np.concatenate(ubg) if ubg else [],
+    )
     theta = np.asarray(res["x"]).ravel()[:n]
     d, j = problem.cost_terms(theta, W, D3)
     stats = solver.stats()

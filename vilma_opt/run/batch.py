@@ -62,9 +62,20 @@ DEFAULT_NO_WORKERS_TIMEOUT_S = 120.0  # a cluster without any worker this long e
 
 # One row per capture, in this column order (CSV and Markdown).
 COLUMNS = (
-    "capture", "output", "status", "profiles", "duration_s", "turns", "solver_status",
-    "theta_sigma_median_mrad", "theta_sigma_p95_mrad", "points", "seconds", "peak_rss_mb",
-    "reruns", "message",
+    "capture",
+    "output",
+    "status",
+    "profiles",
+    "duration_s",
+    "turns",
+    "solver_status",
+    "theta_sigma_median_mrad",
+    "theta_sigma_p95_mrad",
+    "points",
+    "seconds",
+    "peak_rss_mb",
+    "reruns",
+    "message",
 )
 
 RowCallback = Callable[[dict[str, Any]], None]
@@ -119,7 +130,9 @@ def config_hash(config: VilmaConfig) -> str:
     return hashlib.sha256(config_to_toml(config).encode("utf-8")).hexdigest()
 
 
-def fingerprint(capture: Path, config: VilmaConfig, *, config_sha256: str | None = None) -> dict[str, Any]:
+def fingerprint(
+    capture: Path, config: VilmaConfig, *, config_sha256: str | None = None
+) -> dict[str, Any]:
     """What a finished run must match to be skipped (see the module docstring)."""
     capture = Path(capture)
     size, mtime_ns = -1, -1
@@ -257,7 +270,9 @@ def _peak_rss_mb() -> float:
     return round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, 1)  # KiB on Linux
 
 
-def run_capture(job: Job, *, progress: Callable[[str, float, float], None] | None = None) -> dict[str, Any]:
+def run_capture(
+    job: Job, *, progress: Callable[[str, float, float], None] | None = None
+) -> dict[str, Any]:
     """The Dask task: refine one capture into ``job.out_dir`` and mark it done; returns its row.
 
     A :class:`VilmaError` (a bad capture, no floor, ...) is the capture's result, an error row;
@@ -328,7 +343,12 @@ def run_jobs(
     token = uuid.uuid4().hex[:8]
     futures = {
         client.submit(
-            task, job, key=f"refine-{job.name}-{token}-{k}", pure=False, retries=retries, resources=resources
+            task,
+            job,
+            key=f"refine-{job.name}-{token}-{k}",
+            pure=False,
+            retries=retries,
+            resources=resources,
         ): k
         for k, job in enumerate(jobs)
     }
@@ -360,9 +380,17 @@ def run_jobs(
                 for fut, k in futures.items():
                     if rows[k] is None:
                         fut.cancel()
-                        finish(k, _row(jobs[k], STATUS_ERROR, message=(
-                            f"{jobs[k].capture}: not run: the Dask cluster has had no workers for "
-                            f"{no_workers_timeout_s:g} s")))
+                        finish(
+                            k,
+                            _row(
+                                jobs[k],
+                                STATUS_ERROR,
+                                message=(
+                                    f"{jobs[k].capture}: not run: the Dask cluster has had no workers for "
+                                    f"{no_workers_timeout_s:g} s"
+                                ),
+                            ),
+                        )
                 pending.clear()
                 break
         time.sleep(0.05)
@@ -374,12 +402,21 @@ def _collect(fut: Any, job: Job, killed: type) -> dict[str, Any]:
         return fut.result()
     except killed as exc:
         n = exc.allowed_failures + 1
-        return _row(job, STATUS_ERROR, message=(
-            f"{job.capture}: the worker process refining it died, {n} of {n} attempt(s) "
-            "(killed, or out of memory?); nothing was published"))
+        return _row(
+            job,
+            STATUS_ERROR,
+            message=(
+                f"{job.capture}: the worker process refining it died, {n} of {n} attempt(s) "
+                "(killed, or out of memory?); nothing was published"
+            ),
+        )
     except Exception as exc:  # noqa: BLE001 - one capture's crash is its row, not the batch's end
         text = " ".join(str(exc).split())
-        return _row(job, STATUS_ERROR, message=f"{job.capture}: internal error: {type(exc).__name__}: {text}")
+        return _row(
+            job,
+            STATUS_ERROR,
+            message=f"{job.capture}: internal error: {type(exc).__name__}: {text}",
+        )
 
 
 def run_batch(
@@ -405,7 +442,9 @@ def run_batch(
     has min(captures to run, cores) workers unless ``workers`` says otherwise).
     """
     if scheduler and workers:
-        raise BatchError("--workers sizes the local cluster; an existing scheduler (--scheduler) has its own workers")
+        raise BatchError(
+            "--workers sizes the local cluster; an existing scheduler (--scheduler) has its own workers"
+        )
     start = time.perf_counter()
     out = Path(out)
     captures = discover_captures(inputs, recursive=recursive, exclude=[out])

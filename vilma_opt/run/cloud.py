@@ -39,8 +39,11 @@ def stream_cloud(
     """
     fcfg = config.filter
     theta = placement.theta
-    sin = SinThetaStream(theta, score=fcfg.sin_score, accept_score=fcfg.sin_accept_score) if (
-        fcfg.enabled and fcfg.sin_theta) else None
+    sin = (
+        SinThetaStream(theta, score=fcfg.sin_score, accept_score=fcfg.sin_accept_score)
+        if (fcfg.enabled and fcfg.sin_theta)
+        else None
+    )
     outlier = outlier_stage(fcfg, work_dir)
     counts = {"reconstructed": 0, "after_sin_filter": 0}
     kept = 0
@@ -78,7 +81,9 @@ def scratch_dir(stage: StagedOutputDir) -> Path:
 
 
 @contextmanager
-def cloud_writers(stage: StagedOutputDir, theta: ThetaSeries, config: VilmaConfig) -> Iterator[list[CloudStreamWriter]]:
+def cloud_writers(
+    stage: StagedOutputDir, theta: ThetaSeries, config: VilmaConfig
+) -> Iterator[list[CloudStreamWriter]]:
     """One streaming writer per ``output.cloud_formats``, as ``cloud.<format>`` in ``stage``;
     every one aborted (its partial file removed) if the block fails."""
     origin = cloud_origin(theta, config.device)
@@ -86,8 +91,14 @@ def cloud_writers(stage: StagedOutputDir, theta: ThetaSeries, config: VilmaConfi
     try:
         for fmt in config.output.cloud_formats:
             name = f"cloud.{fmt.value}"
-            writers.append(CloudStreamWriter(stage.path(name), origin_xyz=origin, label=stage.final_path(name),
-                                             las_scale_m=config.output.las_scale_m))
+            writers.append(
+                CloudStreamWriter(
+                    stage.path(name),
+                    origin_xyz=origin,
+                    label=stage.final_path(name),
+                    las_scale_m=config.output.las_scale_m,
+                )
+            )
         yield writers
     except BaseException:
         for w in writers:
@@ -95,14 +106,23 @@ def cloud_writers(stage: StagedOutputDir, theta: ThetaSeries, config: VilmaConfi
         raise
 
 
-def write_cloud_stream(stage: StagedOutputDir, source: CaptureSource, placement: Placement, config: VilmaConfig,
-                       **options: Any) -> dict[str, Any]:
+def write_cloud_stream(
+    stage: StagedOutputDir,
+    source: CaptureSource,
+    placement: Placement,
+    config: VilmaConfig,
+    **options: Any,
+) -> dict[str, Any]:
     """:func:`stream_cloud` into ``cloud.<format>`` files of ``stage`` (:func:`cloud_writers`)."""
     with cloud_writers(stage, placement.theta, config) as writers:
-        return stream_cloud(source, placement, config, writers, work_dir=scratch_dir(stage), **options)
+        return stream_cloud(
+            source, placement, config, writers, work_dir=scratch_dir(stage), **options
+        )
 
 
 def cloud_origin(theta: ThetaSeries, device) -> np.ndarray:
     """A point of the cloud's region known before the cloud (the LAS offsets): the start pose."""
-    traj = trajectory_from_theta(ThetaSeries(t_s=theta.t_s[:1], theta_rad=theta.theta_rad[:1]), device)
+    traj = trajectory_from_theta(
+        ThetaSeries(t_s=theta.t_s[:1], theta_rad=theta.theta_rad[:1]), device
+    )
     return traj.positions_xyz[0] - device.max_range_m

@@ -42,7 +42,9 @@ def batch_client(
         try:
             client = Client(scheduler, timeout="10s", set_as_default=False)
         except (OSError, TimeoutError, ValueError) as exc:
-            raise BatchError(f"{scheduler}: cannot reach the Dask scheduler ({' '.join(str(exc).split())})") from None
+            raise BatchError(
+                f"{scheduler}: cannot reach the Dask scheduler ({' '.join(str(exc).split())})"
+            ) from None
         try:
             yield client
         finally:

@@ -21,9 +21,15 @@ class CloudComparisonRun:
     seconds: dict[str, float]  # read, compare, plots
 
 
-def compare_cloud_files(cloud_path: Path, reference_path: Path, out_dir: Path, config: VilmaConfig, *,
-                        initial_transform: Path | None = None, progress: ProgressFn | None = None
-                        ) -> CloudComparisonRun:
+def compare_cloud_files(
+    cloud_path: Path,
+    reference_path: Path,
+    out_dir: Path,
+    config: VilmaConfig,
+    *,
+    initial_transform: Path | None = None,
+    progress: ProgressFn | None = None,
+) -> CloudComparisonRun:
     """Registration, C2C and M3C2 distances, pillar distances and tilts, drift along the path
     (:func:`vilma_opt.compare.compare_clouds`); also T_reference_cloud.txt."""
     from .. import plots
@@ -37,29 +43,48 @@ def compare_cloud_files(cloud_path: Path, reference_path: Path, out_dir: Path, c
         reference = read_cloud(reference_path)
         initial = read_transform(initial_transform) if initial_transform else None
     with timer("compare"):
-        result = compare_clouds(cloud, reference, config.compare, initial_transform=initial, progress=progress)
+        result = compare_clouds(
+            cloud, reference, config.compare, initial_transform=initial, progress=progress
+        )
     with StagedOutputDir(out_dir) as stage:
         with timer("plots"):
             ref_xyz = result.reference_in_cloud_frame(reference)
             images = {
-                "overlay": plots.plot_overlay(stage.path("overlay_top.png"), cloud.points_xyz, ref_xyz, result).name,
+                "overlay": plots.plot_overlay(
+                    stage.path("overlay_top.png"), cloud.points_xyz, ref_xyz, result
+                ).name,
                 "drift": plots.plot_drift(stage.path("drift.png"), result).name,
-                "histogram": plots.plot_distance_histogram(stage.path("distance_histogram.png"), result).name,
-                "distance_top": plots.plot_distance_top(stage.path("distance_top.png"), cloud.points_xyz,
-                                                        result).name,
+                "histogram": plots.plot_distance_histogram(
+                    stage.path("distance_histogram.png"), result
+                ).name,
+                "distance_top": plots.plot_distance_top(
+                    stage.path("distance_top.png"), cloud.points_xyz, result
+                ).name,
                 "pillars": plots.plot_pillars(stage.path("pillars.png"), result).name,
             }
-        metrics = to_jsonable(result) | {"cloud": str(cloud_path), "reference": str(reference_path),
-                                         "seconds": timer.seconds}
+        metrics = to_jsonable(result) | {
+            "cloud": str(cloud_path),
+            "reference": str(reference_path),
+            "seconds": timer.seconds,
+        }
         write_json(stage.path("metrics.json"), metrics, allow_nan=False, final_newline=False)
-        _write_report(stage, cloud_report(result, cloud_name=cloud_path.name, reference_name=reference_path.name,
-                                          images=images))
+        _write_report(
+            stage,
+            cloud_report(
+                result,
+                cloud_name=cloud_path.name,
+                reference_name=reference_path.name,
+                images=images,
+            ),
+        )
         _write_transform(stage.path("T_reference_cloud.txt"), result.registration.T_reference_cloud)
         write_resolved_config(stage.path("config.toml"), config)
     return CloudComparisonRun(result, timer.seconds)
 
 
-def compare_theta_files(paths: tuple[Path, Path], truth_path: Path | None, out_dir: Path, config: VilmaConfig):
+def compare_theta_files(
+    paths: tuple[Path, Path], truth_path: Path | None, out_dir: Path, config: VilmaConfig
+):
     """Two theta series (e.g. the paper's and the refined), against a truth when given; returns
     the :class:`~vilma_opt.compare.trajectory.ThetaComparison`."""
     from .. import plots
@@ -69,18 +94,29 @@ def compare_theta_files(paths: tuple[Path, Path], truth_path: Path | None, out_d
 
     series = {name: read_theta(p) for name, p in series_names(paths).items()}
     truth = read_theta(truth_path) if truth_path else None
-    result = compare_theta(series, truth, rolling_radius_m=config.device.rolling_radius_m,
-                           delta_m=config.compare.trajectory_delta_m)
+    result = compare_theta(
+        series,
+        truth,
+        rolling_radius_m=config.device.rolling_radius_m,
+        delta_m=config.compare.trajectory_delta_m,
+    )
     _publish_series(
-        out_dir, config, paths, truth_path, to_jsonable(result),
-        lambda stage: {"theta": plots.plot_theta(stage.path("theta.png"), series, result, truth).name},
+        out_dir,
+        config,
+        paths,
+        truth_path,
+        to_jsonable(result),
+        lambda stage: {
+            "theta": plots.plot_theta(stage.path("theta.png"), series, result, truth).name
+        },
         lambda images: theta_report(result, images=images),
     )
     return result
 
 
-def compare_trajectory_files(paths: tuple[Path, Path], truth_path: Path | None, out_dir: Path,
-                             config: VilmaConfig):
+def compare_trajectory_files(
+    paths: tuple[Path, Path], truth_path: Path | None, out_dir: Path, config: VilmaConfig
+):
     """Two TUM trajectories, against a truth when given; returns the
     :class:`~vilma_opt.compare.trajectory.TrajectoryComparison`."""
     from .. import plots
@@ -92,9 +128,16 @@ def compare_trajectory_files(paths: tuple[Path, Path], truth_path: Path | None, 
     truth = read_trajectory(truth_path) if truth_path else None
     result = compare_trajectories(trajs, truth, delta_m=config.compare.trajectory_delta_m)
     _publish_series(
-        out_dir, config, paths, truth_path, to_jsonable(result),
-        lambda stage: {"trajectory": plots.plot_trajectories(stage.path("trajectory.png"), trajs, result,
-                                                             truth).name},
+        out_dir,
+        config,
+        paths,
+        truth_path,
+        to_jsonable(result),
+        lambda stage: {
+            "trajectory": plots.plot_trajectories(
+                stage.path("trajectory.png"), trajs, result, truth
+            ).name
+        },
         lambda images: trajectory_report(result, images=images),
     )
     return result
@@ -110,13 +153,22 @@ def series_names(paths) -> dict:
     return {"A": a, "B": b}
 
 
-def _publish_series(out: Path, config: VilmaConfig, paths, truth_path: Path | None, metrics: dict,
-                    plot: Callable[[StagedOutputDir], dict], report: Callable[[dict], Any]) -> None:
+def _publish_series(
+    out: Path,
+    config: VilmaConfig,
+    paths,
+    truth_path: Path | None,
+    metrics: dict,
+    plot: Callable[[StagedOutputDir], dict],
+    report: Callable[[dict], Any],
+) -> None:
     """metrics.json, the plot, the report and config.toml of a theta or trajectory comparison."""
     with StagedOutputDir(out) as stage:
         images = plot(stage)
         files = {"files": [str(p) for p in paths], "truth": str(truth_path) if truth_path else None}
-        write_json(stage.path("metrics.json"), metrics | files, allow_nan=False, final_newline=False)
+        write_json(
+            stage.path("metrics.json"), metrics | files, allow_nan=False, final_newline=False
+        )
         _write_report(stage, report(images))
         write_resolved_config(stage.path("config.toml"), config)
 
@@ -130,4 +182,6 @@ def _write_report(stage: StagedOutputDir, report) -> None:
 def _write_transform(path: Path, T) -> None:
     rows = "\n".join(" ".join(f"{v:.12f}" for v in row) for row in T)
     with atomic_path(path) as tmp:
-        tmp.write_text(f"# T_reference_cloud (4x4): p_reference = T @ [p_cloud, 1]\n{rows}\n", encoding="utf-8")
+        tmp.write_text(
+            f"# T_reference_cloud (4x4): p_reference = T @ [p_cloud, 1]\n{rows}\n", encoding="utf-8"
+        )

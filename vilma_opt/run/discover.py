@@ -11,7 +11,9 @@ from ..errors import InputFileError
 from ..io import CAPTURE_SUFFIXES, is_capture_file, is_rosbag2_dir
 
 LIST_SUFFIXES = {".txt", ".lst", ".list"}  # a capture list: one path a line
-SUMMARY_CSV = "batch_summary.csv"  # the batch's own files in OUT: no capture's folder takes their names
+SUMMARY_CSV = (
+    "batch_summary.csv"  # the batch's own files in OUT: no capture's folder takes their names
+)
 SUMMARY_MD = "batch_summary.md"
 
 
@@ -106,6 +108,7 @@ def output_names(captures: Sequence[Path]) -> list[str]:
     The names depend only on the colliding captures, so adding an unrelated capture to a
     campaign does not rename the others' folders.
     """
+
     def stem(p: Path) -> str:
         return p.name if p.is_dir() or not p.suffix else p.stem
 

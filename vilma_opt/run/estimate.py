@@ -20,8 +20,13 @@ class EstimateRun:
     diagnostics: dict[str, Any]  # estimate.json
 
 
-def estimate_file(capture: str | Path, out_dir: str | Path, config: VilmaConfig, *,
-                  progress: ProgressFn | None = None) -> EstimateRun:
+def estimate_file(
+    capture: str | Path,
+    out_dir: str | Path,
+    config: VilmaConfig,
+    *,
+    progress: ProgressFn | None = None,
+) -> EstimateRun:
     """The paper's estimate (Sec. 3.2) of ``capture``: theta.csv, estimate.json (what was
     patched, where the floor was not seen) and config.toml in ``out_dir``, published together."""
     timer = StageTimer()

@@ -31,13 +31,29 @@ def warm_up() -> None:
     n, b = 3, 16
     angle = np.linspace(-2.5, 2.5, b)
     chunk = Capture(
-        profile_t_s=np.arange(n) / 95.0, angle_rad=np.broadcast_to(angle, (n, b)), range_m=np.ones((n, b)),
-        intensity=np.zeros((n, b), np.float32), valid=np.ones((n, b), bool),
+        profile_t_s=np.arange(n) / 95.0,
+        angle_rad=np.broadcast_to(angle, (n, b)),
+        range_m=np.ones((n, b)),
+        intensity=np.zeros((n, b), np.float32),
+        valid=np.ones((n, b), bool),
         point_dt_s=np.zeros((n, b), np.float32),
     )
     scanner = StartScanner(b, device, StartConfig())
     scanner.add(chunk)
     t = np.array([0.0, 0.01])
-    obs = BranchObservations(t, np.array([[1.0], [0.5]]), np.full((2, 1), 0.1), np.zeros((2, 1)),
-                             np.array([0, 1], np.int8))
-    solve_branch(obs, 0.0, 0.05, 95.0, rest=np.array([True]), moving=np.array([False]), rest_t_s=np.array([0.005]))
+    obs = BranchObservations(
+        t,
+        np.array([[1.0], [0.5]]),
+        np.full((2, 1), 0.1),
+        np.zeros((2, 1)),
+        np.array([0, 1], np.int8),
+    )
+    solve_branch(
+        obs,
+        0.0,
+        0.05,
+        95.0,
+        rest=np.array([True]),
+        moving=np.array([False]),
+        rest_t_s=np.array([0.005]),
+    )

@@ -39,7 +39,9 @@ def reconstruct_file(
     slope-heading model, per point. Writes cloud.<format> for every output.cloud_formats,
     trajectory.tum (the sensor poses at theta's instants), reconstruct.json and config.toml."""
     if mode is not None:
-        config = config.model_copy(update={"reconstruct": config.reconstruct.model_copy(update={"mode": mode})})
+        config = config.model_copy(
+            update={"reconstruct": config.reconstruct.model_copy(update={"mode": mode})}
+        )
     timer = StageTimer()
     with timer("read"):
         src = open_source(capture, config)  # native .npz: read chunk by chunk below
@@ -56,19 +58,36 @@ def reconstruct_file(
         from ..slope import read_states_csv
 
         if mode is not None and mode is not ReconstructMode.PER_POINT:
-            raise ConfigError("--states places every point at its own time: use --mode per-point (or leave it out)")
+            raise ConfigError(
+                "--states places every point at its own time: use --mode per-point (or leave it out)"
+            )
         placement = read_states_csv(states_path, series, config.device)
-        config = config.model_copy(update={"reconstruct": config.reconstruct.model_copy(
-            update={"mode": ReconstructMode.PER_POINT})})
+        config = config.model_copy(
+            update={
+                "reconstruct": config.reconstruct.model_copy(
+                    update={"mode": ReconstructMode.PER_POINT}
+                )
+            }
+        )
     names = [f"cloud.{fmt.value}" for fmt in config.output.cloud_formats]
     with StagedOutputDir(out_dir) as stage:
         with timer("reconstruct"):
-            counts = write_cloud_stream(stage, src, placement, config, chunk_profiles=config.reconstruct.chunk_profiles,
-                                        progress=progress)
+            counts = write_cloud_stream(
+                stage,
+                src,
+                placement,
+                config,
+                chunk_profiles=config.reconstruct.chunk_profiles,
+                progress=progress,
+            )
         n_all, kept = counts["reconstructed"], counts["points"] or 0
-        report: dict = {"capture": str(capture), "theta": str(theta_path), "points": n_all,
-                        "model": "slope-heading" if states_path is not None else "theta",
-                        **({"states": str(states_path)} if states_path is not None else {})}
+        report: dict = {
+            "capture": str(capture),
+            "theta": str(theta_path),
+            "points": n_all,
+            "model": "slope-heading" if states_path is not None else "theta",
+            **({"states": str(states_path)} if states_path is not None else {}),
+        }
         if config.filter.enabled:
             report |= {
                 "sin_theta_kept": counts["after_sin_filter"],

@@ -77,8 +77,12 @@ def run_refine(
         return (lambda done, total: progress(name, done, total)) if progress else None
 
     t0 = time.perf_counter()
-    cloud = place(usable_beams(capture, config.device), run.placement, chunk_profiles=cloud_pass.CHUNK_PROFILES,
-                  progress=stage("reconstruct"))
+    cloud = place(
+        usable_beams(capture, config.device),
+        run.placement,
+        chunk_profiles=cloud_pass.CHUNK_PROFILES,
+        progress=stage("reconstruct"),
+    )
     seconds["reconstruct"] = time.perf_counter() - t0
     filtered = None
     if config.filter.enabled:
@@ -86,7 +90,16 @@ def run_refine(
         filtered = filter_cloud(cloud, run.theta, config.filter, progress=stage("filter"))
         cloud = filtered.cloud
         seconds["filter"] = time.perf_counter() - t0
-    return RefineRun(capture, run.estimate, run.refined, cloud, filtered, run.placement, seconds, run.start_upright)
+    return RefineRun(
+        capture,
+        run.estimate,
+        run.refined,
+        cloud,
+        filtered,
+        run.placement,
+        seconds,
+        run.start_upright,
+    )
 
 
 def refine_to_folder(
@@ -120,10 +133,21 @@ def refine_to_folder(
         write(stage.path(name))
     sigma = run.theta.sigma_rad
     if sigma is not None:
-        np.savetxt(stage.path("theta_sigma.csv"), np.column_stack([run.theta.t_s, sigma]),
-                   fmt=("%.9f", "%.9f"), delimiter=",", header="t,sigma", comments="")
-    cloud = write_cloud_stream(stage, source, run.placement, config,
-                               progress=(lambda d, t: progress("cloud", d, t)) if progress else None)
+        np.savetxt(
+            stage.path("theta_sigma.csv"),
+            np.column_stack([run.theta.t_s, sigma]),
+            fmt=("%.9f", "%.9f"),
+            delimiter=",",
+            header="t,sigma",
+            comments="",
+        )
+    cloud = write_cloud_stream(
+        stage,
+        source,
+        run.placement,
+        config,
+        progress=(lambda d, t: progress("cloud", d, t)) if progress else None,
+    )
     seconds["cloud"] = time.perf_counter() - t0
     report = _report(run, config, cloud, seconds)
     write_json(stage.path("report.json"), report, default=_json_default)
@@ -153,7 +177,13 @@ def refine_file(
         t0 = time.perf_counter()
         source = open_source(capture_path, config)
         _, report = refine_to_folder(
-            source, stage, config, initial=initial, progress=progress, read_s=time.perf_counter() - t0, plots=plots,
+            source,
+            stage,
+            config,
+            initial=initial,
+            progress=progress,
+            read_s=time.perf_counter() - t0,
+            plots=plots,
         )
     return report
 
@@ -161,11 +191,15 @@ def refine_file(
 def _plots(stage: StagedOutputDir, run: ThetaRun, report: dict[str, Any]) -> None:
     from ..plots import plot_placement, plot_refine
 
-    plot_refine(stage.path("refine.png"), run.theta, run.estimate.theta if run.estimate else None, report)
+    plot_refine(
+        stage.path("refine.png"), run.theta, run.estimate.theta if run.estimate else None, report
+    )
     plot_placement(stage, run.placement)
 
 
-def _report(run: ThetaRun, config: VilmaConfig, cloud: dict[str, Any], seconds: dict[str, float]) -> dict[str, Any]:
+def _report(
+    run: ThetaRun, config: VilmaConfig, cloud: dict[str, Any], seconds: dict[str, float]
+) -> dict[str, Any]:
     scan = run.scan
     no_returns = scan.valid_per_profile == 0
     return {
@@ -178,9 +212,13 @@ def _report(run: ThetaRun, config: VilmaConfig, cloud: dict[str, Any], seconds: 
             "valid_points": scan.n_valid,
             "profiles_without_returns": int(no_returns.sum()),
         },
-        "initial_estimate": run.estimate.diagnostics() if run.estimate is not None else {"error": run.estimate_error},
+        "initial_estimate": run.estimate.diagnostics()
+        if run.estimate is not None
+        else {"error": run.estimate_error},
         "start": {
-            "phase": "upright: theta(0) = 0 held" if run.start_upright else "detected from the floor lines",
+            "phase": "upright: theta(0) = 0 held"
+            if run.start_upright
+            else "detected from the floor lines",
             **(run.start.report() if run.start is not None else {}),
             "recovery": run.recovery,
             "ambiguous": [a.report() for a in run.ambiguous],
@@ -190,10 +228,15 @@ def _report(run: ThetaRun, config: VilmaConfig, cloud: dict[str, Any], seconds: 
         "cloud": {
             **cloud,
             "filtered": bool(config.filter.enabled),
-            "kept_fraction": (cloud["points"] / cloud["reconstructed"]) if cloud.get("reconstructed") else 0.0,
+            "kept_fraction": (cloud["points"] / cloud["reconstructed"])
+            if cloud.get("reconstructed")
+            else 0.0,
             "formats": [f.value for f in config.output.cloud_formats],
         },
-        "floor_candidates": {"count": scan.candidates.n_candidates, "spilled": scan.candidates.spill_dir is not None},
+        "floor_candidates": {
+            "count": scan.candidates.n_candidates,
+            "spilled": scan.candidates.spill_dir is not None,
+        },
         "seconds": seconds,
         "distance_rolled_m": float(
             config.device.rolling_radius_m * (run.theta.theta_rad[-1] - run.theta.theta_rad[0])

@@ -76,8 +76,9 @@ def scan_capture(
     for a, chunk in iter_chunks(source, chunk_profiles, device=config.device):
         b = a + chunk.n_profiles
         d_up[a:b], d_down[a:b] = channel_distances(chunk, config.device, percentile=percentile)
-        robust[a:b] = np.column_stack(channel_distances(
-            chunk, config.device, percentile=config.estimate.channel_percentile))
+        robust[a:b] = np.column_stack(
+            channel_distances(chunk, config.device, percentile=config.estimate.channel_percentile)
+        )
         start.add(chunk)
         zenith[a:b] = chunk.zenith_t_s()
         valid[a:b] = chunk.valid.sum(axis=1)
@@ -87,7 +88,16 @@ def scan_capture(
             progress(b, n)
     t = source.profile_t_s
     return CaptureScan(
-        source=source.source, n_profiles=n, n_beams=source.n_beams, d_up_m=d_up, d_down_m=d_down,
-        zenith_t_s=zenith, valid_per_profile=valid, duration_s=float(t[-1] - t[0] + last_dt),
-        candidates=store, head=head, start_data=start.finish(), d_robust_m=robust,
+        source=source.source,
+        n_profiles=n,
+        n_beams=source.n_beams,
+        d_up_m=d_up,
+        d_down_m=d_down,
+        zenith_t_s=zenith,
+        valid_per_profile=valid,
+        duration_s=float(t[-1] - t[0] + last_dt),
+        candidates=store,
+        head=head,
+        start_data=start.finish(),
+        d_robust_m=robust,
     )

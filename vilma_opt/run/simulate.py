@@ -29,9 +29,14 @@ class SimulationRun:
     files: list[str]
 
 
-def simulate_folder(out_dir: str | Path, config: VilmaConfig, *, capture_formats: Sequence[str] = CAPTURE_FORMATS,
-                    cloud_formats: Sequence[CloudFormat] | None = None,
-                    progress: ProgressFn | None = None) -> SimulationRun:
+def simulate_folder(
+    out_dir: str | Path,
+    config: VilmaConfig,
+    *,
+    capture_formats: Sequence[str] = CAPTURE_FORMATS,
+    cloud_formats: Sequence[CloudFormat] | None = None,
+    progress: ProgressFn | None = None,
+) -> SimulationRun:
     """Simulate ``config.simulate`` and write capture.npz / capture.e57, truth_theta.csv (world
     theta at each profile's zenith instant), truth_theta_floor.csv (floor-relative theta),
     truth_theta_full.csv and truth_trajectory.tum (full rate), truth_cloud.*, tls_reference.*
@@ -54,13 +59,18 @@ class DemoRun:
     report: dict[str, Any]  # refine's report.json
 
 
-def demo(out_dir: str | Path, config: VilmaConfig, *, progress: StageProgress | None = None) -> DemoRun:
+def demo(
+    out_dir: str | Path, config: VilmaConfig, *, progress: StageProgress | None = None
+) -> DemoRun:
     """Simulate ``config.simulate`` (DIR/capture.npz with its truth) and refine it (DIR/refine/)."""
     from ..simulate import simulate
 
     out = Path(out_dir)
-    sim = simulate(config.simulate, config.device, progress=(lambda d, t: progress("simulate", d, t))
-                   if progress else None)
+    sim = simulate(
+        config.simulate,
+        config.device,
+        progress=(lambda d, t: progress("simulate", d, t)) if progress else None,
+    )
     with StagedOutputDir(out) as stage:
         write_capture(stage.path("capture.npz"), sim.capture)
         write_theta(stage.path("truth_theta_floor.csv"), sim.theta_floor_truth)

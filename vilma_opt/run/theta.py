@@ -46,11 +46,15 @@ class ThetaRun:
     """theta of one capture: the paper's estimate, the start and the refinement (no cloud yet)."""
 
     scan: CaptureScan
-    estimate: ThetaEstimate | None  # the paper's (None: it failed on this capture; see estimate_error)
+    estimate: (
+        ThetaEstimate | None
+    )  # the paper's (None: it failed on this capture; see estimate_error)
     refined: RefineResult
     start_upright: bool  # theta(0) = 0 was held (the paper's assumption, checked)
     seconds: dict[str, float]
-    placement: Placement  # how the beams become points: Eq. 8 under theta, or the slope-heading model
+    placement: (
+        Placement  # how the beams become points: Eq. 8 under theta, or the slope-heading model
+    )
     start: Start | None = None
     estimate_error: str | None = None
     recovery: list[dict[str, Any]] = field(default_factory=list)
@@ -91,7 +95,12 @@ def refine_source(
     estimate, estimate_error = None, None
     try:
         estimate = estimate_from_channels(
-            scan.d_up_m, scan.d_down_m, scan.zenith_t_s, config.device, config.estimate, source=scan.source
+            scan.d_up_m,
+            scan.d_down_m,
+            scan.zenith_t_s,
+            config.device,
+            config.estimate,
+            source=scan.source,
         )
     except InputFileError as exc:
         if config.start.method is StartMethod.PAPER:
@@ -101,19 +110,36 @@ def refine_source(
     t0 = time.perf_counter()
     try:
         start = choose_start(
-            scan.start_data, scan.zenith_t_s, source.profile_t_s, config.device, config.start,
-            candidates=paper_candidates(scan.d_up_m, scan.d_down_m, scan.d_robust_m, scan.zenith_t_s, config.device,
-                                        config.estimate, estimate, source=scan.source),
+            scan.start_data,
+            scan.zenith_t_s,
+            source.profile_t_s,
+            config.device,
+            config.start,
+            candidates=paper_candidates(
+                scan.d_up_m,
+                scan.d_down_m,
+                scan.d_robust_m,
+                scan.zenith_t_s,
+                config.device,
+                config.estimate,
+                estimate,
+                source=scan.source,
+            ),
             initial_zero=config.estimate.initial_phase is InitialPhase.ZERO,
-            given=None if initial is None else ThetaSeries(
-                t_s=scan.zenith_t_s, theta_rad=initial.interpolate(scan.zenith_t_s)),
+            given=None
+            if initial is None
+            else ThetaSeries(t_s=scan.zenith_t_s, theta_rad=initial.interpolate(scan.zenith_t_s)),
         )
     except NoStart as exc:
-        raise InputFileError(scan.source, f"{exc} ({estimate_error})" if estimate_error else str(exc)) from None
+        raise InputFileError(
+            scan.source, f"{exc} ({estimate_error})" if estimate_error else str(exc)
+        ) from None
     seconds["start"] = time.perf_counter() - t0
     rests = Rests(start.rest_pairs, config.start.rest_sigma_rad) if config.start.rests else None
     t0 = time.perf_counter()
-    refined, recovery, ambiguous = _refine_with_recovery(scan, start, rests, config, source, stage("refine"))
+    refined, recovery, ambiguous = _refine_with_recovery(
+        scan, start, rests, config, source, stage("refine")
+    )
     seconds["refine"] = time.perf_counter() - t0
     if config.input.rolling_direction is RollingDirection.BACKWARD:
         # The data of a backward roll equal a forward roll's through the mirror image of the
@@ -121,33 +147,54 @@ def refine_source(
         refined = replace(refined, theta=_reversed(refined.theta))
         if estimate is not None:
             estimate = replace(estimate, theta=_reversed(estimate.theta))
-    run = ThetaRun(scan, estimate, refined, start.upright, seconds,
-                   Eq8Placement(refined.theta, config.device, ReconstructMode.PER_POINT), start=start,
-                   estimate_error=estimate_error, recovery=recovery, ambiguous=ambiguous)
+    run = ThetaRun(
+        scan,
+        estimate,
+        refined,
+        start.upright,
+        seconds,
+        Eq8Placement(refined.theta, config.device, ReconstructMode.PER_POINT),
+        start=start,
+        estimate_error=estimate_error,
+        recovery=recovery,
+        ambiguous=ambiguous,
+    )
     if config.refine.model is RefineModel.SLOPE_HEADING:
         run = _refine_slope_heading(source, run, config, progress)
     return run
 
 
-def _refine_with_recovery(scan: CaptureScan, start: Start, rests, config: VilmaConfig, source: CaptureSource,
-                          progress) -> tuple[RefineResult, list[dict[str, Any]], list]:
+def _refine_with_recovery(
+    scan: CaptureScan, start: Start, rests, config: VilmaConfig, source: CaptureSource, progress
+) -> tuple[RefineResult, list[dict[str, Any]], list]:
     """Refine from the start, checked against it and restarted where it lost its way
     (:mod:`vilma_opt.start.recover`); a wheel rolling backwards is an error only where the
     start's monotone motion cannot explain the floor lines either."""
     blind_rests = start.blind_rests(config.device)
     blind = start.blind()
-    local_config = config.refine.model_copy(update={"min_turns": 0.0})  # a window may turn less than once
+    local_config = config.refine.model_copy(
+        update={"min_turns": 0.0}
+    )  # a window may turn less than once
 
     def solve(guess: ThetaSeries, window: tuple[int, int] | None = None) -> RefineResult:
         """Refine from ``guess``; with ``window`` = (lo, hi), profiles [lo, hi) alone (a local
         comparison: the ends are free)."""
         if window is None:
             return refine_from_candidates(
-                scan.candidates, guess, config.device, config.refine, source=scan.source,
-                start_t_s=float(source.profile_t_s[0]), start_upright=start.upright, progress=progress, rests=rests,
-                check_backwards=False, blind=blind,
+                scan.candidates,
+                guess,
+                config.device,
+                config.refine,
+                source=scan.source,
+                start_t_s=float(source.profile_t_s[0]),
+                start_upright=start.upright,
+                progress=progress,
+                rests=rests,
+                check_backwards=False,
+                blind=blind,
                 supplement=lambda g, have: FloorObservations.concatenate(
-                    [start.floor_observations(g, have, config.device), blind_rests]),
+                    [start.floor_observations(g, have, config.device), blind_rests]
+                ),
             )
         lo, hi = window
         t = guess.t_s
@@ -157,38 +204,60 @@ def _refine_with_recovery(scan: CaptureScan, start: Start, rests, config: VilmaC
             return obs.select((obs.t_s >= t_lo) & (obs.t_s <= t_hi))
 
         return refine_from_candidates(
-            scan.candidates.window(lo, hi), ThetaSeries(t_s=t[lo:hi], theta_rad=guess.theta_rad[lo:hi]),
-            config.device, local_config, source=scan.source,
-            start_t_s=float(source.profile_t_s[0]) if lo == 0 else None, start_upright=start.upright and lo == 0,
-            rests=None if rests is None else rests.window(lo, hi), check_backwards=False,
+            scan.candidates.window(lo, hi),
+            ThetaSeries(t_s=t[lo:hi], theta_rad=guess.theta_rad[lo:hi]),
+            config.device,
+            local_config,
+            source=scan.source,
+            start_t_s=float(source.profile_t_s[0]) if lo == 0 else None,
+            start_upright=start.upright and lo == 0,
+            rests=None if rests is None else rests.window(lo, hi),
+            check_backwards=False,
             blind=None if blind is None else blind.window(t_lo, t_hi),
-            supplement=lambda g, have: local(FloorObservations.concatenate(
-                [start.floor_observations(g, have, config.device), blind_rests])),
+            supplement=lambda g, have: local(
+                FloorObservations.concatenate(
+                    [start.floor_observations(g, have, config.device), blind_rests]
+                )
+            ),
         )
 
     refined, history, ambiguous = refine_with_recovery(
-        solve, start, passes=config.start.recovery_passes, jerk_scale=config.refine.jerk_scale_rad_s3,
-        jerk_delta=config.refine.jerk_huber_delta)
+        solve,
+        start,
+        passes=config.start.recovery_passes,
+        jerk_scale=config.refine.jerk_scale_rad_s3,
+        jerk_delta=config.refine.jerk_huber_delta,
+    )
     for interval in refined.backwards_s:
         if start.branch is None or start.explains(*interval) is False:
             raise backwards_error(scan.source, interval)
-    ambiguous = (upright_start_ambiguity(refined.theta, start) + ambiguous
-                 + blind_rest_ambiguities(refined.theta, start))
+    ambiguous = (
+        upright_start_ambiguity(refined.theta, start)
+        + ambiguous
+        + blind_rest_ambiguities(refined.theta, start)
+    )
     return replace(refined, theta=widen_sigma(refined.theta, ambiguous)), history, ambiguous
 
 
-def _refine_slope_heading(source: CaptureSource, run: ThetaRun, config: VilmaConfig,
-                          progress: StageProgress | None) -> ThetaRun:
+def _refine_slope_heading(
+    source: CaptureSource, run: ThetaRun, config: VilmaConfig, progress: StageProgress | None
+) -> ThetaRun:
     """``refine.model = "slope-heading"``: pitch, roll, heading, drift and elevation solved jointly
     with theta (:mod:`vilma_opt.slope`), from one more pass over the beams."""
     from ..slope import refine_slope_heading
 
     if config.input.rolling_direction is RollingDirection.BACKWARD:
-        raise ConfigError("refine.model = 'slope-heading' supports forward rolling only "
-                          "(input.rolling_direction = 'forward')")
+        raise ConfigError(
+            "refine.model = 'slope-heading' supports forward rolling only "
+            "(input.rolling_direction = 'forward')"
+        )
     t0 = time.perf_counter()
     slope = refine_slope_heading(
-        source, run.refined.theta, config.device, config.slope, refine_config=config.refine,
+        source,
+        run.refined.theta,
+        config.device,
+        config.slope,
+        refine_config=config.refine,
         start_upright=run.start_upright,
         progress=(lambda done, total: progress("slope", done, total)) if progress else None,
     )
@@ -200,13 +269,20 @@ def _refine_slope_heading(source: CaptureSource, run: ThetaRun, config: VilmaCon
         lost = sum(b - a for a, b in lost_stretches(slope.theta, run.start))
         lost_1dof = sum(b - a for a, b in lost_stretches(run.refined.theta, run.start))
         if lost - lost_1dof > _SLOPE_LOST_S:
-            return replace(run, seconds=seconds, model_note=(
-                f"its theta lost the floor lines over {lost:.2f} s (the 1-DoF theta over {lost_1dof:.2f} s); "
-                "the 1-DoF result is written instead"))
+            return replace(
+                run,
+                seconds=seconds,
+                model_note=(
+                    f"its theta lost the floor lines over {lost:.2f} s (the 1-DoF theta over {lost_1dof:.2f} s); "
+                    "the 1-DoF result is written instead"
+                ),
+            )
     return replace(run, placement=slope, seconds=seconds)
 
 
-_SLOPE_LOST_S = 0.3  # more floor lines lost than the 1-DoF theta loses: the slope-heading result is not used
+_SLOPE_LOST_S = (
+    0.3  # more floor lines lost than the 1-DoF theta loses: the slope-heading result is not used
+)
 
 
 def _reversed(theta: ThetaSeries) -> ThetaSeries:

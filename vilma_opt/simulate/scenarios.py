@@ -315,8 +315,7 @@ def _add_brakes(
     """One or two brakes while the wheel rolls; each is kept only if the motion stays valid."""
     n = 1 + int(rng.random() < 0.5)
     drawn = [
-        (rng.random() < 0.5, round(float(rng.uniform(0.5, 3.0)), 3), rng.random())
-        for _ in range(n)
+        (rng.random() < 0.5, round(float(rng.uniform(0.5, 3.0)), 3), rng.random()) for _ in range(n)
     ]
     duration = p["duration_s"]
     push_t, push_s = p["push_times_s"], p["push_duration_s"]

@@ -249,18 +249,36 @@ def _scaled_returns(
     spurious[rows, cols] = True
 
 
-def _short_returns(r, ok, spurious, device: DeviceConfig, cfg: SimSensorConfig, rng: np.random.Generator) -> None:
+def _short_returns(
+    r, ok, spurious, device: DeviceConfig, cfg: SimSensorConfig, rng: np.random.Generator
+) -> None:
     """Some valid returns come back at a fraction of their range (dust, mixed pixels, the rim)."""
-    _scaled_returns(r, ok, spurious, cfg.short_return_probability,
-                    lambda n: rng.uniform(cfg.short_return_min_fraction, 1.0, n),
-                    lambda v: v >= device.min_range_m, rng, skip_spurious=False)
+    _scaled_returns(
+        r,
+        ok,
+        spurious,
+        cfg.short_return_probability,
+        lambda n: rng.uniform(cfg.short_return_min_fraction, 1.0, n),
+        lambda v: v >= device.min_range_m,
+        rng,
+        skip_spurious=False,
+    )
 
 
-def _long_returns(r, ok, spurious, device: DeviceConfig, cfg: SimSensorConfig, rng: np.random.Generator) -> None:
+def _long_returns(
+    r, ok, spurious, device: DeviceConfig, cfg: SimSensorConfig, rng: np.random.Generator
+) -> None:
     """Some valid returns come back longer (multipath), by a factor in (1, long_return_max_factor]."""
-    _scaled_returns(r, ok, spurious, cfg.long_return_probability,
-                    lambda n: 1.0 + (cfg.long_return_max_factor - 1.0) * (1.0 - rng.random(n)),
-                    lambda v: v <= device.max_range_m, rng, skip_spurious=True)
+    _scaled_returns(
+        r,
+        ok,
+        spurious,
+        cfg.long_return_probability,
+        lambda n: 1.0 + (cfg.long_return_max_factor - 1.0) * (1.0 - rng.random(n)),
+        lambda v: v <= device.max_range_m,
+        rng,
+        skip_spurious=True,
+    )
 
 
 def _rim_returns(

@@ -40,8 +40,10 @@ def _level_coordinates(
     s = model.r0_m * th
     st = model.states.at(s)
     tw = th + st[:, PITCH]
-    return (st[:, LATERAL] + obs.xbar_m - origin[0],
-            model.states.along_m(s) + obs.a_m * np.sin(tw) + obs.b_m * np.cos(tw) - origin[1])
+    return (
+        st[:, LATERAL] + obs.xbar_m - origin[0],
+        model.states.along_m(s) + obs.a_m * np.sin(tw) + obs.b_m * np.cos(tw) - origin[1],
+    )
 
 
 def _scale(obs: SurfaceObservations, flatness: float, noise: float) -> np.ndarray:
@@ -322,8 +324,11 @@ def _solve_window(
         # from the flat start, so that pairs are associated in a nearly right world (pairs found
         # in the flat-floor cloud hold its distortion and would keep it).
         stage = outer - 1 if config.outer_iterations > 1 else 0
-        geometry = SweepGeometry(sweeps, model) if stage >= 0 and sweeps and (
-            "registration" in sources or "verticals" in sources) else None
+        geometry = (
+            SweepGeometry(sweeps, model)
+            if stage >= 0 and sweeps and ("registration" in sources or "verticals" in sources)
+            else None
+        )
         if geometry is not None and "registration" in sources and len(sweeps) > 1:
             g = config.registration_gates_m[min(stage, len(config.registration_gates_m) - 1)]
             pair_sets.append(registration_pairs(sweeps, model, config, g, geometry=geometry))
@@ -332,20 +337,31 @@ def _solve_window(
         th_now = model.theta.theta_rad
         layout = Layout(tau.size, grid.n_knots, levels.size)
         ctx = Context(
-            layout=layout, tau_s=tau, grid=model.states, r0_m=r0,
+            layout=layout,
+            tau_s=tau,
+            grid=model.states,
+            r0_m=r0,
             floor=surfaces(floor_obs, tau, th_now, model.states, r0, floor_scale),
             ceiling=surfaces(ceil_obs, tau, th_now, model.states, r0, ceil_scale, assign),
-            pairs=tuple(pair_sets), priors=priors, robust_delta=config.robust_delta,
-            allow_backwards=refine_config.allow_backwards, theta0=th_now, level_origin=level_origin,
+            pairs=tuple(pair_sets),
+            priors=priors,
+            robust_delta=config.robust_delta,
+            allow_backwards=refine_config.allow_backwards,
+            theta0=th_now,
+            level_origin=level_origin,
         )
         seconds["associate"] += time.perf_counter() - ta
         z0 = layout.join(th_now, model.states.values, np.r_[levels, tilts[:, 0], tilts[:, 1]])
-        result = solve(ctx, z0, max_iterations=config.max_iterations,
-                       active=result.active if result is not None else None)
+        result = solve(
+            ctx,
+            z0,
+            max_iterations=config.max_iterations,
+            active=result.active if result is not None else None,
+        )
         seconds["solve"] += result.seconds
         th_new, V, lev = layout.split(result.z)
         nl = levels.size
-        levels, tilts = lev[:nl], np.column_stack([lev[nl:2 * nl], lev[2 * nl:]])
+        levels, tilts = lev[:nl], np.column_stack([lev[nl : 2 * nl], lev[2 * nl :]])
         model = SlopeHeadingModel(
             ThetaSeries(t_s=tau, theta_rad=th_new),
             model.states.with_values(V),
@@ -369,7 +385,8 @@ def _solve_window(
     assert result is not None and ctx is not None
     tu = time.perf_counter()
     sigma_theta, sigma_slow, contributions, shares, changes = uncertainty(
-        ctx, result.z, sources, with_sources=contributions)
+        ctx, result.z, sources, with_sources=contributions
+    )
     seconds["uncertainty"] = time.perf_counter() - tu
     K = grid.n_knots
     return {

@@ -30,7 +30,9 @@ _PLANARITY = 0.005  # a planar neighbourhood: smallest / middle eigenvalue of it
 _MAX_RADIUS_M = 0.6  # neighbourhoods wider than this are not local planes
 
 
-def ceiling_levels(heights: np.ndarray, cfg: SlopeConfig, *, gate_m: float) -> tuple[np.ndarray, np.ndarray]:
+def ceiling_levels(
+    heights: np.ndarray, cfg: SlopeConfig, *, gate_m: float
+) -> tuple[np.ndarray, np.ndarray]:
     """(levels, level of each observation or -1) from observed ceiling heights (m)."""
     h = heights[np.isfinite(heights)]
     if h.size < 10:
@@ -106,8 +108,14 @@ class SweepGeometry:
         return np.abs(np.einsum("ij,ij->i", self.rays[k][idx], normal)) >= cos_max
 
 
-def registration_pairs(sweeps: list[Sweep], model: SlopeHeadingModel, cfg: SlopeConfig, gate_m: float,
-                       *, geometry: SweepGeometry | None = None) -> Pairs:
+def registration_pairs(
+    sweeps: list[Sweep],
+    model: SlopeHeadingModel,
+    cfg: SlopeConfig,
+    gate_m: float,
+    *,
+    geometry: SweepGeometry | None = None,
+) -> Pairs:
     """Point-to-plane pairs between sweeps k and k + lag (see the module docstring)."""
     geo = geometry or SweepGeometry(sweeps, model)
     by_index = {k: v for k, v in geo.by_index.items() if k in geo.trees}
@@ -126,8 +134,14 @@ def registration_pairs(sweeps: list[Sweep], model: SlopeHeadingModel, cfg: Slope
             n_t, planar_t = normals[a]
             n_s, planar_s = normals[b]
             cos_max = np.cos(np.radians(cfg.max_incidence_deg))
-            good = planar_t[j_tgt] & planar_s[i_src] & (np.abs(np.einsum("ij,ij->i", n_t[j_tgt], n_s[i_src])) > 0.9)
-            good &= geo.facing(a, j_tgt, n_t[j_tgt], cos_max) & geo.facing(b, i_src, n_t[j_tgt], cos_max)
+            good = (
+                planar_t[j_tgt]
+                & planar_s[i_src]
+                & (np.abs(np.einsum("ij,ij->i", n_t[j_tgt], n_s[i_src])) > 0.9)
+            )
+            good &= geo.facing(a, j_tgt, n_t[j_tgt], cos_max) & geo.facing(
+                b, i_src, n_t[j_tgt], cos_max
+            )
             i_src, j_tgt = i_src[good], j_tgt[good]
             if i_src.size > cfg.registration_max_pairs:
                 rng = np.random.default_rng([a, lag])
@@ -135,14 +149,28 @@ def registration_pairs(sweeps: list[Sweep], model: SlopeHeadingModel, cfg: Slope
                 i_src, j_tgt = i_src[pick], j_tgt[pick]
             xb, wb, tb = _side_arrays(by_index[b], i_src, model)
             xa, wa, ta = _side_arrays(by_index[a], j_tgt, model)
-            for key, val in (("xa", xb), ("wa", wb), ("ta", tb), ("xb", xa), ("wb", wa), ("tb", ta),
-                             ("n", n_t[j_tgt]), ("ka", np.full(i_src.size, b)), ("kb", np.full(i_src.size, a))):
+            for key, val in (
+                ("xa", xb),
+                ("wa", wb),
+                ("ta", tb),
+                ("xb", xa),
+                ("wb", wa),
+                ("tb", ta),
+                ("n", n_t[j_tgt]),
+                ("ka", np.full(i_src.size, b)),
+                ("kb", np.full(i_src.size, a)),
+            ):
                 cols[key].append(val)
     return _pairs("registration", cols, cfg.registration_sigma_m)
 
 
-def vertical_pairs(sweeps: list[Sweep], model: SlopeHeadingModel, cfg: SlopeConfig,
-                   *, geometry: SweepGeometry | None = None) -> Pairs:
+def vertical_pairs(
+    sweeps: list[Sweep],
+    model: SlopeHeadingModel,
+    cfg: SlopeConfig,
+    *,
+    geometry: SweepGeometry | None = None,
+) -> Pairs:
     """Pairs of returns on one planar near-vertical face, at different heights."""
     geo = geometry or SweepGeometry(sweeps, model)
     sin_tilt = np.sin(np.radians(cfg.vertical_max_tilt_deg))
@@ -162,7 +190,9 @@ def vertical_pairs(sweeps: list[Sweep], model: SlopeHeadingModel, cfg: SlopeConf
         k = min(32, len(xyz))
         _, nb = tree.query(xyz[cand], k=k)
         ni = n[cand][:, None, :]
-        agree = planar[nb] & (np.abs(np.einsum("nkj,nkj->nk", n[nb], np.broadcast_to(ni, n[nb].shape))) > 0.97)
+        agree = planar[nb] & (
+            np.abs(np.einsum("nkj,nkj->nk", n[nb], np.broadcast_to(ni, n[nb].shape))) > 0.97
+        )
         th_sw = model.theta.interpolate(sw.t_s)
         near_turn = np.abs(th_sw[nb] - th_sw[cand][:, None]) <= cfg.vertical_max_dtheta_rad
         agree &= near_turn
@@ -187,8 +217,18 @@ def vertical_pairs(sweeps: list[Sweep], model: SlopeHeadingModel, cfg: SlopeConf
         xa, wa, ta = _side_arrays(sw, i_a, model)
         xb, wb, tb = _side_arrays(sw, i_b, model)
         heading = model.states.at(model.r0_m * model.theta.interpolate(ta))[:, 2]
-        for key, val in (("xa", xa), ("wa", wa), ("ta", ta), ("xb", xb), ("wb", wb), ("tb", tb), ("n", nh),
-                         ("ka", np.full(i_a.size, sw.index)), ("kb", np.full(i_a.size, sw.index)), ("h0", heading)):
+        for key, val in (
+            ("xa", xa),
+            ("wa", wa),
+            ("ta", ta),
+            ("xb", xb),
+            ("wb", wb),
+            ("tb", tb),
+            ("n", nh),
+            ("ka", np.full(i_a.size, sw.index)),
+            ("kb", np.full(i_a.size, sw.index)),
+            ("h0", heading),
+        ):
             cols[key].append(val)
     return _pairs("verticals", cols, cfg.vertical_sigma_m, heading=True)
 
@@ -198,8 +238,15 @@ def _pairs(source: str, cols: dict, sigma: float, *, heading: bool = False) -> P
         return np.concatenate(cols[key]) if cols[key] else np.zeros(shape)
 
     return Pairs(
-        source=source, x_a=cat("xa"), w_a=cat("wa"), t_a=cat("ta"), x_b=cat("xb"), w_b=cat("wb"),
-        t_b=cat("tb"), normal=cat("n", (0, 3)), sigma_m=sigma,
+        source=source,
+        x_a=cat("xa"),
+        w_a=cat("wa"),
+        t_a=cat("ta"),
+        x_b=cat("xb"),
+        w_b=cat("wb"),
+        t_b=cat("tb"),
+        normal=cat("n", (0, 3)),
+        sigma_m=sigma,
         extra={"sweep_a": cat("ka").astype(np.int64), "sweep_b": cat("kb").astype(np.int64)},
         heading0_rad=cat("h0") if heading else None,
     )

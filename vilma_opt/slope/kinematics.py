@@ -80,7 +80,9 @@ class SlowStates:
     def along_m(self, s_m: np.ndarray) -> np.ndarray:
         """y(s): the contact's world y (s shortened by heading and slope since the origin)."""
         v = self.values
-        rate = np.cos(v[:, HEADING]) * np.cos(v[:, PITCH]) - np.sin(v[:, HEADING]) * np.sin(v[:, ROLL]) * np.sin(v[:, PITCH])
+        rate = np.cos(v[:, HEADING]) * np.cos(v[:, PITCH]) - np.sin(v[:, HEADING]) * np.sin(
+            v[:, ROLL]
+        ) * np.sin(v[:, PITCH])
         knots = self.knots_m
         cum = np.concatenate([[0.0], np.cumsum(0.5 * (rate[1:] + rate[:-1] - 2.0) * self.step_m)])
         at_origin = np.interp(self.origin_s_m, knots, cum)
@@ -107,8 +109,14 @@ def tangent(st: np.ndarray) -> np.ndarray:
 
 
 def world_points(
-    x_m: np.ndarray, w_m: np.ndarray, theta: np.ndarray, st: np.ndarray, along_m: np.ndarray, r0_m: float,
-    *, jacobian: bool = False,
+    x_m: np.ndarray,
+    w_m: np.ndarray,
+    theta: np.ndarray,
+    st: np.ndarray,
+    along_m: np.ndarray,
+    r0_m: float,
+    *,
+    jacobian: bool = False,
 ):
     """World points of sensor-frame returns (X, W = R0 - R1 + Z) at floor-relative theta with
     slow states ``st`` (N, 5) and track y ``along_m``.
@@ -172,8 +180,14 @@ class SlopeHeadingModel:
         th = self.theta.interpolate(t_s)
         s = self.r0_m * th
         st = self.states.at(s)
-        return world_points(np.asarray(x_m, float), self.sensor_offset_m + np.asarray(z_m, float), th, st,
-                            self.states.along_m(s), self.r0_m)
+        return world_points(
+            np.asarray(x_m, float),
+            self.sensor_offset_m + np.asarray(z_m, float),
+            th,
+            st,
+            self.states.along_m(s),
+            self.r0_m,
+        )
 
     def place_fn(self, chunk=None):
         """The :class:`~vilma_opt.reconstruct.Placement` protocol: every beam at its own time."""
@@ -193,8 +207,14 @@ class SlopeHeadingModel:
         th = self.theta.interpolate(t)
         s = self.r0_m * th
         st = self.states.at(s)
-        pos = world_points(np.zeros_like(th), np.full_like(th, self.sensor_offset_m), th, st,
-                           self.states.along_m(s), self.r0_m)
+        pos = world_points(
+            np.zeros_like(th),
+            np.full_like(th, self.sensor_offset_m),
+            th,
+            st,
+            self.states.along_m(s),
+            self.r0_m,
+        )
         euler = np.column_stack([st[:, HEADING], st[:, ROLL], -(th + st[:, PITCH])])
         q = Rotation.from_euler("ZYX", euler).as_quat()
         flip = np.concatenate([[False], np.einsum("ij,ij->i", q[1:], q[:-1]) < 0])

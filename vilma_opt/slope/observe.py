@@ -67,8 +67,14 @@ class SurfaceObservations(ArrayRows):
 
 
 _EMPTY_SURFACE = SurfaceObservations(
-    kind=np.zeros(0, np.int8), profile=np.zeros(0, np.int64), t_s=np.zeros(0), a_m=np.zeros(0),
-    b_m=np.zeros(0), xbar_m=np.zeros(0), sigma_m=np.zeros(0), spread_m=np.zeros(0),
+    kind=np.zeros(0, np.int8),
+    profile=np.zeros(0, np.int64),
+    t_s=np.zeros(0),
+    a_m=np.zeros(0),
+    b_m=np.zeros(0),
+    xbar_m=np.zeros(0),
+    sigma_m=np.zeros(0),
+    spread_m=np.zeros(0),
     n_points=np.zeros(0, np.int64),
 )
 
@@ -137,10 +143,14 @@ def collect(
     turn0 = float(zenith[0])
     builder = _SweepBuilder(config, theta, device)
     parts = []
-    for a, chunk in iter_chunks(source, chunk_profiles, device=device):  # the beams every stage sees
+    for a, chunk in iter_chunks(
+        source, chunk_profiles, device=device
+    ):  # the beams every stage sees
         parts.append(_surfaces(chunk, a, theta, device, config, steps))
         prof_theta = theta.interpolate(chunk.zenith_t_s())
-        sweep_id = np.floor((prof_theta - turn0) / (2 * np.pi * config.sweep_turns)).astype(np.int64)
+        sweep_id = np.floor((prof_theta - turn0) / (2 * np.pi * config.sweep_turns)).astype(
+            np.int64
+        )
         builder.add(chunk, a, sweep_id, steps[2])
         if progress:
             progress(a + chunk.n_profiles, source.n_profiles)
@@ -157,7 +167,11 @@ def collect(
 
 
 def _surfaces(
-    chunk: Capture, first: int, theta: ThetaSeries, device: DeviceConfig, cfg: SlopeConfig,
+    chunk: Capture,
+    first: int,
+    theta: ThetaSeries,
+    device: DeviceConfig,
+    cfg: SlopeConfig,
     steps: tuple[int, int, int],
 ) -> SurfaceObservations:
     step, stride, _ = steps
@@ -167,7 +181,7 @@ def _surfaces(
     n_b = valid.shape[1]
     centre = valid.copy()
     centre[:, :step] = False
-    centre[:, n_b - step:] = False
+    centre[:, n_b - step :] = False
     if stride > 1:
         centre[:, np.arange(n_b) % stride != 0] = False
     near = centre & (rng <= max(cfg.floor_max_range_m, cfg.ceiling_max_range_m))
@@ -188,31 +202,74 @@ def _surfaces(
     h = r0 + w * np.cos(th)  # height above the contact under the flat model
     level = _level_across_profiles(chunk, p, b, theta, r0, off, noise)
     with np.errstate(invalid="ignore"):
-        floor = straight & level & (np.abs(h) < cfg.floor_gate_m) & (np.abs(x) <= cfg.floor_max_lateral_m) & (
-            r <= cfg.floor_max_range_m) & (z * np.cos(th) < -0.05)
-        ceiling = straight & level & (h >= cfg.ceiling_min_height_m) & (r <= cfg.ceiling_max_range_m) & (r >= 0.5)
+        floor = (
+            straight
+            & level
+            & (np.abs(h) < cfg.floor_gate_m)
+            & (np.abs(x) <= cfg.floor_max_lateral_m)
+            & (r <= cfg.floor_max_range_m)
+            & (z * np.cos(th) < -0.05)
+        )
+        ceiling = (
+            straight
+            & level
+            & (h >= cfg.ceiling_min_height_m)
+            & (r <= cfg.ceiling_max_range_m)
+            & (r >= 0.5)
+        )
     out = []
-    for kind, mask, clip in ((FLOOR, floor, cfg.floor_gate_m), (CEILING, ceiling, cfg.ceiling_clip_m)):
+    for kind, mask, clip in (
+        (FLOOR, floor, cfg.floor_gate_m),
+        (CEILING, ceiling, cfg.ceiling_clip_m),
+    ):
         if not mask.any():
             continue
         if kind == FLOOR:  # the whole floor line of a profile: its height on the wheel's track
             group = 2 * p[mask].astype(np.int64)
         else:  # each half of a ceiling line: their lateral means differ by metres (roll)
             group = 2 * p[mask].astype(np.int64) + (x[mask] >= 0)
-        obs = _reduce(group, t[mask], x[mask], w[mask], h[mask], th[mask], theta, noise, clip,
-                      cfg.min_surface_points, intercept=kind == FLOOR, max_spread=cfg.max_line_spread_m)
+        obs = _reduce(
+            group,
+            t[mask],
+            x[mask],
+            w[mask],
+            h[mask],
+            th[mask],
+            theta,
+            noise,
+            clip,
+            cfg.min_surface_points,
+            intercept=kind == FLOOR,
+            max_spread=cfg.max_line_spread_m,
+        )
         if obs is None:
             continue
         g, tm, a_m, b_m, xbar, sigma, spread, n = obs
-        out.append(SurfaceObservations(
-            kind=np.full(g.size, kind, np.int8), profile=g // 2 + first, t_s=tm, a_m=a_m, b_m=b_m,
-            xbar_m=xbar, sigma_m=sigma, spread_m=spread, n_points=n,
-        ))
+        out.append(
+            SurfaceObservations(
+                kind=np.full(g.size, kind, np.int8),
+                profile=g // 2 + first,
+                t_s=tm,
+                a_m=a_m,
+                b_m=b_m,
+                xbar_m=xbar,
+                sigma_m=sigma,
+                spread_m=spread,
+                n_points=n,
+            )
+        )
     return SurfaceObservations.concatenate(out)
 
 
-def _level_across_profiles(chunk: Capture, p: np.ndarray, b: np.ndarray, theta: ThetaSeries, r0: float,
-                           off: float, noise: float) -> np.ndarray:
+def _level_across_profiles(
+    chunk: Capture,
+    p: np.ndarray,
+    b: np.ndarray,
+    theta: ThetaSeries,
+    r0: float,
+    off: float,
+    noise: float,
+) -> np.ndarray:
     """True where the return of beam b stays at its height in the neighbouring profiles.
 
     Within one profile a horizontal surface and a face looking along the path (a beam's side, a
@@ -289,12 +346,27 @@ def _fit(g, wgt, x, h, n_g, degree, max_slope=None):
         clipped = np.clip(coef[:, 1], -max_slope, max_slope)
         moved = clipped != coef[:, 1]
         coef[moved, 1] = clipped[moved]
-        coef[moved, 0] = (mh[0][moved] - clipped[moved] * m[1][moved]) / np.maximum(m[0][moved], 1e-30)
+        coef[moved, 0] = (mh[0][moved] - clipped[moved] * m[1][moved]) / np.maximum(
+            m[0][moved], 1e-30
+        )
     return coef, N_inv, ok
 
 
-def _reduce(group, t, x, w, h, th, theta: ThetaSeries, noise: float, clip: float, min_points: int,
-            *, intercept: bool, max_spread: float = np.inf):
+def _reduce(
+    group,
+    t,
+    x,
+    w,
+    h,
+    th,
+    theta: ThetaSeries,
+    noise: float,
+    clip: float,
+    min_points: int,
+    *,
+    intercept: bool,
+    max_spread: float = np.inf,
+):
     """Robust per-group fit of the line's height against X (a median start, then three clipped
     least-squares fits; a quadratic when ``intercept``), then the aggregates of its inliers:
 
@@ -313,7 +385,9 @@ def _reduce(group, t, x, w, h, th, theta: ThetaSeries, noise: float, clip: float
     start = np.abs(h - _group_median(h, g, n_g)[g]) < clip
     keep = start
     for it in range(4):
-        coef, _, _ = _fit(g, keep.astype(float), x, h, n_g, degree, None if intercept else _MAX_LINE_SLOPE)
+        coef, _, _ = _fit(
+            g, keep.astype(float), x, h, n_g, degree, None if intercept else _MAX_LINE_SLOPE
+        )
         res = h - sum(coef[g, k] * x**k for k in range(degree + 1))
         if it == 0:
             keep = start & (np.abs(res) <= _TIGHT_GATE_M)
@@ -355,7 +429,16 @@ def _reduce(group, t, x, w, h, th, theta: ThetaSeries, noise: float, clip: float
     ok &= np.isfinite(sigma) & np.isfinite(a_m) & (spread <= max_spread)
     if not ok.any():
         return None
-    return uniq[ok], tm[ok], a_m[ok], b_m[ok], xbar[ok], sigma[ok], spread[ok], n[ok].astype(np.int64)
+    return (
+        uniq[ok],
+        tm[ok],
+        a_m[ok],
+        b_m[ok],
+        xbar[ok],
+        sigma[ok],
+        spread[ok],
+        n[ok].astype(np.int64),
+    )
 
 
 class _SweepBuilder:
@@ -370,7 +453,11 @@ class _SweepBuilder:
 
     def add(self, chunk: Capture, first: int, sweep_id: np.ndarray, stride: int) -> None:
         cfg = self.cfg
-        valid = chunk.valid & (chunk.range_m >= cfg.sweep_min_range_m) & (chunk.range_m <= cfg.sweep_max_range_m)
+        valid = (
+            chunk.valid
+            & (chunk.range_m >= cfg.sweep_min_range_m)
+            & (chunk.range_m <= cfg.sweep_max_range_m)
+        )
         if stride > 1:
             valid = valid & (np.arange(valid.shape[1]) % stride == 0)[None, :]
         p, b = np.nonzero(valid)
@@ -423,4 +510,6 @@ class _SweepBuilder:
         if pick.size > cfg.sweep_max_points:
             pick = rng.choice(pick, cfg.sweep_max_points, replace=False)
         pick = np.sort(pick)
-        self.done.append(Sweep(k, x[pick].astype(np.float32), z[pick].astype(np.float32), t[pick], prof[pick]))
+        self.done.append(
+            Sweep(k, x[pick].astype(np.float32), z[pick].astype(np.float32), t[pick], prof[pick])
+        )

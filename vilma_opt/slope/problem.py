@@ -78,7 +78,7 @@ class Layout:
 
     def split(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         P, K = self.n_theta, self.n_knots
-        return z[:P], z[P:P + N_STATES * K].reshape(N_STATES, K).T, z[P + N_STATES * K:]
+        return z[:P], z[P : P + N_STATES * K].reshape(N_STATES, K).T, z[P + N_STATES * K :]
 
     def join(self, theta: np.ndarray, values: np.ndarray, levels: np.ndarray) -> np.ndarray:
         return np.concatenate([theta, np.asarray(values).T.ravel(), levels])
@@ -321,8 +321,16 @@ class Evaluator:
             rows += [np.arange(n)] * 3
             cols += [L.level(lv), L.tilt(lv, 0), L.tilt(lv, 1)]
             vals += [np.full(n, -1.0) / sc, -xp / sc, -yp / sc]
-        return Term(name, name, u, Loss.CAUCHY, ctx.robust_delta, np.concatenate(rows),
-                    np.concatenate(cols), np.concatenate(vals))
+        return Term(
+            name,
+            name,
+            u,
+            Loss.CAUCHY,
+            ctx.robust_delta,
+            np.concatenate(rows),
+            np.concatenate(cols),
+            np.concatenate(vals),
+        )
 
     def _side(self, x, w, geo, theta, V, grid, jac):
         k_t, a_t, k = geo
@@ -418,9 +426,16 @@ class Evaluator:
             t0, value, sigma = pri.anchor
             k, a = interpolation_weights(ctx.tau_s, np.array([t0]))
             u = np.array([((1 - a[0]) * theta[k[0]] + a[0] * theta[k[0] + 1] - value) / sigma])
-            out.append(Term("prior", "anchor", u, rows=np.zeros(2, np.int64) if jac else None,
-                            cols=np.array([k[0], k[0] + 1]) if jac else None,
-                            vals=np.array([1 - a[0], a[0]]) / sigma if jac else None))
+            out.append(
+                Term(
+                    "prior",
+                    "anchor",
+                    u,
+                    rows=np.zeros(2, np.int64) if jac else None,
+                    cols=np.array([k[0], k[0] + 1]) if jac else None,
+                    vals=np.array([1 - a[0], a[0]]) / sigma if jac else None,
+                )
+            )
         # second derivatives of pitch, roll, heading along s (step-invariant scaling)
         if K >= 3:
             kk = np.arange(1, K - 1)
@@ -494,9 +509,16 @@ class Evaluator:
         for j, col in zip((HEADING, LATERAL, ELEVATION), (1, 2, 3)):
             u = ((1 - ag) * V[kg, j] + ag * V[kg + 1, j] - gauge[:, col]) / pri.gauge_sigma
             if jac:
-                out.append(Term("prior", f"gauge_{j}", u, rows=np.repeat(np.arange(m), 2),
-                                cols=np.column_stack([L.state(j, kg), L.state(j, kg + 1)]).ravel(),
-                                vals=np.column_stack([1 - ag, ag]).ravel() / pri.gauge_sigma))
+                out.append(
+                    Term(
+                        "prior",
+                        f"gauge_{j}",
+                        u,
+                        rows=np.repeat(np.arange(m), 2),
+                        cols=np.column_stack([L.state(j, kg), L.state(j, kg + 1)]).ravel(),
+                        vals=np.column_stack([1 - ag, ag]).ravel() / pri.gauge_sigma,
+                    )
+                )
             else:
                 out.append(Term("prior", f"gauge_{j}", u))
         # ceiling levels are horizontal unless the data insist (a ramp's ceiling follows it)
@@ -506,8 +528,16 @@ class Evaluator:
             u = tilts / pri.level_tilt_sigma
             if jac:
                 cols = np.r_[L.tilt(np.arange(nl), 0), L.tilt(np.arange(nl), 1)]
-                out.append(Term("prior", "level_tilt", u, rows=np.arange(2 * nl), cols=cols,
-                                vals=np.full(2 * nl, 1.0 / pri.level_tilt_sigma)))
+                out.append(
+                    Term(
+                        "prior",
+                        "level_tilt",
+                        u,
+                        rows=np.arange(2 * nl),
+                        cols=cols,
+                        vals=np.full(2 * nl, 1.0 / pri.level_tilt_sigma),
+                    )
+                )
             else:
                 out.append(Term("prior", "level_tilt", u))
         # weak absolute pitch and roll

@@ -102,8 +102,11 @@ class SlopeHeadingResult:
                 else np.full(v.size, np.nan)
             )
             summary[name] = {
-                "unit": _STATE_UNITS[name], "min": float(v.min()), "max": float(v.max()),
-                "sigma_median": float(np.nanmedian(sig)), "sigma_max": float(np.nanmax(sig)),
+                "unit": _STATE_UNITS[name],
+                "min": float(v.min()),
+                "max": float(v.max()),
+                "sigma_median": float(np.nanmedian(sig)),
+                "sigma_max": float(np.nanmax(sig)),
             }
         sig_t = (
             self.theta.sigma_rad

@@ -126,8 +126,11 @@ class _MonotoneQP:
         A.sort_indices()
         a_sp = ca.Sparsity(A.shape[0], n, A.indptr.tolist(), A.indices.tolist())
         self.a_dm = ca.DM(a_sp, A.data)
-        opts = {"error_on_fail": False, "verbose": False,
-                "piqp": {"verbose": False, "eps_abs": 1e-10, "eps_rel": 1e-11, "max_iter": 500}}
+        opts = {
+            "error_on_fail": False,
+            "verbose": False,
+            "piqp": {"verbose": False, "eps_abs": 1e-10, "eps_rel": 1e-11, "max_iter": 500},
+        }
         self.solver = ca.conic("slope_qp", "piqp", {"h": self.h_sp, "a": a_sp}, opts)
         self.P = P
         self.n = n
@@ -141,8 +144,15 @@ class _MonotoneQP:
         data = np.asarray(Hr[self.rows, self.cols]).ravel()
         scale = 1.0 / max(float(np.mean(np.abs(Hr.diagonal()))), 1e-300)
         d1 = np.diff(theta)
-        out = self.solver(h=ca.DM(self.h_sp, data * scale), g=g * scale, a=self.a_dm, lba=-d1,
-                          uba=np.full(d1.size, np.inf), lbx=-radius, ubx=radius)
+        out = self.solver(
+            h=ca.DM(self.h_sp, data * scale),
+            g=g * scale,
+            a=self.a_dm,
+            lba=-d1,
+            uba=np.full(d1.size, np.inf),
+            lbx=-radius,
+            ubx=radius,
+        )
         return np.asarray(out["x"]).ravel(), bool(self.solver.stats().get("success", False))
 
 
@@ -261,9 +271,17 @@ class SolveResult:
     active: np.ndarray | None = None
 
 
-def solve(ctx: Context, z0: np.ndarray, *, max_iterations: int = 30, rel_tol: float = 1e-6,
-          trust_theta: float = 0.2, trust_angle: float = 0.05, trust_length: float = 0.5,
-          active: np.ndarray | None = None) -> SolveResult:
+def solve(
+    ctx: Context,
+    z0: np.ndarray,
+    *,
+    max_iterations: int = 30,
+    rel_tol: float = 1e-6,
+    trust_theta: float = 0.2,
+    trust_angle: float = 0.05,
+    trust_length: float = 0.5,
+    active: np.ndarray | None = None,
+) -> SolveResult:
     """Robust Gauss-Newton on the joint problem (module docstring)."""
     start = time.perf_counter()
     L = ctx.layout
@@ -315,8 +333,9 @@ def solve(ctx: Context, z0: np.ndarray, *, max_iterations: int = 30, rel_tol: fl
         if not np.all(np.isfinite(step)):
             status = "failed"
             break
-        trial, t_cost, accepted = backtrack(ev.cost, z, step, cost, float(g @ step),
-                                            monotone=None if ctx.allow_backwards else P)
+        trial, t_cost, accepted = backtrack(
+            ev.cost, z, step, cost, float(g @ step), monotone=None if ctx.allow_backwards else P
+        )
         if not accepted:
             if newton:
                 newton = False

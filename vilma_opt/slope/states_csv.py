@@ -20,8 +20,14 @@ def write_states_csv(path, states: SlowStates) -> None:
     st = states
     sig = st.sigma if st.sigma is not None else np.full_like(st.values, np.nan)
     names = ",".join([*STATE_NAMES, *(f"sigma_{n}" for n in STATE_NAMES)])
-    np.savetxt(Path(path), np.column_stack([st.knots_m, st.values, sig]), fmt="%.9g", delimiter=",",
-               header="s," + names, comments="")
+    np.savetxt(
+        Path(path),
+        np.column_stack([st.knots_m, st.values, sig]),
+        fmt="%.9g",
+        delimiter=",",
+        header="s," + names,
+        comments="",
+    )
 
 
 def read_states_csv(path, theta: ThetaSeries, device: DeviceConfig) -> SlopeHeadingModel:
@@ -61,7 +67,9 @@ def read_states_csv(path, theta: ThetaSeries, device: DeviceConfig) -> SlopeHead
     s_theta = device.rolling_radius_m * theta.theta_rad
     if s_theta.min() < knots[0] - step or s_theta.max() > knots[-1] + step:
         raise InputFileError(
-            path, f"the states cover s = {knots[0]:.2f} .. {knots[-1]:.2f} m but theta rolls "
-                  f"{s_theta.min():.2f} .. {s_theta.max():.2f} m: not the states of this theta")
+            path,
+            f"the states cover s = {knots[0]:.2f} .. {knots[-1]:.2f} m but theta rolls "
+            f"{s_theta.min():.2f} .. {s_theta.max():.2f} m: not the states of this theta",
+        )
     states = SlowStates(float(knots[0]), step, values, float(s_theta[0]), sigma)
     return SlopeHeadingModel.of(theta, states, device)

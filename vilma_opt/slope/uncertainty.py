@@ -23,9 +23,9 @@ def uncertainty(ctx: Context, z: np.ndarray, sources: set[str], *, with_sources:
     fac = schur.factor(H)
     sig_t, sig_s, cov = schur.marginal_sigma(fac, covariance=True)
     m = sum(t.u.size for t in terms)
-    chi2 = sum(
-        float(np.sum(irls_weight(t.loss, t.u, t.delta) * t.u**2)) for t in terms
-    ) / max(m - L.size, 1)
+    chi2 = sum(float(np.sum(irls_weight(t.loss, t.u, t.delta) * t.u**2)) for t in terms) / max(
+        m - L.size, 1
+    )
     f = np.sqrt(max(chi2, 1.0))
     sig_t, sig_s = sig_t * f, sig_s * f
     K = L.n_knots
@@ -45,7 +45,7 @@ def uncertainty(ctx: Context, z: np.ndarray, sources: set[str], *, with_sources:
         if not sel:
             continue
         Hs, _, _ = assemble(sel, L.size, newton=False)
-        d = Hs.diagonal()[L.n_theta: L.n_theta + 5 * K].reshape(5, K)
+        d = Hs.diagonal()[L.n_theta : L.n_theta + 5 * K].reshape(5, K)
         info[src] = {name: float(d[j].sum()) for j, name in enumerate(STATE_NAMES)}
         info[src]["theta"] = float(Hs.diagonal()[: L.n_theta].sum())
         if src == "prior" or src not in sources | {"floor"}:

@@ -75,7 +75,9 @@ _VERTICAL_COS = 0.9  # rests are not trusted within ~0.45 rad of a vertical (see
 
 def line_options(config: StartConfig) -> FloorLineOptions:
     return FloorLineOptions(
-        max_range_m=config.floor_max_range_m, lateral_m=config.floor_lateral_m, window_m=config.floor_window_m
+        max_range_m=config.floor_max_range_m,
+        lateral_m=config.floor_lateral_m,
+        window_m=config.floor_window_m,
     )
 
 
@@ -94,7 +96,11 @@ class StartScanner:
         self.rest.add(chunk)
 
     def finish(self) -> StartData:
-        lines = FloorLines.concatenate(self.lines) if self.lines else FloorLines(np.zeros((0, 2, 4, N_FIELDS)))
+        lines = (
+            FloorLines.concatenate(self.lines)
+            if self.lines
+            else FloorLines(np.zeros((0, 2, 4, N_FIELDS)))
+        )
         valid = np.concatenate(self.valid) if self.valid else np.zeros(0, np.int32)
         return StartData(lines=lines, changes=self.rest.changes(), valid=valid)
 
@@ -114,8 +120,13 @@ class StartData:
 
 
 def branch_observations(
-    lines: FloorLines, device: DeviceConfig, config: StartConfig, *, zenith_t_s: np.ndarray | None = None,
-    valid: np.ndarray | None = None, resting: np.ndarray | None = None,
+    lines: FloorLines,
+    device: DeviceConfig,
+    config: StartConfig,
+    *,
+    zenith_t_s: np.ndarray | None = None,
+    valid: np.ndarray | None = None,
+    resting: np.ndarray | None = None,
 ) -> BranchObservations:
     """What the floor lines say about theta, per profile half (see :mod:`.branch`):
 
@@ -152,21 +163,36 @@ def branch_observations(
         return obs
     zenith = np.asarray(zenith_t_s)
     cmax = blind_cos_max(lines, device, config)
-    empty_half = ~(lines.table[..., COUNT] > 0).any(axis=2) & (np.asarray(valid) >= 20)[:, None]  # (P, 2)
+    empty_half = (
+        ~(lines.table[..., COUNT] > 0).any(axis=2) & (np.asarray(valid) >= 20)[:, None]
+    )  # (P, 2)
     still = np.zeros(n_prof, bool) if resting is None else np.asarray(resting, bool)
     blind = floor_out_of_view(lines, valid, r0, cmax)
     p, _ = np.nonzero(empty_half)  # a hinge per empty half, at rest too: the band is a bound
-    parts = [obs, BranchObservations(
-        t_s=zenith[p], cos=np.full((p.size, 1), cmax), sigma=np.full((p.size, 1), _BLIND_SIGMA),
-        prior=np.zeros((p.size, 1)), kind=np.full(p.size, BLIND, np.int8))]
+    parts = [
+        obs,
+        BranchObservations(
+            t_s=zenith[p],
+            cos=np.full((p.size, 1), cmax),
+            sigma=np.full((p.size, 1), _BLIND_SIGMA),
+            prior=np.zeros((p.size, 1)),
+            kind=np.full(p.size, BLIND, np.int8),
+        ),
+    ]
     # one row per blind rest: the band's whole information about that one angle
 
     mids = [(a + b - 1) // 2 for a, b in true_runs(blind & still)]
     if mids:
         k = len(mids)
-        parts.append(BranchObservations(
-            t_s=zenith[mids], cos=np.zeros((k, 1)), sigma=np.full((k, 1), blind_rest_sigma(cmax)),
-            prior=np.zeros((k, 1)), kind=np.full(k, BLIND_REST, np.int8)))
+        parts.append(
+            BranchObservations(
+                t_s=zenith[mids],
+                cos=np.zeros((k, 1)),
+                sigma=np.full((k, 1), blind_rest_sigma(cmax)),
+                prior=np.zeros((k, 1)),
+                kind=np.full(k, BLIND_REST, np.int8),
+            )
+        )
     both = BranchObservations.concatenate(parts)
     return both.select(np.argsort(both.t_s, kind="stable"))
 
@@ -179,11 +205,14 @@ def _confirmed(lines: FloorLines, cos3: np.ndarray) -> np.ndarray:
     u3 = lines.table[..., U0]
     other = u3[:, ::-1, None, :]
     near_other = np.isfinite(cos3[:, ::-1, None, :]) & (
-        np.abs(u3[..., None] - other) <= np.maximum(0.05, 0.05 * np.abs(u3[..., None])))
+        np.abs(u3[..., None] - other) <= np.maximum(0.05, 0.05 * np.abs(u3[..., None]))
+    )
     return near_other.any(axis=-1)
 
 
-def floor_out_of_view(lines: FloorLines, valid: np.ndarray, r0_m: float, cos_max: float) -> np.ndarray:
+def floor_out_of_view(
+    lines: FloorLines, valid: np.ndarray, r0_m: float, cos_max: float
+) -> np.ndarray:
     """(P,) profiles that hold returns (20 or more) but show the floor nowhere for sure: no
     line both halves show over 0.3 m of X, and none that would put the floor clearly in view
     (|cos| above twice cos_max). A lone, narrow line near the horizontal is more often a face
@@ -193,6 +222,8 @@ def floor_out_of_view(lines: FloorLines, valid: np.ndarray, r0_m: float, cos_max
     wide = lines.table[..., X_SPAN] >= 0.3
     sure = found & ((_confirmed(lines, cos3) & wide) | (np.abs(np.nan_to_num(cos3)) > 2 * cos_max))
     return ~sure.any(axis=(1, 2)) & (np.asarray(valid) >= 20)
+
+
 _TURN_IN_HALF_RAD = 0.003  # theta's spread over the floor returns of one half profile
 
 
@@ -202,7 +233,11 @@ def line_sigma(cos: np.ndarray, fit_u_m: np.ndarray, r0_m: float, flatness_m: fl
     half profile (sin theta times a few mrad)."""
     c = np.nan_to_num(cos)
     sigma_u = np.sqrt(fit_u_m**2 + flatness_m**2)
-    return np.sqrt((c * c * sigma_u / r0_m) ** 2 + (1.0 - np.minimum(c * c, 1.0)) * _TURN_IN_HALF_RAD**2 + 1e-8)
+    return np.sqrt(
+        (c * c * sigma_u / r0_m) ** 2 + (1.0 - np.minimum(c * c, 1.0)) * _TURN_IN_HALF_RAD**2 + 1e-8
+    )
+
+
 _BLIND_SIGMA = 0.02  # of |cos theta| above blind_cos_max where no floor is in view
 
 
@@ -247,8 +282,14 @@ class Start:
     cos_max: float  # blind_cos_max of the capture
     notes: list[str] = field(default_factory=list)
 
-    def floor_observations(self, guess: ThetaSeries, have: FloorObservations, device: DeviceConfig, *,
-                           distance_sigma: float = 0.003) -> FloorObservations:
+    def floor_observations(
+        self,
+        guess: ThetaSeries,
+        have: FloorObservations,
+        device: DeviceConfig,
+        *,
+        distance_sigma: float = 0.003,
+    ) -> FloorObservations:
         """The refinement's floor observations from the floor lines, for the profiles the
         refinement's own extraction left without any (the floor beyond its range, as when the
         scanner rests nearly parallel to the floor): per half, the line that fits ``guess``
@@ -265,8 +306,12 @@ class Start:
             return empty
         table = lines.table[rows]  # (R, 2, J, F)
         cos = lines.cos_theta(device.rolling_radius_m)[rows]
-        sigma_u = np.sqrt(table[..., SIGMA] ** 2 / np.maximum(table[..., COUNT], 1) + self.flatness_m**2)
-        sigma_c = np.sqrt((np.nan_to_num(cos) ** 2 * sigma_u / device.rolling_radius_m) ** 2 + 0.003**2)
+        sigma_u = np.sqrt(
+            table[..., SIGMA] ** 2 / np.maximum(table[..., COUNT], 1) + self.flatness_m**2
+        )
+        sigma_c = np.sqrt(
+            (np.nan_to_num(cos) ** 2 * sigma_u / device.rolling_radius_m) ** 2 + 0.003**2
+        )
         c_guess = np.cos(guess.interpolate(np.nan_to_num(table[..., T_MEAN])))
         e = np.where(np.isfinite(cos), (cos - c_guess) / sigma_c, np.inf)
         j = np.argmin(np.abs(e), axis=-1)  # (R, 2)
@@ -277,9 +322,13 @@ class Start:
         u0 = pick[:, U0]
         n = pick[:, COUNT]
         return FloorObservations(
-            t_s=pick[:, T_MEAN], a_m=u0, b_m=np.zeros(u0.size),
+            t_s=pick[:, T_MEAN],
+            a_m=u0,
+            b_m=np.zeros(u0.size),
             sigma_m=np.sqrt(pick[:, SIGMA] ** 2 / n + (distance_sigma * np.abs(u0)) ** 2),
-            n_points=n.astype(np.int64), profile=prof.astype(np.int64), spread_m=pick[:, SIGMA],
+            n_points=n.astype(np.int64),
+            profile=prof.astype(np.int64),
+            spread_m=pick[:, SIGMA],
         )
 
     def blind(self) -> Blind | None:
@@ -298,8 +347,14 @@ class Start:
         n = int(rows.sum())
         a = device.rolling_radius_m / 1e-6
         return FloorObservations(
-            t_s=o.t_s[rows], a_m=np.full(n, a), b_m=np.zeros(n), sigma_m=a * o.sigma[rows, 0],
-            n_points=np.ones(n, np.int64), profile=np.full(n, -1, np.int64), spread_m=np.zeros(n))
+            t_s=o.t_s[rows],
+            a_m=np.full(n, a),
+            b_m=np.zeros(n),
+            sigma_m=a * o.sigma[rows, 0],
+            n_points=np.ones(n, np.int64),
+            profile=np.full(n, -1, np.int64),
+            spread_m=np.zeros(n),
+        )
 
     def explains(self, t0_s: float, t1_s: float) -> bool | None:
         """Whether the start's monotone motion explains the floor lines of [t0, t1] (mean cost of
@@ -348,10 +403,13 @@ def choose_start(
     rest, moving = classify(data.changes) if config.rests and data.n_profiles > 1 else (none, none)
     rest = rest_pairs_used(rest, data.lines, device)
     resting = np.r_[rest, False] | np.r_[False, rest]
-    obs = branch_observations(data.lines, device, config, zenith_t_s=zenith_t_s, valid=data.valid,
-                              resting=resting)
+    obs = branch_observations(
+        data.lines, device, config, zenith_t_s=zenith_t_s, valid=data.valid, resting=resting
+    )
     options = BranchOptions(
-        bins=config.branch_bins, step_profiles=config.branch_step_profiles, max_speed_rad_s=config.max_speed_rad_s
+        bins=config.branch_bins,
+        step_profiles=config.branch_step_profiles,
+        max_speed_rad_s=config.max_speed_rad_s,
     )
     cap = options.obs_cap
     rate = 1.0 / float(np.median(np.diff(profile_t_s))) if profile_t_s.size > 1 else 95.0
@@ -362,10 +420,18 @@ def choose_start(
     if config.method is not StartMethod.PAPER and obs.t_s.size:
         pair_t = 0.5 * (zenith_t_s[1:] + zenith_t_s[:-1])
         branch = solve_branch(
-            obs, float(profile_t_s[0]), float(zenith_t_s[-1]) + 1e-6, rate,
-            rest=rest, moving=moving, rest_t_s=pair_t, options=options,
+            obs,
+            float(profile_t_s[0]),
+            float(zenith_t_s[-1]) + 1e-6,
+            rate,
+            rest=rest,
+            moving=moving,
+            rest_t_s=pair_t,
+            options=options,
         )
-        series["floor lines"] = ThetaSeries(t_s=zenith_t_s, theta_rad=branch.interpolate(zenith_t_s))
+        series["floor lines"] = ThetaSeries(
+            t_s=zenith_t_s, theta_rad=branch.interpolate(zenith_t_s)
+        )
     if config.method is not StartMethod.FLOOR_LINES or not series:
         series.update(candidates)
     for name, theta in series.items():
@@ -374,7 +440,9 @@ def choose_start(
         scores["given"] = _score(given, obs, cap)
         chosen, theta = "given", given
     elif not series:
-        raise NoStart("the floor is never seen (no floor line in any profile) and the paper's estimate failed")
+        raise NoStart(
+            "the floor is never seen (no floor line in any profile) and the paper's estimate failed"
+        )
     else:
         chosen = min(series, key=lambda k: (scores[k], k != "floor lines"))
         theta = series[chosen]
@@ -384,15 +452,33 @@ def choose_start(
     if upright and chosen != "given":
         # the paper's theta(0) = 0, where the floor lines show it: the start's own value near
         # the vertical (flat there) gives way to it
-        theta = ThetaSeries(t_s=theta.t_s, theta_rad=theta.theta_rad - _turns_offset(theta.theta_rad[0]))
-    if chosen != "floor lines" and "floor lines" in scores and scores["floor lines"] < scores[chosen]:
+        theta = ThetaSeries(
+            t_s=theta.t_s, theta_rad=theta.theta_rad - _turns_offset(theta.theta_rad[0])
+        )
+    if (
+        chosen != "floor lines"
+        and "floor lines" in scores
+        and scores["floor lines"] < scores[chosen]
+    ):
         notes.append(f"started from {chosen} although the floor lines fit better")
     return Start(
-        theta=theta, method=chosen, scores=scores, branch=branch, observations=obs, rest_pairs=rest,
-        moving_pairs=moving, upright=upright, start_tilt_rad=tilt, cap=cap, lines=data.lines,
-        flatness_m=config.floor_flatness_m, r0_m=device.rolling_radius_m,
-        blind_rest_profiles=resting & floor_out_of_view(data.lines, data.valid, device.rolling_radius_m, cos_max),
-        cos_max=cos_max, notes=notes,
+        theta=theta,
+        method=chosen,
+        scores=scores,
+        branch=branch,
+        observations=obs,
+        rest_pairs=rest,
+        moving_pairs=moving,
+        upright=upright,
+        start_tilt_rad=tilt,
+        cap=cap,
+        lines=data.lines,
+        flatness_m=config.floor_flatness_m,
+        r0_m=device.rolling_radius_m,
+        blind_rest_profiles=resting
+        & floor_out_of_view(data.lines, data.valid, device.rolling_radius_m, cos_max),
+        cos_max=cos_max,
+        notes=notes,
     )
 
 
@@ -420,7 +506,11 @@ def _start_tilt(lines: FloorLines, device: DeviceConfig) -> float:
     c = lines.cos_theta(device.rolling_radius_m)[: min(lines.n_profiles, 5)]
     best = lines.best()[: c.shape[0]]
     for p in range(c.shape[0]):
-        vals = [c[p, h, best[p, h]] for h in range(2) if best[p, h] >= 0 and np.isfinite(c[p, h, best[p, h]])]
+        vals = [
+            c[p, h, best[p, h]]
+            for h in range(2)
+            if best[p, h] >= 0 and np.isfinite(c[p, h, best[p, h]])
+        ]
         if vals:
             return float(np.arccos(np.clip(max(vals), -1.0, 1.0)))
     return float("inf")

@@ -63,7 +63,11 @@ class BranchObservations:
     fit_u_m: np.ndarray | None = None
 
     def kinds(self) -> np.ndarray:
-        return np.zeros(self.t_s.size, np.int8) if self.kind is None else np.asarray(self.kind, np.int8)
+        return (
+            np.zeros(self.t_s.size, np.int8)
+            if self.kind is None
+            else np.asarray(self.kind, np.int8)
+        )
 
     def flags(self) -> np.ndarray:
         """(M,) the BLIND rows (hinges)."""
@@ -73,8 +77,14 @@ class BranchObservations:
         return np.zeros_like(self.sigma) if self.fit_u_m is None else self.fit_u_m
 
     def select(self, mask: np.ndarray) -> BranchObservations:
-        return BranchObservations(self.t_s[mask], self.cos[mask], self.sigma[mask], self.prior[mask],
-                                  self.kinds()[mask], self.fit()[mask])
+        return BranchObservations(
+            self.t_s[mask],
+            self.cos[mask],
+            self.sigma[mask],
+            self.prior[mask],
+            self.kinds()[mask],
+            self.fit()[mask],
+        )
 
     def with_sigma(self, sigma: np.ndarray) -> BranchObservations:
         return BranchObservations(self.t_s, self.cos, sigma, self.prior, self.kinds(), self.fit())
@@ -87,9 +97,13 @@ class BranchObservations:
             return np.pad(a, ((0, 0), (0, width - a.shape[1])), constant_values=fill)
 
         return BranchObservations(
-            np.concatenate([p.t_s for p in parts]), np.concatenate([pad(p.cos, np.nan) for p in parts]),
-            np.concatenate([pad(p.sigma, 1.0) for p in parts]), np.concatenate([pad(p.prior, 0.0) for p in parts]),
-            np.concatenate([p.kinds() for p in parts]), np.concatenate([pad(p.fit(), 0.0) for p in parts]))
+            np.concatenate([p.t_s for p in parts]),
+            np.concatenate([pad(p.cos, np.nan) for p in parts]),
+            np.concatenate([pad(p.sigma, 1.0) for p in parts]),
+            np.concatenate([pad(p.prior, 0.0) for p in parts]),
+            np.concatenate([p.kinds() for p in parts]),
+            np.concatenate([pad(p.fit(), 0.0) for p in parts]),
+        )
 
     def cost(self, theta: np.ndarray, cap: float) -> np.ndarray:
         """(M,) each observation's cost under theta at its instant (the terms of the module
@@ -158,7 +172,9 @@ def solve_branch(
     # rest / motion per step (all profiles of the step agree)
     rest_step = np.zeros(n_steps, np.int8)
     if rest_t_s is not None and rest is not None:
-        s_of = np.clip(np.floor((np.asarray(rest_t_s) - t_start_s) / step_s).astype(np.int64), 0, n_steps - 2)
+        s_of = np.clip(
+            np.floor((np.asarray(rest_t_s) - t_start_s) / step_s).astype(np.int64), 0, n_steps - 2
+        )
         r_all = np.ones(n_steps, bool)
         m_any = np.zeros(n_steps, bool)
         seen = np.zeros(n_steps, bool)
@@ -179,9 +195,26 @@ def solve_branch(
         b = min(n_steps - 1, a + options.window_steps)
         end = min(n_steps - 1, b + options.overlap_steps)
         path_i, path_v, cost, obs_cost = _viterbi(
-            a, end, first, frac, cos, sigma, prior, blind, rest_step, cos_table, bins, options.sub_bins,
-            v_max, options.speed_sigma_bins, options.speed_linear_bins, options.obs_cap,
-            options.rest_cost, options.motion_cost, start_state[0], start_state[1],
+            a,
+            end,
+            first,
+            frac,
+            cos,
+            sigma,
+            prior,
+            blind,
+            rest_step,
+            cos_table,
+            bins,
+            options.sub_bins,
+            v_max,
+            options.speed_sigma_bins,
+            options.speed_linear_bins,
+            options.obs_cap,
+            options.rest_cost,
+            options.motion_cost,
+            start_state[0],
+            start_state[1],
         )
         keep = b - a  # steps a+1 .. b committed
         if a == 0:
@@ -235,8 +268,28 @@ def _obs_table(first, frac, cos, sigma, prior, blind, n, cos_table, cap, out_idx
 
 
 @njit(cache=True)
-def _viterbi(a, end, first, frac, cos, sigma, prior, blind, rest_step, cos_table, bins, sub, v_max,
-             sig_v, lin_v, cap, rest_cost, motion_cost, start_i, start_v):
+def _viterbi(
+    a,
+    end,
+    first,
+    frac,
+    cos,
+    sigma,
+    prior,
+    blind,
+    rest_step,
+    cos_table,
+    bins,
+    sub,
+    v_max,
+    sig_v,
+    lin_v,
+    cap,
+    rest_cost,
+    motion_cost,
+    start_i,
+    start_v,
+):
     """Steps a..end; returns (angle bin mod one turn, speed) per step, total cost, and each
     step's observation cost along the path."""
     nv = v_max + 1

@@ -49,9 +49,13 @@ class FloorLineOptions:
     min_points: int = 6  # fewest returns of a candidate line
     max_slope: float = 0.2  # |du/dX| of a floor line (cross slope / cos theta)
     noise_m: float = 0.002  # floor of the line-fit scatter in the clipping
-    min_span_m: float = 0.15  # a line spans this much of X at least (a wall is a line of constant X)
+    min_span_m: float = (
+        0.15  # a line spans this much of X at least (a wall is a line of constant X)
+    )
     inner_margin_m: float = 0.3  # the floor reaches this close to the innermost X the scanner sees
-    max_beams: int = 1300  # beams used per profile (a stride over denser profiles): ample for a start
+    max_beams: int = (
+        1300  # beams used per profile (a stride over denser profiles): ample for a start
+    )
 
 
 @dataclass(frozen=True, eq=False)
@@ -118,8 +122,26 @@ def detect_floor_lines(chunk, device, options: FloorLineOptions = FloorLineOptio
 
 
 @njit(cache=True)
-def _detect(rng, ang, valid, t0, dt, r0, offset, max_range, lateral, window, k_side, min_points,
-            max_slope, noise, min_span, inner_margin, dead_tan, stride):
+def _detect(
+    rng,
+    ang,
+    valid,
+    t0,
+    dt,
+    r0,
+    offset,
+    max_range,
+    lateral,
+    window,
+    k_side,
+    min_points,
+    max_slope,
+    noise,
+    min_span,
+    inner_margin,
+    dead_tan,
+    stride,
+):
     n_prof, n_beam = rng.shape
     out = np.zeros((n_prof, 2, 2 * k_side, 7))
     au = np.empty(n_beam)
@@ -161,15 +183,44 @@ def _detect(rng, ang, valid, t0, dt, r0, offset, max_range, lateral, window, k_s
             sx = gx[g, :n][order]
             su = gu[g, :n][order]
             st = gt[g, :n][order]
-            _candidates(sa, sx, su, st, window, k_side, min_points, max_slope, noise, min_span,
-                        inner_margin, dead_tan, offset, side == 1,
-                        out[p, half, side * k_side:(side + 1) * k_side])
+            _candidates(
+                sa,
+                sx,
+                su,
+                st,
+                window,
+                k_side,
+                min_points,
+                max_slope,
+                noise,
+                min_span,
+                inner_margin,
+                dead_tan,
+                offset,
+                side == 1,
+                out[p, half, side * k_side : (side + 1) * k_side],
+            )
     return out
 
 
 @njit(cache=True)
-def _candidates(sa, sx, su, st, window, k_side, min_points, max_slope, noise, min_span, inner_margin,
-                dead_tan, offset, zenith_side, slots):
+def _candidates(
+    sa,
+    sx,
+    su,
+    st,
+    window,
+    k_side,
+    min_points,
+    max_slope,
+    noise,
+    min_span,
+    inner_margin,
+    dead_tan,
+    offset,
+    zenith_side,
+    slots,
+):
     n = sa.size
     count = np.empty(n, np.int64)
     j = 0
@@ -193,7 +244,9 @@ def _candidates(sa, sx, su, st, window, k_side, min_points, max_slope, noise, mi
         for i in range(n):  # suppress windows that overlap this one (a window apart)
             if sa[i] > lo - window and sa[i] < hi + window:
                 free[i] = False
-        if _fit_line(sa, sx, su, st, lo, hi, window, min_points, max_slope, noise, min_span, slots[filled]):
+        if _fit_line(
+            sa, sx, su, st, lo, hi, window, min_points, max_slope, noise, min_span, slots[filled]
+        ):
             # The floor passes under the wheel: its line reaches the innermost X the scanner
             # sees at that height (X = 0 on the zenith side, the dead angle's edge below the
             # axis). A face across the path (a door recess, a pillar) is a line of constant u

@@ -53,10 +53,14 @@ class Ambiguity:
 
     def report(self) -> dict[str, Any]:
         cost = None if not math.isfinite(self.cost_difference) else round(self.cost_difference, 3)
-        return {"t_s": [round(self.t0_s, 3), round(self.t1_s, 3)], "kind": self.kind,
-                "theta_rad": round(self.theta_rad, 5), "alternative_rad": round(self.alternative_rad, 5),
-                "spread_mrad": round(1e3 * abs(self.alternative_rad - self.theta_rad), 2),
-                "cost_difference": cost}
+        return {
+            "t_s": [round(self.t0_s, 3), round(self.t1_s, 3)],
+            "kind": self.kind,
+            "theta_rad": round(self.theta_rad, 5),
+            "alternative_rad": round(self.alternative_rad, 5),
+            "spread_mrad": round(1e3 * abs(self.alternative_rad - self.theta_rad), 2),
+            "cost_difference": cost,
+        }
 
 
 def merge_intervals(intervals: list[tuple[float, float]]) -> list[tuple[float, float]]:
@@ -69,14 +73,17 @@ def merge_intervals(intervals: list[tuple[float, float]]) -> list[tuple[float, f
     return [(a, b) for a, b in out]
 
 
-def splice(theta: ThetaSeries, reference: np.ndarray, lost: list[tuple[float, float]],
-           blend_s: float = 0.1) -> ThetaSeries:
+def splice(
+    theta: ThetaSeries, reference: np.ndarray, lost: list[tuple[float, float]], blend_s: float = 0.1
+) -> ThetaSeries:
     """``theta`` with ``reference`` (at the same instants) in the ``lost`` stretches and
     ``blend_s`` either side (blended linearly over another ``blend_s``), kept monotone."""
     t = theta.t_s
     w = np.zeros(t.size)
     for a, b in lost:
-        w = np.maximum(w, np.clip(np.minimum(t - (a - 2 * blend_s), (b + 2 * blend_s) - t) / blend_s, 0.0, 1.0))
+        w = np.maximum(
+            w, np.clip(np.minimum(t - (a - 2 * blend_s), (b + 2 * blend_s) - t) / blend_s, 0.0, 1.0)
+        )
     out = (1 - w) * theta.theta_rad + w * reference
     return ThetaSeries(t_s=t, theta_rad=np.maximum.accumulate(out))
 
@@ -86,7 +93,9 @@ def vertical_rests(theta: ThetaSeries) -> list[tuple[int, int, float]]:
     0.004..0.3 rad of a vertical, with that vertical (a multiple of pi)."""
 
     th = theta.theta_rad
-    still = np.r_[np.abs(np.diff(th)) < 2e-4, False]  # 0.02 rad/s: no rest pairs hold it near a vertical
+    still = np.r_[
+        np.abs(np.diff(th)) < 2e-4, False
+    ]  # 0.02 rad/s: no rest pairs hold it near a vertical
     out = []
     for a, b in true_runs(still):
         if b - a + 1 < _REST_MIN_PROFILES:
@@ -110,8 +119,16 @@ def mirrored(theta: ThetaSeries, a: int, b: int, vertical: float) -> ThetaSeries
     return ThetaSeries(t_s=theta.t_s, theta_rad=np.maximum.accumulate(th))
 
 
-def branch_cost(theta: ThetaSeries, start, t0_s: float, t1_s: float, jerk_scale: float,
-                jerk_delta: float, *, flatness_m: float = 0.0005) -> float:
+def branch_cost(
+    theta: ThetaSeries,
+    start,
+    t0_s: float,
+    t1_s: float,
+    jerk_scale: float,
+    jerk_delta: float,
+    *,
+    flatness_m: float = 0.0005,
+) -> float:
     """The data and motion cost of ``theta`` over [t0, t1] on fixed data: the start's floor
     lines with their own scatter (not the start's coarser floor allowance), and the
     refinement's Huber jerk prior. Both branches of a rest are scored on exactly these terms."""
@@ -176,9 +193,15 @@ def refine_with_recovery(
             break
         lost_again = lost_of(again)
         better = sum(b - a for a, b in lost_again) < sum(b - a for a, b in lost)
-        history.append({"kind": "lost floor lines", "lost_intervals_s": [[round(a, 3), round(b, 3)] for a, b in lost[:50]],
-                        "lost_s": round(sum(b - a for a, b in lost), 3),
-                        "after_s": round(sum(b - a for a, b in lost_again), 3), "kept": bool(better)})
+        history.append(
+            {
+                "kind": "lost floor lines",
+                "lost_intervals_s": [[round(a, 3), round(b, 3)] for a, b in lost[:50]],
+                "lost_s": round(sum(b - a for a, b in lost), 3),
+                "after_s": round(sum(b - a for a, b in lost_again), 3),
+                "kept": bool(better),
+            }
+        )
         if not better:
             break
         refined = again
@@ -191,8 +214,16 @@ def refine_with_recovery(
             # So near the vertical the two floor distances differ by R0 eps^2 / 2, a fraction of
             # a millimetre: no solve can decide, the motion placed it.
             level = level_of(a, b)
-            ambiguous.append(Ambiguity(float(t[a]), float(t[b - 1]), "mirror branch at a vertical", level,
-                                       2 * v - level, float("nan")))
+            ambiguous.append(
+                Ambiguity(
+                    float(t[a]),
+                    float(t[b - 1]),
+                    "mirror branch at a vertical",
+                    level,
+                    2 * v - level,
+                    float("nan"),
+                )
+            )
     decidable = [r for r in rests if abs(level_of(r[0], r[1]) - r[2]) >= _MIRROR_UNSEEN]
     for a, b, v in sorted(decidable, key=lambda r: r[0] - r[1])[:_MIRROR_SOLVES]:
         # Both branches refined alike on the rest and ~2 s either side (ends free), scored on
@@ -208,8 +239,13 @@ def refine_with_recovery(
         theirs = branch_cost(alt.theta, start, t0, t1, jerk_scale, jerk_delta)
         level = float(np.median(here.theta.theta_rad[a - lo : b - lo]))
         other = float(np.median(alt.theta.theta_rad[a - lo : b - lo]))
-        entry = {"kind": "mirror branch at a vertical", "t_s": [round(float(t[a]), 3), round(float(t[b - 1]), 3)],
-                 "cost": round(mine, 3), "mirror_cost": round(theirs, 3), "kept": False}
+        entry = {
+            "kind": "mirror branch at a vertical",
+            "t_s": [round(float(t[a]), 3), round(float(t[b - 1]), 3)],
+            "cost": round(mine, 3),
+            "mirror_cost": round(theirs, 3),
+            "kept": False,
+        }
         history.append(entry)
         if abs(other - level) < 2 * _VERTICAL_REST_MIN:
             continue  # the solve slid back to this branch: the data hold it there
@@ -230,8 +266,16 @@ def refine_with_recovery(
             refined, other, (mine, theirs) = again, level, (theirs, mine)
             level = float(np.median(refined.theta.theta_rad[a:b]))
         if theirs - mine < _DECISIVE:
-            ambiguous.append(Ambiguity(float(t[a]), float(t[b - 1]), "mirror branch at a vertical", level, other,
-                                       theirs - mine))
+            ambiguous.append(
+                Ambiguity(
+                    float(t[a]),
+                    float(t[b - 1]),
+                    "mirror branch at a vertical",
+                    level,
+                    other,
+                    theirs - mine,
+                )
+            )
     return refined, history, ambiguous
 
 
@@ -247,7 +291,9 @@ def blind_rest_ambiguities(theta: ThetaSeries, start) -> list[Ambiguity]:
         level = float(np.median(theta.theta_rad[a:b]))
         centre = math.pi / 2 + math.pi * math.floor(level / math.pi)
         edge = centre - half if level >= centre else centre + half  # the band's farther edge
-        out.append(Ambiguity(float(t[a]), float(t[b - 1]), "rest with no floor in view", level, edge, 0.0))
+        out.append(
+            Ambiguity(float(t[a]), float(t[b - 1]), "rest with no floor in view", level, edge, 0.0)
+        )
     return out
 
 
@@ -261,7 +307,11 @@ def widen_sigma(theta: ThetaSeries, ambiguous: list[Ambiguity]) -> ThetaSeries:
     for amb in ambiguous:
         inside = (theta.t_s >= amb.t0_s) & (theta.t_s <= amb.t1_s)
         spread = abs(amb.alternative_rad - amb.theta_rad)
-        floor = spread / 2 if amb.kind.startswith("mirror") or amb.kind.startswith("start") else spread / math.sqrt(3)
+        floor = (
+            spread / 2
+            if amb.kind.startswith("mirror") or amb.kind.startswith("start")
+            else spread / math.sqrt(3)
+        )
         sigma[inside] = np.maximum(sigma[inside], floor)
     return ThetaSeries(t_s=theta.t_s, theta_rad=theta.theta_rad, sigma_rad=sigma)
 
@@ -278,5 +328,13 @@ def upright_start_ambiguity(theta: ThetaSeries, start) -> list[Ambiguity]:
     if stop < _REST_MIN_PROFILES:
         return []
     half = _MIRROR_UNSEEN
-    return [Ambiguity(float(theta.t_s[0]), float(theta.t_s[stop]), "start held upright (the paper's theta(0) = 0)",
-                      float(th[0]), float(th[0]) + half, float("nan"))]
+    return [
+        Ambiguity(
+            float(theta.t_s[0]),
+            float(theta.t_s[stop]),
+            "start held upright (the paper's theta(0) = 0)",
+            float(th[0]),
+            float(th[0]) + half,
+            float("nan"),
+        )
+    ]

@@ -30,7 +30,9 @@ class RestOptions:
     moving_ratio: float = 2.5
     min_beams: int = 20  # fewest beams valid in both profiles for a comparison
     quantile: float = 0.9  # of the beams' range changes (see the module docstring)
-    noise_factor: float = 2.0  # a rest's lag-1 change: at most this times the capture's 2nd percentile
+    noise_factor: float = (
+        2.0  # a rest's lag-1 change: at most this times the capture's 2nd percentile
+    )
 
 
 @njit(cache=True)
@@ -85,8 +87,18 @@ class RestScanner:
         valid = np.ascontiguousarray(chunk.valid)
         if rng.shape[1] != self.prev_rng.shape[1]:  # another beam count: no comparison across
             self._reset(rng.shape[1])
-        self.parts.append(_changes(rng, valid, self.prev_rng, self.prev_valid, self.lags,
-                                   self.options.min_beams, self.options.quantile, self.stride))
+        self.parts.append(
+            _changes(
+                rng,
+                valid,
+                self.prev_rng,
+                self.prev_valid,
+                self.lags,
+                self.options.min_beams,
+                self.options.quantile,
+                self.stride,
+            )
+        )
         depth = self.prev_rng.shape[0]
         self.prev_rng = np.concatenate([self.prev_rng, rng])[-depth:]
         self.prev_valid = np.concatenate([self.prev_valid, valid])[-depth:]
@@ -95,7 +107,9 @@ class RestScanner:
         return np.concatenate(self.parts) if self.parts else np.zeros((0, len(LAGS)))
 
 
-def classify(changes: np.ndarray, options: RestOptions = RestOptions()) -> tuple[np.ndarray, np.ndarray]:
+def classify(
+    changes: np.ndarray, options: RestOptions = RestOptions()
+) -> tuple[np.ndarray, np.ndarray]:
     """(rest, moving) per profile pair (k, k + 1), shape (P - 1,), from
     :meth:`RestScanner.changes`.
 
