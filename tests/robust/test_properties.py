@@ -168,9 +168,12 @@ def test_text_round_trips_within_their_decimals(n, t0, seed):
     io.write_trajectory(folder / "t.tum", traj)
     back, tback = io.read_theta(folder / "t.csv"), io.read_trajectory(folder / "t.tum")
     assert_allclose(back.t_s, t, rtol=0, atol=5e-10 + 1e-16 * t.max())  # %.9f
-    assert_allclose(back.theta_rad, theta.theta_rad, rtol=0, atol=5e-13)  # %.12f
+    # %.12f: half a unit of the last decimal, plus the few ulps of printing and parsing a double
+    assert_allclose(
+        back.theta_rad, theta.theta_rad, rtol=0, atol=5e-13 + 1e-15 * np.abs(theta.theta_rad).max()
+    )
     assert_allclose(tback.t_s, t, rtol=0, atol=5e-10 + 1e-16 * t.max())
-    assert_allclose(tback.positions_xyz, traj.positions_xyz, rtol=0, atol=5e-10)
+    assert_allclose(tback.positions_xyz, traj.positions_xyz, rtol=0, atol=5e-10 + 1e-15 * 100)
     # 9 decimals per component, renormalised on reading: the same rotation (q or -q)
     dots = np.abs(np.sum(tback.quat_xyzw * traj.quat_xyzw, axis=1))
     assert np.all(dots > 1 - 1e-8)
