@@ -98,7 +98,7 @@ def test_capture_without_floor_is_one_line_error_and_no_outputs(tmp_path, rollin
     assert proc.returncode == 2
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and "nofloor.npz" in lines[0] and "floor" in lines[0]
-    assert list(out.iterdir()) == []
+    assert not out.exists()  # the folder this run created is removed with its staging folder
 
 
 def test_less_than_a_turn_is_refused(tmp_path, rolling):

@@ -575,7 +575,7 @@ def test_guarded_turns_sigterm_into_143_and_restores_the_handler(tmp_path):
         result = CliRunner().invoke(app, args)
         assert result.exit_code == 143, result.output
         assert ONE_LINE in result.output
-        assert not stage_dirs[-1].exists() and list((tmp_path / "out").iterdir()) == []
+        assert not stage_dirs[-1].exists() and not (tmp_path / "out").exists()  # it made it
     assert signal.getsignal(signal.SIGTERM) is before
 
 

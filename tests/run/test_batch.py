@@ -245,7 +245,7 @@ def test_cli_bad_capture_is_an_error_row_and_exit_2(captures, tmp_path):
         "c2": "ok",
     }, rows
     assert "broken.npz" in rows["broken"]["message"] and "truncated" in rows["broken"]["message"]
-    assert list((out / "broken").iterdir()) == []  # nothing of the failed run remains
+    assert not (out / "broken").exists()  # nothing of the failed run remains, not even its folder
     assert {p.name for p in (out / "c0").iterdir()} == OUTPUTS
     errors = [line for line in result.output.splitlines() if line.startswith("vilma-opt: error:")]
     assert len(errors) == 1 and "broken.npz" in errors[0]

@@ -93,6 +93,7 @@ def batch_command(
                 on_plan=on_plan,
                 on_result=on_result,
                 log_level=logging.WARNING if verbose else logging.CRITICAL,
+                extra_inputs={"--config": config},
             )
     except KeyboardInterrupt as exc:
         err_console().print(

@@ -29,7 +29,13 @@ SetOpt = Annotated[
     Optional[list[str]],
     typer.Option("--set", help="Override one config value: section.key=value (repeatable)."),
 ]
-OutOpt = Annotated[Path, typer.Option("--out", "-o", help="Output folder.")]
+def _out_folder(value: str | Path) -> Path | str:
+    # Path("") would be the working directory; kept as "" so the run refuses it (one line).
+    # (The default arrives as a Path.)
+    return Path(value) if str(value).strip() else ""
+
+
+OutOpt = Annotated[Path, typer.Option("--out", "-o", help="Output folder.", parser=_out_folder)]
 VerboseOpt = Annotated[bool, typer.Option("--verbose", "-v", help="Show tracebacks and details.")]
 
 EXIT_INPUT = 2

@@ -109,21 +109,32 @@ def compare_command(
     if modes == ["cloud"]:
         if reference is None:
             raise ConfigError("compare CLOUD needs --reference REF (the TLS cloud)")
-        _clouds(cloud, reference, initial_transform, out, cfg)
+        _clouds(cloud, reference, initial_transform, out, cfg, config)
     elif modes == ["theta"]:
-        _theta(theta, reference, out, cfg)
+        _theta(theta, reference, out, cfg, config)
     else:
-        _trajectories(trajectory, reference, out, cfg)
+        _trajectories(trajectory, reference, out, cfg, config)
 
 
 def _clouds(
-    cloud_path: Path, reference_path: Path, initial_path: Optional[Path], out: Path, cfg
+    cloud_path: Path,
+    reference_path: Path,
+    initial_path: Optional[Path],
+    out: Path,
+    cfg,
+    config_path: Optional[Path],
 ) -> None:
     from ..run import compare_cloud_files
 
     with progress("comparing") as update:
         run = compare_cloud_files(
-            cloud_path, reference_path, out, cfg, initial_transform=initial_path, progress=update
+            cloud_path,
+            reference_path,
+            out,
+            cfg,
+            initial_transform=initial_path,
+            progress=update,
+            inputs={"--config": config_path},
         )
     _print_cloud_summary(cloud_path, reference_path, out, run.result, run.seconds)
 
@@ -198,10 +209,10 @@ def _print_cloud_summary(cloud_path, reference_path, out, r, seconds: dict) -> N
     print_summary(f"compare {cloud_path} against {reference_path} -> {out}", rows)
 
 
-def _theta(paths, truth_path: Optional[Path], out: Path, cfg) -> None:
+def _theta(paths, truth_path: Optional[Path], out: Path, cfg, config_path) -> None:
     from ..run import compare_theta_files
 
-    result = compare_theta_files(paths, truth_path, out, cfg)
+    result = compare_theta_files(paths, truth_path, out, cfg, {"--config": config_path})
     rows = []
     if result.difference_rad is not None:
         d = result.difference_rad
@@ -222,10 +233,10 @@ def _theta(paths, truth_path: Optional[Path], out: Path, cfg) -> None:
     print_summary(f"compare theta -> {out}", rows)
 
 
-def _trajectories(paths, truth_path: Optional[Path], out: Path, cfg) -> None:
+def _trajectories(paths, truth_path: Optional[Path], out: Path, cfg, config_path) -> None:
     from ..run import compare_trajectory_files
 
-    result = compare_trajectory_files(paths, truth_path, out, cfg)
+    result = compare_trajectory_files(paths, truth_path, out, cfg, {"--config": config_path})
     rows = []
     if result.difference_m is not None:
         d = result.difference_m

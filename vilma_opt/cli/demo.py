@@ -51,7 +51,9 @@ def demo_command(
     ]
     cfg = resolve_config(config, overrides)
     with progress("simulating and refining") as update:
-        result = demo(out, cfg, progress=lambda name, d, t: update(d, t))
+        result = demo(
+            out, cfg, progress=lambda name, d, t: update(d, t), inputs={"--config": config}
+        )
     sim, run, written = result.simulation, result.run, result.report
 
     truth = sim.theta_floor_truth

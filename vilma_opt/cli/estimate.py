@@ -66,7 +66,7 @@ def estimate_command(
             }
         )
     with progress("estimating theta") as update:
-        run = estimate_file(capture, out, cfg, progress=update)
+        run = estimate_file(capture, out, cfg, progress=update, inputs={"--config": config})
     est, diagnostics = run.estimate, run.diagnostics
     print_summary(
         f"theta of {capture} -> {out}",
@@ -143,6 +143,7 @@ def reconstruct_command(
             mode=None if mode is None else ReconstructMode(mode.value),
             states_path=states,
             progress=update,
+            inputs={"--config": config},
         )
     report, used = run.report, run.config
     n_all = report["points"]

@@ -62,7 +62,13 @@ def refine_command(
     start = read_theta(initial) if initial else None
     with progress("refine") as update:
         report = refine_file(
-            capture, out, cfg, initial=start, progress=lambda name, d, t: update(d, t), plots=True
+            capture,
+            out,
+            cfg,
+            initial=start,
+            progress=lambda name, d, t: update(d, t),
+            plots=True,
+            inputs={"--initial": initial, "--config": config},
         )
     cap, ref, est, st = (
         report["capture"],

@@ -113,6 +113,7 @@ def simulate_command(
             capture_formats=[c.value for c in capture_format or list(CaptureFormat)],
             cloud_formats=cloud_format,
             progress=update,
+            inputs={"--config": config},
         )
     print_summary(
         f"simulated {run.simulation.scene.name} -> {out}",

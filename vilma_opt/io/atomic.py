@@ -21,6 +21,12 @@ A run's set of files (:class:`StagedOutputDir`)
     the folder holds no complete output (a run died while publishing; re-run it). Files of an
     earlier run that the new set does not include (e.g. ``cloud.ply`` after switching to LAZ
     only) are left as they are.
+    A set never replaces an input of its run: given ``inputs``, an output whose target is one of
+    them (the same resolved path, or the same device and inode: a hard link) is refused when
+    its name is first used and again while publishing. Given ``foreign_markers`` (the reports
+    of the other commands), a folder holding one is refused: one command's set per folder, so
+    a marker present still speaks for the whole folder. The output folder is made only when the
+    run starts writing, and removed again (with any parent it made) if nothing was published.
     The CLI's signal handlers hold SIGINT and SIGTERM back during these renames (they take
     milliseconds; see :func:`defer_until_published`), so only SIGKILL or a crash can hit step 2.
     Two runs publishing into one folder at once take turns (a lock on the folder).
@@ -48,7 +54,7 @@ import tempfile
 import threading
 import time
 import uuid
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterable, Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -157,21 +163,36 @@ class StagedOutputDir:
     published and the staging folder is removed. Files already in the output folder from an
     earlier run are only replaced by complete new ones, and the set's marker file (see the
     module doc: ``report.json``, or the set's last ``.json``) is removed first and published
-    last. ``marker`` names the marker explicitly. Creating one removes the stale staging
+    last. ``marker`` names the marker explicitly. Entering it removes the stale staging
     folders and partial files of dead runs in ``out_dir`` (never a live run's).
+
+    ``inputs`` ({role: path}, e.g. ``{"the capture": p, "--config": c}``): no output may replace
+    one of them; ``outputs``: the output names known at once, checked before the run's work.
+    ``foreign_markers``: other sets' markers; a folder holding one is refused.
     """
 
-    def __init__(self, out_dir: str | Path, *, marker: str | None = None):
+    def __init__(
+        self,
+        out_dir: str | Path,
+        *,
+        marker: str | None = None,
+        inputs: Mapping[str, str | Path | None] | None = None,
+        outputs: Iterable[str] = (),
+        foreign_markers: Iterable[str] = (),
+    ):
+        if isinstance(out_dir, str) and not out_dir.strip():
+            # Path("") is the working directory: an empty --out is a mistake, not a request.
+            raise OutputError("--out is empty: name an output folder (--out . for this one)")
         self.out_dir = Path(out_dir)
+        self._inputs = _input_identities(inputs or {})
+        self._foreign = tuple(m for m in foreign_markers if m != marker)
+        for name in outputs:  # the names known now: refuse before the run's work, not after
+            self._refuse_input(name)
+        self._refuse_foreign_set()
         if self.out_dir.exists() and not self.out_dir.is_dir():
             raise OutputError(f"{self.out_dir}: exists and is not a folder")
-        try:
-            self.out_dir.mkdir(parents=True, exist_ok=True)
-        except OSError as exc:
-            raise OutputError(
-                f"{self.out_dir}: cannot create output folder ({exc.strerror})"
-            ) from None
-        self.removed_stale: list[Path] = remove_stale(self.out_dir)
+        self._created: list[Path] = []  # the folders this run made (removed if left empty)
+        self.removed_stale: list[Path] = []
         self._stage: Path | None = None  # created on entering (or by the first path())
         self._names: list[str] = []
         self._marker = marker
@@ -183,19 +204,39 @@ class StagedOutputDir:
 
     def path(self, name: str) -> Path:
         """Where to write output ``name`` while the run is in progress."""
-        stage = self._ensure_stage()
         if name not in self._names:
+            self._refuse_input(name)
             self._names.append(name)
-        return stage / name
+        return self._ensure_stage() / name
+
+    def _refuse_input(self, name: str) -> None:
+        """An output that would replace one of the run's inputs (by path or by inode) is an
+        error: publishing renames over it, and the user's file would be gone."""
+        role = _input_role(self.out_dir / name, self._inputs)
+        if role is not None:
+            raise OutputError(
+                f"{self.out_dir / name}: is an input of this run ({role}); choose another --out"
+            )
+
+    def _refuse_foreign_set(self) -> None:
+        """A folder holding another command's set (its marker) is not ours to publish into: the
+        two sets would mix, and the other's marker would still say its set is complete."""
+        for other in self._foreign:
+            if (self.out_dir / other).is_file():
+                raise OutputError(
+                    f"{self.out_dir}: holds {other}, the outputs of another command; "
+                    "choose another --out (one command's outputs per folder)"
+                )
 
     def _ensure_stage(self) -> Path:
         # Created with interruptions deferred, and removed if one arrives: a signal between
         # mkdtemp and the owner record (or before the with block owns it) leaks nothing.
         if self._stage is None:
+            self._open_folder()
             stage = None
             try:
                 with _publishing():
-                    stage = Path(tempfile.mkdtemp(prefix=STAGING_PREFIX, dir=self.out_dir))
+                    stage = self._make_stage()
                     _write_owner(stage)
             except BaseException as exc:
                 if stage is not None:
@@ -207,6 +248,25 @@ class StagedOutputDir:
                 raise
             self._stage = stage
         return self._stage
+
+    def _make_stage(self) -> Path:
+        try:
+            return Path(tempfile.mkdtemp(prefix=STAGING_PREFIX, dir=self.out_dir))
+        except FileNotFoundError:
+            # A failed run beside us removed the folder it had made (and we had found) as empty.
+            self.out_dir.mkdir(parents=True, exist_ok=True)
+            return Path(tempfile.mkdtemp(prefix=STAGING_PREFIX, dir=self.out_dir))
+
+    def _open_folder(self) -> None:
+        # Only when the run starts writing: an input error before that leaves no folder.
+        self._created = _missing_folders(self.out_dir)
+        try:
+            self.out_dir.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise OutputError(
+                f"{self.out_dir}: cannot create output folder ({exc.strerror})"
+            ) from None
+        self.removed_stale = remove_stale(self.out_dir)
 
     def final_path(self, name: str) -> Path:
         return self.out_dir / name
@@ -234,6 +294,8 @@ class StagedOutputDir:
             if self._stage is not None:
                 with _publishing():
                     shutil.rmtree(self._stage, ignore_errors=True)
+            if not self.published:
+                _remove_if_empty(self._created)
 
     def _publish(self) -> None:
         global _published
@@ -248,6 +310,11 @@ class StagedOutputDir:
         order = [n for n in self._names if n != marker] + ([marker] if marker else [])
         done = 0
         with _publishing(), _folder_lock(self.out_dir):
+            # Again under the lock: an input may have appeared there (or another command's
+            # set been published) since the run started.
+            for name in order:
+                self._refuse_input(name)
+            self._refuse_foreign_set()
             try:
                 if marker is not None:
                     with contextlib.suppress(FileNotFoundError):
@@ -265,6 +332,58 @@ class StagedOutputDir:
             self.published = True
             with _published_lock:
                 _published += 1
+
+
+# --------------------------------------------------------------------------- inputs, folders
+
+
+def _input_identities(inputs: Mapping[str, str | Path | None]) -> list[tuple[str, Path, Any]]:
+    """(role, resolved path, (st_dev, st_ino) or None) of each input given."""
+    found = []
+    for role, path in inputs.items():
+        if path is None or str(path) == "":
+            continue
+        found.append((role, Path(path).resolve(), _file_id(Path(path))))
+    return found
+
+
+def _file_id(path: Path) -> tuple[int, int] | None:
+    try:
+        st = path.stat()
+    except (OSError, ValueError):
+        return None
+    return (st.st_dev, st.st_ino)
+
+
+def _input_role(target: Path, inputs: list[tuple[str, Path, Any]]) -> str | None:
+    """The role of the input ``target`` is (same resolved path, or a hard link of it), or None."""
+    if not inputs:
+        return None
+    resolved, file_id = target.resolve(), _file_id(target)
+    for role, path, input_id in inputs:
+        if resolved == path or (file_id is not None and file_id == input_id):
+            return role
+    return None
+
+
+def _missing_folders(folder: Path) -> list[Path]:
+    """The folders ``mkdir(parents=True)`` will create for ``folder``, deepest first."""
+    missing = []
+    for path in (folder, *folder.parents):
+        if path.exists():
+            break
+        missing.append(path)
+    return missing
+
+
+def _remove_if_empty(folders: list[Path]) -> None:
+    """Remove the folders a run created and did not publish into (deepest first): an input
+    error leaves no empty --out behind. rmdir refuses a folder something else has filled."""
+    for folder in folders:
+        try:
+            folder.rmdir()
+        except OSError:
+            return
 
 
 # --------------------------------------------------------------------------- leftovers

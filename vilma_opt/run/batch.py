@@ -42,14 +42,14 @@ import shutil
 import socket
 import time
 import uuid
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from .. import __version__
 from ..config import VilmaConfig, config_to_toml
-from ..errors import BatchError, VilmaError
+from ..errors import BatchError, OutputError, VilmaError
 from .cluster import available_cores, batch_client
 from .discover import SUMMARY_CSV, SUMMARY_MD, discover_captures, output_names, read_capture_list
 
@@ -91,6 +91,7 @@ class Job:
     config: VilmaConfig
     fingerprint: dict[str, Any]
     label: str = ""  # the capture as the summary shows it
+    inputs: tuple[tuple[str, str], ...] = ()  # (role, absolute path): other files it reads
 
 
 @dataclass
@@ -219,9 +220,12 @@ def plan_batch(
     *,
     force: bool = False,
     labels: Sequence[str] | None = None,
+    extra_inputs: Mapping[str, str | Path | None] | None = None,
 ) -> BatchPlan:
-    """One job per capture not already done (all with ``force``); skipped ones become rows."""
+    """One job per capture not already done (all with ``force``); skipped ones become rows.
+    ``extra_inputs``: other files every run reads (``{"--config": path}``), never replaced."""
     out = Path(os.path.abspath(Path(out).expanduser()))
+    read = tuple((role, os.path.abspath(p)) for role, p in (extra_inputs or {}).items() if p)
     paths = [Path(os.path.abspath(Path(c).expanduser())) for c in captures]
     names = output_names(paths)
     sha = config_hash(config)
@@ -229,7 +233,7 @@ def plan_batch(
     for k, (path, name) in enumerate(zip(paths, names)):
         fp = fingerprint(path, config, config_sha256=sha)
         label = labels[k] if labels is not None else str(path)
-        job = Job(str(path), name, str(out / name), config, fp, label)
+        job = Job(str(path), name, str(out / name), config, fp, label, read)
         plan.order.append(name)
         report = None if force else completed_report(job.out_dir, fp)
         if report is not None:
@@ -287,7 +291,9 @@ def run_capture(
     reruns = _clean_stale(out)
     (out / MARKER).unlink(missing_ok=True)  # not done until this run has published everything
     try:
-        report = refine_file(job.capture, out, job.config, progress=progress)
+        report = refine_file(
+            job.capture, out, job.config, progress=progress, inputs=dict(job.inputs)
+        )
     except VilmaError as exc:
         row = _row(job, STATUS_ERROR, message=" ".join(str(exc).split()))
     else:
@@ -434,23 +440,28 @@ def run_batch(
     on_result: RowCallback | None = None,
     write_tables: bool = True,
     log_level: int = logging.CRITICAL,
+    extra_inputs: Mapping[str, str | Path | None] | None = None,
 ) -> BatchResult:
     """Discover, plan, run what is not done, and write ``batch_summary.csv`` / ``.md`` in ``out``.
 
     ``client``: an existing dask.distributed client to use (else one from :func:`batch_client`
     with ``scheduler`` / ``workers``, started only if something needs to run; the local cluster
     has min(captures to run, cores) workers unless ``workers`` says otherwise).
+    ``extra_inputs``: other files the runs read (``{"--config": path}``): no output replaces them.
     """
     if scheduler and workers:
         raise BatchError(
             "--workers sizes the local cluster; an existing scheduler (--scheduler) has its own workers"
         )
+    if not str(out).strip():  # Path("") would be the working directory
+        raise OutputError("--out is empty: name an output folder (--out . for this one)")
     start = time.perf_counter()
     out = Path(out)
     captures = discover_captures(inputs, recursive=recursive, exclude=[out])
     if not captures:
         raise BatchError(f"no captures found in {', '.join(str(i) for i in inputs)}")
-    plan = plan_batch(captures, out, config, force=force, labels=[_label(c) for c in captures])
+    labels = [_label(c) for c in captures]
+    plan = plan_batch(captures, out, config, force=force, labels=labels, extra_inputs=extra_inputs)
     if on_plan:
         on_plan(plan)
     rows = {r["output"]: r for r in plan.rows}

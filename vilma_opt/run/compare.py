@@ -12,7 +12,7 @@ from typing import Any
 from ..config import VilmaConfig
 from ..io.atomic import StagedOutputDir, atomic_path, write_json
 from ..numerics import ProgressFn
-from .folder import StageTimer, write_resolved_config
+from .folder import Inputs, StageTimer, output_dir, write_resolved_config
 
 
 @dataclass(frozen=True, eq=False)
@@ -29,14 +29,19 @@ def compare_cloud_files(
     *,
     initial_transform: Path | None = None,
     progress: ProgressFn | None = None,
+    inputs: Inputs | None = None,
 ) -> CloudComparisonRun:
     """Registration, C2C and M3C2 distances, pillar distances and tilts, drift along the path
-    (:func:`vilma_opt.compare.compare_clouds`); also T_reference_cloud.txt."""
+    (:func:`vilma_opt.compare.compare_clouds`); also T_reference_cloud.txt. ``inputs``: other
+    files the caller read (``{"--config": path}``), never replaced (nor the clouds)."""
     from .. import plots
     from ..compare import compare_clouds, read_transform, to_jsonable
     from ..compare.report import cloud_report
     from ..io import read_cloud
 
+    read = {"the cloud": cloud_path, "--reference": reference_path}
+    read |= {"--initial-transform": initial_transform}
+    stage = output_dir(out_dir, "compare", read | (inputs or {}), ["metrics.json", "config.toml"])
     timer = StageTimer()
     with timer("read"):
         cloud = read_cloud(cloud_path)
@@ -46,7 +51,7 @@ def compare_cloud_files(
         result = compare_clouds(
             cloud, reference, config.compare, initial_transform=initial, progress=progress
         )
-    with StagedOutputDir(out_dir) as stage:
+    with stage:
         with timer("plots"):
             ref_xyz = result.reference_in_cloud_frame(reference)
             images = {
@@ -83,7 +88,11 @@ def compare_cloud_files(
 
 
 def compare_theta_files(
-    paths: tuple[Path, Path], truth_path: Path | None, out_dir: Path, config: VilmaConfig
+    paths: tuple[Path, Path],
+    truth_path: Path | None,
+    out_dir: Path,
+    config: VilmaConfig,
+    inputs: Inputs | None = None,
 ):
     """Two theta series (e.g. the paper's and the refined), against a truth when given; returns
     the :class:`~vilma_opt.compare.trajectory.ThetaComparison`."""
@@ -92,6 +101,7 @@ def compare_theta_files(
     from ..compare.report import theta_report
     from ..io import read_theta
 
+    stage = _series_dir(out_dir, "--theta", paths, truth_path, inputs)
     series = {name: read_theta(p) for name, p in series_names(paths).items()}
     truth = read_theta(truth_path) if truth_path else None
     result = compare_theta(
@@ -101,7 +111,7 @@ def compare_theta_files(
         delta_m=config.compare.trajectory_delta_m,
     )
     _publish_series(
-        out_dir,
+        stage,
         config,
         paths,
         truth_path,
@@ -115,7 +125,11 @@ def compare_theta_files(
 
 
 def compare_trajectory_files(
-    paths: tuple[Path, Path], truth_path: Path | None, out_dir: Path, config: VilmaConfig
+    paths: tuple[Path, Path],
+    truth_path: Path | None,
+    out_dir: Path,
+    config: VilmaConfig,
+    inputs: Inputs | None = None,
 ):
     """Two TUM trajectories, against a truth when given; returns the
     :class:`~vilma_opt.compare.trajectory.TrajectoryComparison`."""
@@ -124,11 +138,12 @@ def compare_trajectory_files(
     from ..compare.report import trajectory_report
     from ..io import read_trajectory
 
+    stage = _series_dir(out_dir, "--trajectory", paths, truth_path, inputs)
     trajs = {name: read_trajectory(p) for name, p in series_names(paths).items()}
     truth = read_trajectory(truth_path) if truth_path else None
     result = compare_trajectories(trajs, truth, delta_m=config.compare.trajectory_delta_m)
     _publish_series(
-        out_dir,
+        stage,
         config,
         paths,
         truth_path,
@@ -153,8 +168,14 @@ def series_names(paths) -> dict:
     return {"A": a, "B": b}
 
 
+def _series_dir(out_dir: Path, option: str, paths, truth_path, inputs: Inputs | None):
+    """The output folder of a theta or trajectory comparison, which replaces none of its files."""
+    read = {f"{option} {i + 1}": p for i, p in enumerate(paths)} | {"--reference": truth_path}
+    return output_dir(out_dir, "compare", read | (inputs or {}), ["metrics.json", "config.toml"])
+
+
 def _publish_series(
-    out: Path,
+    stage: StagedOutputDir,
     config: VilmaConfig,
     paths,
     truth_path: Path | None,
@@ -163,7 +184,7 @@ def _publish_series(
     report: Callable[[dict], Any],
 ) -> None:
     """metrics.json, the plot, the report and config.toml of a theta or trajectory comparison."""
-    with StagedOutputDir(out) as stage:
+    with stage:
         images = plot(stage)
         files = {"files": [str(p) for p in paths], "truth": str(truth_path) if truth_path else None}
         write_json(

@@ -9,9 +9,9 @@ from typing import Any
 from ..config import VilmaConfig
 from ..estimate import ThetaEstimate, estimate_source
 from ..io import open_source, write_theta
-from ..io.atomic import StagedOutputDir, write_json
+from ..io.atomic import write_json
 from ..numerics import ProgressFn
-from .folder import StageTimer, write_resolved_config
+from .folder import Inputs, StageTimer, output_dir, write_resolved_config
 
 
 @dataclass(frozen=True, eq=False)
@@ -26,16 +26,20 @@ def estimate_file(
     config: VilmaConfig,
     *,
     progress: ProgressFn | None = None,
+    inputs: Inputs | None = None,
 ) -> EstimateRun:
     """The paper's estimate (Sec. 3.2) of ``capture``: theta.csv, estimate.json (what was
-    patched, where the floor was not seen) and config.toml in ``out_dir``, published together."""
+    patched, where the floor was not seen) and config.toml in ``out_dir``, published together.
+    ``inputs``: other files the caller read (``{"--config": path}``), never replaced."""
+    names = ["theta.csv", "estimate.json", "config.toml"]
+    stage = output_dir(out_dir, "estimate", {"the capture": capture, **(inputs or {})}, names)
     timer = StageTimer()
     with timer("read"):
         src = open_source(capture, config)  # native .npz: read chunk by chunk while estimating
     with timer("estimate"):
         est = estimate_source(src, config.device, config.estimate, progress=progress)
     diagnostics = est.diagnostics() | {"capture": str(capture), "seconds": timer.seconds}
-    with StagedOutputDir(out_dir) as stage:
+    with stage:
         write_theta(stage.path("theta.csv"), est.theta)
         write_json(stage.path("estimate.json"), diagnostics, final_newline=False)
         write_resolved_config(stage.path("config.toml"), config)

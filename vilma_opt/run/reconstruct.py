@@ -10,11 +10,11 @@ from typing import Any
 from ..config import ReconstructMode, VilmaConfig
 from ..errors import ConfigError, InputFileError
 from ..io import open_source, read_theta, write_trajectory
-from ..io.atomic import StagedOutputDir, write_json
+from ..io.atomic import write_json
 from ..numerics import ProgressFn
 from ..reconstruct import Eq8Placement, Placement
 from .cloud import write_cloud_stream
-from .folder import StageTimer, write_resolved_config
+from .folder import Inputs, StageTimer, output_dir, write_resolved_config
 
 
 @dataclass(frozen=True, eq=False)
@@ -33,11 +33,22 @@ def reconstruct_file(
     mode: ReconstructMode | None = None,
     states_path: str | Path | None = None,
     progress: ProgressFn | None = None,
+    inputs: Inputs | None = None,
 ) -> ReconstructRun:
     """Eq. 8 (in ``reconstruct.mode``) and the Sec. 3.3 filters for every beam of ``capture``
     under the theta of ``theta_path`` (``mode`` overrides the config's), or with ``states_path`` (a ``slope_states.csv``) the
     slope-heading model, per point. Writes cloud.<format> for every output.cloud_formats,
-    trajectory.tum (the sensor poses at theta's instants), reconstruct.json and config.toml."""
+    trajectory.tum (the sensor poses at theta's instants), reconstruct.json and config.toml.
+    ``inputs``: other files the caller read (``{"--config": path}``); no output replaces them,
+    nor the capture, theta or states."""
+    names = [f"cloud.{fmt.value}" for fmt in config.output.cloud_formats]
+    read = {"the capture": capture, "--theta": theta_path, "--states": states_path}
+    stage = output_dir(
+        out_dir,
+        "reconstruct",
+        read | (inputs or {}),
+        [*names, "trajectory.tum", "config.toml", "reconstruct.json"],
+    )
     if mode is not None:
         config = config.model_copy(
             update={"reconstruct": config.reconstruct.model_copy(update={"mode": mode})}
@@ -69,8 +80,7 @@ def reconstruct_file(
                 )
             }
         )
-    names = [f"cloud.{fmt.value}" for fmt in config.output.cloud_formats]
-    with StagedOutputDir(out_dir) as stage:
+    with stage:
         with timer("reconstruct"):
             counts = write_cloud_stream(
                 stage,

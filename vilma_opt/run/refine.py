@@ -36,7 +36,7 @@ from ..reconstruct import Placement, place
 from ..refine import RefineResult
 from . import cloud as cloud_pass
 from .cloud import scratch_dir, write_cloud_stream
-from .folder import write_resolved_config
+from .folder import Inputs, output_dir, write_resolved_config
 from .theta import StageProgress, ThetaRun, refine_source
 
 
@@ -166,14 +166,21 @@ def refine_file(
     initial: ThetaSeries | None = None,
     progress: StageProgress | None = None,
     plots: bool = False,
+    inputs: Inputs | None = None,
 ) -> dict[str, Any]:
     """``vilma-opt refine`` as a library call: read, refine, write all outputs into ``out_dir``.
 
     Native ``.npz`` captures are read chunk by chunk (any length); other formats are read whole.
     Outputs are staged and published together only when every stage succeeded (a failed or
     killed run leaves the folder as it was). Returns the report written to report.json.
+    ``inputs``: the other files the caller read for this run (``{"--initial": path}``): no
+    output may replace them (nor the capture).
     """
-    with StagedOutputDir(out_dir) as stage:
+    known = ["theta.csv", "trajectory.tum", "report.json", "config.toml"]
+    known += [f"cloud.{fmt.value}" for fmt in config.output.cloud_formats]
+    with output_dir(
+        out_dir, "refine", {"the capture": capture_path, **(inputs or {})}, known
+    ) as stage:
         t0 = time.perf_counter()
         source = open_source(capture_path, config)
         _, report = refine_to_folder(

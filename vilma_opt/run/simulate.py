@@ -15,7 +15,7 @@ from ..config import CloudFormat, VilmaConfig
 from ..io import write_capture, write_cloud, write_theta, write_trajectory
 from ..io.atomic import StagedOutputDir, atomic_path, write_json
 from ..numerics import ProgressFn
-from .folder import StageTimer, write_resolved_config
+from .folder import Inputs, StageTimer, output_dir, write_resolved_config
 from .refine import refine_to_folder
 from .theta import StageProgress, ThetaRun
 
@@ -36,19 +36,23 @@ def simulate_folder(
     capture_formats: Sequence[str] = CAPTURE_FORMATS,
     cloud_formats: Sequence[CloudFormat] | None = None,
     progress: ProgressFn | None = None,
+    inputs: Inputs | None = None,
 ) -> SimulationRun:
     """Simulate ``config.simulate`` and write capture.npz / capture.e57, truth_theta.csv (world
     theta at each profile's zenith instant), truth_theta_floor.csv (floor-relative theta),
     truth_theta_full.csv and truth_trajectory.tum (full rate), truth_cloud.*, tls_reference.*
     with tls_transform.json / .txt (T_tls_world), config.toml and simulation.json. Nothing is
-    published if a step fails."""
+    published if a step fails. ``inputs``: the files the caller read (``{"--config": path}``),
+    never replaced."""
     from ..simulate import simulate
 
     captures = list(dict.fromkeys(capture_formats))
     clouds = list(dict.fromkeys(cloud_formats or list(config.simulate.cloud_formats)))
+    known = [f"capture.{fmt}" for fmt in captures] + ["config.toml", "simulation.json"]
+    stage = output_dir(out_dir, "simulate", inputs, known)
     sim = simulate(config.simulate, config.device, progress=progress)
     timer = StageTimer()
-    files = _write_outputs(Path(out_dir), sim, config, captures, clouds, timer)
+    files = _write_outputs(stage, sim, config, captures, clouds, timer)
     return SimulationRun(sim, {**sim.timing_s, **timer.seconds}, files)
 
 
@@ -60,28 +64,34 @@ class DemoRun:
 
 
 def demo(
-    out_dir: str | Path, config: VilmaConfig, *, progress: StageProgress | None = None
+    out_dir: str | Path,
+    config: VilmaConfig,
+    *,
+    progress: StageProgress | None = None,
+    inputs: Inputs | None = None,
 ) -> DemoRun:
-    """Simulate ``config.simulate`` (DIR/capture.npz with its truth) and refine it (DIR/refine/)."""
+    """Simulate ``config.simulate`` (DIR/capture.npz with its truth) and refine it (DIR/refine/).
+    ``inputs``: the files the caller read (``{"--config": path}``), never replaced."""
     from ..simulate import simulate
 
-    out = Path(out_dir)
+    top = output_dir(out_dir, None, inputs, ["capture.npz", "truth_theta.csv"])
+    out = top.out_dir
     sim = simulate(
         config.simulate,
         config.device,
         progress=(lambda d, t: progress("simulate", d, t)) if progress else None,
     )
-    with StagedOutputDir(out) as stage:
+    with top as stage:
         write_capture(stage.path("capture.npz"), sim.capture)
         write_theta(stage.path("truth_theta_floor.csv"), sim.theta_floor_truth)
         write_theta(stage.path("truth_theta.csv"), sim.theta_truth)
-    with StagedOutputDir(out / "refine") as stage:
+    with output_dir(out / "refine", "refine", inputs, ["config.toml"]) as stage:
         run, report = refine_to_folder(sim.capture, stage, config, progress=progress)
     return DemoRun(sim, run, report)
 
 
 def _write_outputs(
-    out: Path, sim: Any, cfg: Any, captures: list, clouds: list, timer: StageTimer
+    stage: StagedOutputDir, sim: Any, cfg: Any, captures: list, clouds: list, timer: StageTimer
 ) -> list[str]:
     names: list[str] = []
 
@@ -89,7 +99,7 @@ def _write_outputs(
         names.append(name)
         return stage.path(name)
 
-    with StagedOutputDir(out) as stage:
+    with stage:
         for fmt in captures:
             with timer(f"write capture.{fmt}"):
                 write_capture(path(f"capture.{fmt}"), sim.capture)
