@@ -204,3 +204,16 @@ def test_batch_runs_do_not_replace_the_config(capture, tmp_path):
     row = run_capture(plan.jobs[0])
     assert row["status"] == "error" and "is an input of this run (--config)" in row["message"]
     assert config.read_text() == "[refine]\nouter_iterations = 2\n"
+
+
+def test_compare_does_not_replace_its_config(capture, tmp_path):
+    d = tmp_path / "D"
+    d.mkdir()
+    shutil.copy(capture["theta"], d / "b.csv")
+    (d / "config.toml").write_text("[refine]\nouter_iterations = 2\n")
+    before = _snapshot(d)
+    result = invoke(
+        "compare", "--theta", capture["theta"], d / "b.csv", "--config", d / "config.toml",
+        "--out", d,
+    )  # fmt: skip
+    _assert_refused(result, d, before, d / "config.toml", "--config")

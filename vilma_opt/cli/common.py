@@ -29,6 +29,8 @@ SetOpt = Annotated[
     Optional[list[str]],
     typer.Option("--set", help="Override one config value: section.key=value (repeatable)."),
 ]
+
+
 def _out_folder(value: str | Path) -> Path | str:
     # Path("") would be the working directory; kept as "" so the run refuses it (one line).
     # (The default arrives as a Path.)
