@@ -52,6 +52,10 @@ CONFIG_FILES = {
     "scalar-for-section": ("device = 3\n", ("device",)),
     "bad-toml": ("[device\ndistance_per_turn_m = 1.572\n", ("not valid TOML",)),
     "duplicate-key": ("[device]\nmin_range_m = 0.1\nmin_range_m = 0.2\n", ("not valid TOML",)),
+    "bool-for-int": ("[refine]\nouter_iterations = true\n", ("refine.outer_iterations", "boolean")),
+    "bool-in-float-tuple": ("[compare]\nicp_voxels_m = [0.2, false]\n", ("compare.icp_voxels_m",)),
+    "range-beyond-a-km": ("[device]\nmax_range_m = 1e308\n", ("device.max_range_m", "1000")),
+    "las-scale-picometre": ("[output]\nlas_scale_m = 1e-12\n", ("output.las_scale_m",)),
 }
 
 SET_VALUES = {
@@ -68,6 +72,14 @@ SET_VALUES = {
     "output.cloud_formats=['xyz']": ("output.cloud_formats",),
     "device.min_range_m=-1": ("device", "min_range_m"),
     "device.profile_rate_hz.x=1": ("device.profile_rate_hz",),
+    # booleans are not numbers (pydantic's lax mode would read true as 1)
+    "refine.outer_iterations=true": ("refine.outer_iterations", "boolean"),
+    "device.max_range_m=false": ("device.max_range_m", "boolean"),
+    "output.las_scale_m=true": ("output.las_scale_m", "boolean"),
+    "input.laser_to_sensor_rotation=[[true,0,0],[0,1,0],[0,0,1]]": ("laser_to_sensor_rotation",),
+    # caught here, not at the LAZ write after the whole computation
+    "device.max_range_m=1e308": ("device.max_range_m", "1000"),
+    "output.las_scale_m=1e-12": ("output.las_scale_m",),
 }
 
 
@@ -87,9 +99,50 @@ def test_bad_config_file(samples, tmp_path, name):
 def test_bad_set_value(samples, override):
     with pytest.raises(ConfigError):
         load_config(None, [override])
+    # labelled --set (not "defaults"): the value came from the command line
     assert_one_line_error(
-        invoke("info", samples["npz"].root, "--set", override), *SET_VALUES[override]
+        invoke("info", samples["npz"].root, "--set", override), "--set", *SET_VALUES[override]
     )
+
+
+def test_set_error_beside_a_config_file_names_its_source(tmp_path):
+    cfg = tmp_path / "ok.toml"
+    cfg.write_text("[device]\nmin_range_m = 0.2\n", encoding="utf-8")
+    with pytest.raises(ConfigError, match=r"^--set: refine\.outer_iterations: .*boolean"):
+        load_config(cfg, ["refine.outer_iterations=true"])
+    with pytest.raises(ConfigError, match=r"ok\.toml with --set: device: .*min_range_m"):
+        load_config(cfg, ["device.max_range_m=0.15"])
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[refine]\nouter_iterations = true\n", encoding="utf-8")
+    with pytest.raises(ConfigError, match=r"bad\.toml: refine\.outer_iterations"):
+        load_config(bad, ["device.max_range_m=100"])
+
+
+def test_numbers_stay_numbers():
+    """Only booleans are refused: an int where a float is expected still reads as that float."""
+    cfg = load_config(None, ["device.max_range_m=100", "compare.icp_voxels_m=[1, 0.5]"])
+    assert cfg.device.max_range_m == 100.0 and cfg.compare.icp_voxels_m == (1.0, 0.5)
+    assert load_config(None, ["filter.enabled=false"]).filter.enabled is False
+
+
+def test_extreme_range_and_scale_still_write_a_laz(tmp_path):
+    """The bounds are chosen so that every accepted pair fits LAS's int32 coordinates: a cloud
+    reaching max_range_m on both sides of the start writes at the finest accepted scale."""
+    import numpy as np
+
+    from vilma_opt.io.cloud_stream import CloudStreamWriter
+    from vilma_opt.model import Cloud
+
+    cfg = load_config(None, ["device.max_range_m=1000", "output.las_scale_m=1e-6"])
+    reach = cfg.device.max_range_m
+    points = np.array([[-reach, -reach, -reach], [reach, reach, reach]]) * (1 - 1e-9)
+    cloud = Cloud(points, np.zeros(2), np.zeros(2), np.zeros(2), np.zeros(2))
+    writer = CloudStreamWriter(
+        tmp_path / "cloud.laz", origin_xyz=np.full(3, -reach), las_scale_m=cfg.output.las_scale_m
+    )
+    writer.write(cloud)
+    writer.close()
+    assert writer.points == 2
 
 
 def test_config_not_utf8_missing_or_a_folder(samples, tmp_path):

@@ -37,7 +37,9 @@ class DeviceConfig(_Section):
         12.25, description="Down channel width on each side of the dead angle."
     )
     min_range_m: float = Field(0.1, description="Shorter returns are invalid.")
-    max_range_m: float = Field(120.0, description="Longer returns are invalid.")
+    # A kilometre is beyond any wheel-borne scanner; the bound also keeps a profile's reach
+    # within LAS's int32 steps at the finest scale (see OutputConfig.las_scale_m).
+    max_range_m: float = Field(120.0, le=1000.0, description="Longer returns are invalid.")
 
     @property
     def rolling_radius_m(self) -> float:
@@ -178,6 +180,10 @@ class OutputConfig(_Section):
     cloud_formats: tuple[CloudFormat, ...] = Field(
         (CloudFormat.LAZ, CloudFormat.PLY), description="Cloud files each run writes."
     )
+    # LAS stores int32 steps of this from an offset max_range below the start pose (run/cloud.py
+    # cloud_origin): with the floor of a micrometre and device.max_range_m <= 1000 m, a profile's
+    # reach (2 * 1000 m / 1e-6 m = 2e9 < 2**31 steps) always fits; a finer scale, or a longer
+    # range, would fail only at the write, after the whole computation.
     las_scale_m: float = Field(
-        0.0001, gt=0, le=0.01, description="LAS/LAZ coordinate resolution (0.1 mm)."
+        0.0001, ge=1e-6, le=0.01, description="LAS/LAZ coordinate resolution (0.1 mm)."
     )

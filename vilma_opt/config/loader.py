@@ -34,14 +34,30 @@ def _apply(data: dict[str, Any], path: list[str], value: Any) -> None:
     node[path[-1]] = value
 
 
-def _one_line(err: ValidationError) -> str:
+def _source(loc: tuple, path: str | Path | None, set_keys: list[list[str]]) -> str:
+    """Who gave the value at ``loc``: ``--set`` when an override reaches it, else the config file.
+    The defaults alone are always valid, so without a file the culprit is an override."""
+    loc_keys = [str(p) for p in loc]
+    reaching = [keys for keys in set_keys if keys[: len(loc_keys)] == loc_keys[: len(keys)]]
+    if path is None:
+        return "--set"
+    if not reaching:
+        return str(path)
+    # a section's own check (min < max, ...) also saw the file's values of that section
+    if any(len(keys) > len(loc_keys) for keys in reaching):
+        return f"{path} with --set"
+    return "--set"
+
+
+def _one_line(err: ValidationError, path: str | Path | None, set_keys: list[list[str]]) -> str:
     first = err.errors()[0]
+    where = _source(first["loc"], path, set_keys)
     loc = ".".join(str(p) for p in first["loc"]) or "config"
     msg = first["msg"].removeprefix("Value error, ")
     if first["type"] == "extra_forbidden":
         msg = "unknown key (check its spelling and section)"
     more = f" (and {err.error_count() - 1} more problems)" if err.error_count() > 1 else ""
-    return f"{loc}: {msg}{more}"
+    return f"{where}: {loc}: {msg}{more}"
 
 
 def load_config(
@@ -49,9 +65,7 @@ def load_config(
 ) -> VilmaConfig:
     """Read a TOML config (or the defaults when ``path`` is None) and apply ``--set`` overrides."""
     data: dict[str, Any] = {}
-    where = "defaults"
     if path is not None:
-        where = str(path)
         try:
             data = tomllib.loads(Path(path).read_text(encoding="utf-8"))
         except FileNotFoundError:
@@ -62,13 +76,15 @@ def load_config(
             raise ConfigError(
                 f"{path}: cannot read the config file ({exc.strerror or exc})"
             ) from None
+    set_keys = []
     for text in overrides:
         keys, value = parse_override(text)
         _apply(data, keys, value)
+        set_keys.append(keys)
     try:
         return VilmaConfig.model_validate(data)
     except ValidationError as exc:
-        raise ConfigError(f"{where}: {_one_line(exc)}") from None
+        raise ConfigError(_one_line(exc, path, set_keys)) from None
 
 
 def config_to_toml(config: VilmaConfig) -> str:

@@ -252,7 +252,9 @@ class SimTlsConfig(_Section):
         0.001, ge=0.0, le=1.0, description="Gaussian range noise, one sigma."
     )
     min_range_m: float = Field(0.6, ge=0.0, description="Shorter returns are dropped.")
-    max_range_m: float = Field(120.0, gt=0.0, description="Longer returns are dropped.")
+    max_range_m: float = Field(
+        120.0, gt=0.0, le=1000.0, description="Longer returns are dropped."
+    )
     offset_xyz_m: tuple[float, float, float] = Field(
         (12.0, -5.0, 1.5), description="World origin in the TLS frame, metres."
     )
