@@ -8,10 +8,11 @@ from typing import Any
 
 from ..config import VilmaConfig
 from ..estimate import ThetaEstimate, estimate_source
-from ..io import open_source, write_theta
+from ..io import write_theta
 from ..io.atomic import StagedOutputDir, write_json
 from ..numerics import ProgressFn
 from .folder import StageTimer, write_resolved_config
+from .source import open_capture
 
 
 @dataclass(frozen=True, eq=False)
@@ -31,12 +32,13 @@ def estimate_file(
     patched, where the floor was not seen) and config.toml in ``out_dir``, published together."""
     timer = StageTimer()
     with timer("read"):
-        src = open_source(capture, config)  # native .npz: read chunk by chunk while estimating
+        watched = open_capture(capture, config)  # native .npz: read chunk by chunk below
     with timer("estimate"):
-        est = estimate_source(src, config.device, config.estimate, progress=progress)
+        est = estimate_source(watched.source, config.device, config.estimate, progress=progress)
     diagnostics = est.diagnostics() | {"capture": str(capture), "seconds": timer.seconds}
     with StagedOutputDir(out_dir) as stage:
         write_theta(stage.path("theta.csv"), est.theta)
         write_json(stage.path("estimate.json"), diagnostics, final_newline=False)
         write_resolved_config(stage.path("config.toml"), config)
+        watched.check_unchanged()
     return EstimateRun(est, diagnostics)

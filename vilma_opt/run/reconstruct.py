@@ -9,12 +9,13 @@ from typing import Any
 
 from ..config import ReconstructMode, VilmaConfig
 from ..errors import ConfigError, InputFileError
-from ..io import open_source, read_theta, write_trajectory
+from ..io import read_theta, write_trajectory
 from ..io.atomic import StagedOutputDir, write_json
 from ..numerics import ProgressFn
 from ..reconstruct import Eq8Placement, Placement
 from .cloud import write_cloud_stream
 from .folder import StageTimer, write_resolved_config
+from .source import open_capture
 
 
 @dataclass(frozen=True, eq=False)
@@ -44,8 +45,9 @@ def reconstruct_file(
         )
     timer = StageTimer()
     with timer("read"):
-        src = open_source(capture, config)  # native .npz: read chunk by chunk below
+        watched = open_capture(capture, config)  # native .npz: read chunk by chunk below
         series = read_theta(theta_path)
+    src = watched.source
     t0, t1 = src.profile_t_s[0], src.profile_t_s[-1]
     if series.t_s[-1] < t0 or series.t_s[0] > t1:
         raise InputFileError(
@@ -71,6 +73,7 @@ def reconstruct_file(
         )
     names = [f"cloud.{fmt.value}" for fmt in config.output.cloud_formats]
     with StagedOutputDir(out_dir) as stage:
+        watched.check_unchanged()  # the checks above read it: the cloud must come from the same
         with timer("reconstruct"):
             counts = write_cloud_stream(
                 stage,
@@ -99,4 +102,5 @@ def reconstruct_file(
         write_trajectory(stage.path("trajectory.tum"), placement.trajectory())
         write_resolved_config(stage.path("config.toml"), config)
         write_json(stage.path("reconstruct.json"), report, final_newline=False)
+        watched.check_unchanged()
     return ReconstructRun(config, report, [*names, "trajectory.tum"])

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import shutil
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -21,7 +22,7 @@ from .. import __version__
 from ..config import ReconstructMode, VilmaConfig
 from ..estimate import ThetaEstimate
 from ..filtering import FilteredCloud, filter_cloud
-from ..io import open_source, write_theta, write_trajectory
+from ..io import write_theta, write_trajectory
 from ..io.atomic import StagedOutputDir, write_json
 from ..model import (
     Capture,
@@ -37,6 +38,7 @@ from ..refine import RefineResult
 from . import cloud as cloud_pass
 from .cloud import scratch_dir, write_cloud_stream
 from .folder import write_resolved_config
+from .source import open_capture
 from .theta import StageProgress, ThetaRun, refine_source
 
 
@@ -111,13 +113,17 @@ def refine_to_folder(
     progress: StageProgress | None = None,
     read_s: float = 0.0,
     plots: bool = False,
+    check_input: Callable[[], None] | None = None,
 ) -> tuple[ThetaRun, dict[str, Any]]:
     """Refine a capture and stream every output into ``stage`` (published by the caller's
     context manager only if this returns). Returns theta and the report (also report.json).
 
     ``plots``: also refine.png (speed and theta sigma along the capture) and the model's own
     pictures (:meth:`~vilma_opt.reconstruct.Placement.extra_outputs`'s PNGs are drawn here).
+    ``check_input``: called before the cloud pass reads the beams again and before returning;
+    it raises if the capture changed (:meth:`~vilma_opt.run.source.WatchedCapture.check_unchanged`).
     """
+    check_input = check_input or (lambda: None)
     source = as_source(source)
     work = scratch_dir(stage)
     spill = None if isinstance(source, MemorySource) else work
@@ -141,6 +147,7 @@ def refine_to_folder(
             header="t,sigma",
             comments="",
         )
+    check_input()  # theta came from this file: the cloud must come from the same one
     cloud = write_cloud_stream(
         stage,
         source,
@@ -155,6 +162,7 @@ def refine_to_folder(
     shutil.rmtree(work, ignore_errors=True)
     if plots:
         _plots(stage, run, report)
+    check_input()
     return run, report
 
 
@@ -175,15 +183,16 @@ def refine_file(
     """
     with StagedOutputDir(out_dir) as stage:
         t0 = time.perf_counter()
-        source = open_source(capture_path, config)
+        capture = open_capture(capture_path, config)
         _, report = refine_to_folder(
-            source,
+            capture.source,
             stage,
             config,
             initial=initial,
             progress=progress,
             read_s=time.perf_counter() - t0,
             plots=plots,
+            check_input=capture.check_unchanged,
         )
     return report
 
