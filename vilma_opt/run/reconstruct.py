@@ -73,7 +73,7 @@ def reconstruct_file(
         )
     names = [f"cloud.{fmt.value}" for fmt in config.output.cloud_formats]
     with StagedOutputDir(out_dir) as stage:
-        watched.check_unchanged()  # the checks above read it: the cloud must come from the same
+        watched.check_unchanged()  # the times checked above must be those the cloud pass reads
         with timer("reconstruct"):
             counts = write_cloud_stream(
                 stage,

@@ -183,16 +183,16 @@ def refine_file(
     """
     with StagedOutputDir(out_dir) as stage:
         t0 = time.perf_counter()
-        capture = open_capture(capture_path, config)
+        watched = open_capture(capture_path, config)
         _, report = refine_to_folder(
-            capture.source,
+            watched.source,
             stage,
             config,
             initial=initial,
             progress=progress,
             read_s=time.perf_counter() - t0,
             plots=plots,
-            check_input=capture.check_unchanged,
+            check_input=watched.check_unchanged,
         )
     return report
 
