@@ -5,7 +5,10 @@ Heavy libraries are imported inside the commands, never here, so ``vilma-opt --h
 
 from __future__ import annotations
 
+import contextlib
+import errno
 import functools
+import os
 import signal
 import sys
 import threading
@@ -39,13 +42,20 @@ EXIT_INTERNAL = 1
 def err_console():
     from rich.console import Console
 
-    return Console(stderr=True, highlight=False, soft_wrap=True)
+    return _quiet_on_broken_pipe(Console(stderr=True, highlight=False, soft_wrap=True))
 
 
 def out_console():
     from rich.console import Console
 
-    return Console(highlight=False)
+    return _quiet_on_broken_pipe(Console(highlight=False))
+
+
+def _quiet_on_broken_pipe(console: Any) -> Any:
+    # rich's own answer to a reader that left is SystemExit(1), a failure even for a run whose
+    # outputs are published: drop the stream and go on instead.
+    console.on_broken_pipe = lambda: drop_stream(console.file)
+    return console
 
 
 class Terminated(KeyboardInterrupt):
@@ -148,7 +158,7 @@ def guarded(fn: Callable[..., Any] | None = None, *, kernels: bool = False) -> A
                 if publish_count() == published
                 else "outputs published before the signal are complete"
             )
-            err_console().print(f"vilma-opt: interrupted; {what}", markup=False)
+            _say(f"vilma-opt: interrupted; {what}")
             _interrupted_exit.append(code)
             return typer.Exit(code)
 
@@ -170,18 +180,19 @@ def guarded(fn: Callable[..., Any] | None = None, *, kernels: bool = False) -> A
         except VilmaError as exc:
             if verbose:
                 raise
-            err_console().print(f"vilma-opt: error: {_one_line(str(exc))}", markup=False)
+            _say(f"vilma-opt: error: {_one_line(str(exc))}")
             raise typer.Exit(EXIT_INPUT) from None
-        except MemoryError:
-            err_console().print("vilma-opt: error: out of memory", markup=False)
-            raise typer.Exit(EXIT_INTERNAL) from None
         except Exception as exc:  # noqa: BLE001 - the CLI's last line of defence
             if verbose:
                 raise
+            line = resource_error(exc, _command_name(fn))
+            if line is not None:
+                _say(f"vilma-opt: error: {line}")
+                raise typer.Exit(EXIT_INPUT) from None
             name = type(exc).__name__
-            err_console().print(
-                f"vilma-opt: internal error: {name}: {_one_line(str(exc))} (run with -v for the traceback)",
-                markup=False,
+            _say(
+                f"vilma-opt: internal error: {name}: {_one_line(str(exc))} "
+                "(run with -v for the traceback)"
             )
             raise typer.Exit(EXIT_INTERNAL) from None
 
@@ -190,6 +201,65 @@ def guarded(fn: Callable[..., Any] | None = None, *, kernels: bool = False) -> A
 
 def _one_line(text: str) -> str:
     return " ".join(text.split())
+
+
+def _say(line: str) -> None:
+    """One line on stderr, best effort: a closed or full stderr must not change the exit code."""
+    with contextlib.suppress(Exception):
+        err_console().print(line, markup=False)
+
+
+def _command_name(fn: Callable[..., Any]) -> str:
+    return getattr(fn, "__name__", "the command").removesuffix("_command")
+
+
+# What the run could not get from the machine, and what the user can do about it. These are no
+# bug of the package: one line naming the file (or the command) and exit 2, not "internal error".
+_RESOURCE_PROBLEMS: dict[int, tuple[str, str]] = {
+    errno.ENOSPC: ("disk full", "free space or choose another --out"),
+    errno.EDQUOT: ("disk quota exceeded", "free space or choose another --out"),
+    errno.EFBIG: (
+        "file larger than the file-size limit (ulimit -f)",
+        "raise the limit or choose fewer outputs",
+    ),
+    errno.ENAMETOOLONG: (
+        "path name too long",
+        "use shorter names (at most 255 bytes per folder or file name)",
+    ),
+    errno.EMFILE: ("too many open files", "raise the limit (ulimit -n) and re-run"),
+    errno.ENFILE: ("too many open files on this machine", "close other programs and re-run"),
+}
+
+
+def resource_error(exc: BaseException, command: str) -> str | None:
+    """The one line for a resource the run ran out of (memory, disk, limits, a deleted working
+    folder), naming the file or the command and what to do; None for any other error."""
+    if isinstance(exc, MemoryError):
+        return (
+            f"out of memory during {command}: "
+            "free memory, raise the limit (ulimit -v) or split the capture"
+        )
+    if not isinstance(exc, OSError):
+        return None
+    if isinstance(exc, FileNotFoundError) and not _cwd_exists():
+        return (
+            f"the working folder was deleted during {command}: "
+            "cd into an existing folder and re-run"
+        )
+    problem = _RESOURCE_PROBLEMS.get(exc.errno) if exc.errno is not None else None
+    if problem is None:
+        return None
+    what, todo = problem
+    where = f"at {exc.filename}" if exc.filename else f"during {command}"
+    return f"{what} {where}: {todo}"
+
+
+def _cwd_exists() -> bool:
+    try:
+        os.getcwd()
+    except OSError:
+        return False
+    return True
 
 
 def resolve_config(config: Optional[Path], sets: Optional[Sequence[str]]) -> VilmaConfig:
@@ -204,7 +274,26 @@ def print_summary(title: str, rows: Sequence[tuple[str, Any]]) -> None:
     table.add_column()
     for key, value in rows:
         table.add_row(str(key), str(value))
-    out_console().print(table)
+    print_out(table)
+
+
+def print_out(renderable: Any) -> None:
+    """Print on stdout, best effort: the outputs are published by now, and a reader that left
+    (``| head``), a full device (``> /dev/full``) or an encoding that cannot show a name must
+    not turn a finished run into a failure."""
+    try:
+        out_console().print(renderable)
+    except (OSError, UnicodeError, ValueError):
+        drop_stream(sys.stdout)
+
+
+def drop_stream(stream: Any) -> None:
+    """Point a standard stream that cannot be written at /dev/null, so what is left in its
+    buffer cannot fail again when the interpreter flushes it at exit (exit status 120)."""
+    with contextlib.suppress(Exception):
+        null = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(null, stream.fileno())
+        os.close(null)
 
 
 @contextmanager
@@ -257,6 +346,7 @@ __all__ = [
     "Terminated",
     "resolve_config",
     "print_summary",
+    "print_out",
     "progress",
     "fail",
 ]

@@ -53,7 +53,43 @@ def _root(
     """vilma-opt: turn rolling 2D scanner captures into 3D clouds without IMU or odometry."""
 
 
+def _open_standard_streams() -> None:
+    """Standard streams a run can always write to, whatever the caller left it.
+
+    A closed descriptor (``2>&-``) is opened on /dev/null: else the first file the run opens
+    would get descriptor 2 and every library warning would land in an output. A character the
+    stream's encoding cannot show (``PYTHONIOENCODING=ascii`` and a name with an accent) is
+    escaped rather than raised.
+    """
+    for fd, name, mode in ((0, "stdin", "r"), (1, "stdout", "w"), (2, "stderr", "w")):
+        try:
+            os.fstat(fd)
+        except OSError:
+            null = os.open(os.devnull, os.O_RDWR)  # the lowest free descriptor: ``fd``
+            if null != fd:
+                os.dup2(null, fd)
+                os.close(null)
+        if getattr(sys, name) is None:
+            setattr(sys, name, open(fd, mode, closefd=False))  # noqa: SIM115 - lives as long as sys
+    for stream in (sys.stdout, sys.stderr):
+        with contextlib.suppress(Exception):
+            stream.reconfigure(errors="backslashreplace")
+
+
+def _flush_standard_streams() -> None:
+    """Flush stdout and stderr now, best effort: the exit status says whether the run
+    succeeded, not whether anyone was still reading."""
+    from .common import drop_stream
+
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except Exception:  # noqa: BLE001 - a reader gone, a full device
+            drop_stream(stream)
+
+
 def main() -> None:
+    _open_standard_streams()
     from .common import interrupted_exit_code, interruptions
 
     before = interruptions()
@@ -62,6 +98,7 @@ def main() -> None:
     except SystemExit:
         code = interrupted_exit_code(since=before)
         if code is None:
+            _flush_standard_streams()
             raise
         # An interrupted run has already removed its staged outputs and printed its line; leave
         # without C++ static destructors: open3d interrupted mid-import prints "leaks" and forces
