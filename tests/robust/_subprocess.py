@@ -65,6 +65,11 @@ def start_cli(
 def run_cli(*args: str, timeout: float = 120, **kwargs) -> tuple[int, str, str]:
     """Run to the end; returns (exit code, stdout, stderr) as text."""
     proc = start_cli(*args, **kwargs)
-    out, err = proc.communicate(timeout=timeout)
+    try:
+        out, err = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()  # a hung run (a FIFO opened) must not outlive its test
+        proc.communicate()
+        raise
     decode = lambda b: b.decode("utf-8", "replace") if b else ""  # noqa: E731
     return proc.returncode, decode(out), decode(err)

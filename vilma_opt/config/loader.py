@@ -9,6 +9,7 @@ from typing import Any
 from pydantic import ValidationError
 
 from ..errors import ConfigError
+from ..files import input_problem
 from .vilma import VilmaConfig
 
 
@@ -44,6 +45,25 @@ def _one_line(err: ValidationError) -> str:
     return f"{loc}: {msg}{more}"
 
 
+# A config is a few kilobytes; anything far larger is the wrong file (a capture, /dev/zero).
+MAX_CONFIG_BYTES = 1_000_000
+
+
+def _read_config_text(path: Path) -> str:
+    """The config's text, refused unless a regular file within :data:`MAX_CONFIG_BYTES`: read
+    bounded too, for files whose size the system does not tell (``/proc``, one still growing)."""
+    problem = input_problem(path, max_bytes=MAX_CONFIG_BYTES)
+    if problem == "file not found":
+        raise FileNotFoundError(path)
+    if problem is not None:
+        raise ConfigError(f"{path}: cannot read the config file ({problem})")
+    with open(path, encoding="utf-8") as fh:
+        text = fh.read(MAX_CONFIG_BYTES + 1)
+    if len(text) > MAX_CONFIG_BYTES:
+        raise ConfigError(f"{path}: more than {MAX_CONFIG_BYTES:,} bytes, not a config file")
+    return text
+
+
 def load_config(
     path: str | Path | None = None, overrides: list[str] | tuple[str, ...] = ()
 ) -> VilmaConfig:
@@ -53,7 +73,7 @@ def load_config(
     if path is not None:
         where = str(path)
         try:
-            data = tomllib.loads(Path(path).read_text(encoding="utf-8"))
+            data = tomllib.loads(_read_config_text(Path(path)))
         except FileNotFoundError:
             raise ConfigError(f"{path}: config file not found") from None
         except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:

@@ -20,6 +20,7 @@ from pathlib import Path
 
 from ..config import InputConfig, OutputConfig, VilmaConfig
 from ..errors import InputFileError, OutputError, VilmaError
+from ..files import input_problem
 from ..model import Capture, CaptureSource, Cloud, MemorySource, ThetaSeries, Trajectory
 
 
@@ -105,18 +106,22 @@ def is_capture_file(path: Path) -> bool:
     return True
 
 
-def _must_exist(path: Path) -> None:
-    if not path.exists():
-        raise InputFileError(path, "file not found")
+def _must_exist(path: Path, *, folder_ok: bool = True) -> None:
+    """A file (or, with ``folder_ok``, a folder the reader judges) that can be opened: never a
+    FIFO (blocks for ever) or a device (``/dev/zero`` reads until memory runs out)."""
+    problem = input_problem(path, folder_ok=folder_ok)
+    if problem is not None:
+        raise InputFileError(path, problem)
 
 
 def read_capture(path: str | Path, config: VilmaConfig | None = None) -> Capture:
     """Read a capture in any supported format into the sensor-frame data model."""
     config = config or VilmaConfig()
     path = Path(path)
-    _must_exist(path)
     suffix = path.suffix.lower()
     fmt = file_format(path)
+    # A folder is a capture only as a rosbag2 bag; the bag reader says what such a folder lacks.
+    _must_exist(path, folder_ok=fmt in (Format.BAG, Format.E57) or is_rosbag2_dir(path))
     if fmt is Format.NATIVE:
         from .native import read_native_capture
 
@@ -157,7 +162,7 @@ def write_capture(path: str | Path, capture: Capture) -> None:
 def read_cloud(path: str | Path) -> Cloud:
     """Read a cloud (ours or a TLS reference) in any supported format."""
     path = Path(path)
-    _must_exist(path)
+    _must_exist(path, folder_ok=False)
     suffix = path.suffix.lower()
     fmt = file_format(path)
     if fmt is Format.LAS:
@@ -235,6 +240,7 @@ def open_source(path: str | Path, config: VilmaConfig | None = None) -> CaptureS
 def read_trajectory(path: str | Path) -> Trajectory:
     from .text import read_tum_trajectory
 
+    _must_exist(Path(path), folder_ok=False)
     return read_tum_trajectory(Path(path))
 
 
@@ -247,6 +253,7 @@ def write_trajectory(path: str | Path, trajectory: Trajectory) -> None:
 def read_theta(path: str | Path) -> ThetaSeries:
     from .text import read_theta_csv
 
+    _must_exist(Path(path), folder_ok=False)
     return read_theta_csv(Path(path))
 
 
