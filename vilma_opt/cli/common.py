@@ -59,7 +59,8 @@ def _quiet_on_broken_pipe(console: Any) -> Any:
 
 
 class Terminated(KeyboardInterrupt):
-    """SIGTERM, raised by the CLI's handler so a run unwinds (staging removed) as on Ctrl-C."""
+    """SIGTERM (or SIGHUP, SIGQUIT), raised by the CLI's handler so a run unwinds (staging
+    removed) as on Ctrl-C."""
 
     def __init__(self, signum: int):
         super().__init__(f"signal {signum}")
@@ -97,7 +98,8 @@ def _signals_raise(caught: list[int]) -> Iterator[None]:
             interrupt(signum)
 
     previous: dict[int, Any] = {}
-    for name in ("SIGINT", "SIGTERM"):
+    # SIGHUP (the terminal closed) and SIGQUIT (Ctrl-\\) would kill without cleanup: like SIGTERM.
+    for name in ("SIGINT", "SIGTERM", "SIGHUP", "SIGQUIT"):
         signum = getattr(signal, name, None)
         if signum is None:
             continue
@@ -133,9 +135,9 @@ def _signal_exit(signum: int) -> int:
 def guarded(fn: Callable[..., Any] | None = None, *, kernels: bool = False) -> Any:
     """Turn package errors into one line on stderr and a non-zero exit (traceback with -v).
 
-    Ctrl-C exits 130 and SIGTERM 143, after the staged outputs are removed. ``kernels``: the
-    command runs compiled kernels; they are loaded before the signal handlers are installed
-    (:func:`vilma_opt.run.kernels.warm_up`).
+    Ctrl-C exits 130, SIGTERM 143 (SIGHUP 129, SIGQUIT 131), after the staged outputs are
+    removed. ``kernels``: the command runs compiled kernels; they are loaded before the signal
+    handlers are installed (:func:`vilma_opt.run.kernels.warm_up`).
     """
     if fn is None:
         return lambda f: guarded(f, kernels=kernels)

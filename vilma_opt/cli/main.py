@@ -5,14 +5,53 @@ Each subcommand lives in its own module of this package and is registered here.
 
 from __future__ import annotations
 
-import contextlib
 import os
-import sys
+import signal
+from typing import Any
 
-import typer
 
-from .. import __version__
-from . import batch, bench, compare, convert, demo, estimate, info, refine, simulate
+def _leave_on_interrupt(signum: int, frame: Any) -> None:
+    """Ctrl-C before a command has set its own handlers (the imports take a few tenths of a
+    second): nothing has been read or written yet, so leave at once with one line instead of
+    the traceback of whichever import was running."""
+    try:
+        os.write(2, b"vilma-opt: interrupted; no output was published\n")
+    except OSError:
+        pass
+    os._exit(130)
+
+
+def _set_startup_interrupt() -> Any:
+    """Install :func:`_leave_on_interrupt`; returns the handler it replaced (None: not set, an
+    inherited "ignore" is respected, and only the main thread may set handlers)."""
+    try:
+        previous = signal.getsignal(signal.SIGINT)
+        if previous is signal.SIG_IGN:
+            return None
+        signal.signal(signal.SIGINT, _leave_on_interrupt)
+    except ValueError:  # imported by a worker thread
+        return None
+    return signal.SIG_DFL if previous is None else previous
+
+
+def _restore_interrupt(previous: Any) -> None:
+    if previous is not None:
+        signal.signal(signal.SIGINT, previous)
+
+
+_importer_interrupt = _set_startup_interrupt()
+
+import contextlib  # noqa: E402 - after the handler: the imports below are the slow part
+import sys  # noqa: E402
+
+import typer  # noqa: E402
+
+from .. import __version__  # noqa: E402
+from . import batch, bench, compare, convert, demo, estimate, info, refine, simulate  # noqa: E402
+
+# The imports are done: the importer (a test runner, a program embedding the app) gets its
+# handler back; main() sets the startup one again until a command sets its own.
+_restore_interrupt(_importer_interrupt)
 
 app = typer.Typer(
     name="vilma-opt",
@@ -89,6 +128,7 @@ def _flush_standard_streams() -> None:
 
 
 def main() -> None:
+    previous = _set_startup_interrupt()  # parsing and kernel loading, before guarded's own
     _open_standard_streams()
     from .common import interrupted_exit_code, interruptions
 
@@ -96,6 +136,7 @@ def main() -> None:
     try:
         app()
     except SystemExit:
+        _restore_interrupt(previous)
         code = interrupted_exit_code(since=before)
         if code is None:
             _flush_standard_streams()
