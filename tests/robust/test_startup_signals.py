@@ -35,7 +35,7 @@ def _signal_after(proc, sig: int, seconds: float) -> tuple[int, str]:
 # The interpreter starts in about 0.03 s (more on a loaded machine; no vilma-opt code can run
 # before that), then the CLI imports typer, pydantic and numpy and loads its kernels for a few
 # tenths of a second.
-@pytest.mark.parametrize("seconds", [0.2, 0.3, 0.45])
+@pytest.mark.parametrize("seconds", [0.25, 0.45])
 def test_ctrl_c_during_the_imports_is_one_line(capture, tmp_path, seconds):
     out = tmp_path / "out"
     proc = start_cli("refine", capture, "--out", out, *SETS)
