@@ -12,16 +12,11 @@ from pathlib import Path
 
 import vilma_opt
 from vilma_opt.io import write_capture
-from vilma_opt.testing.analytic import Motion, analytic_capture, small_device
+from vilma_opt.testing.analytic import Motion, analytic_capture, device_sets, small_device
 
 DEVICE = small_device(601)
 # The small device's geometry: a capture of it refines in about 3 s.
-SETS = (
-    "--set",
-    f"device.upright_down_channel_distance_m={DEVICE.upright_down_channel_distance_m}",
-    "--set",
-    "device.beams_per_profile=601",
-)
+SETS = device_sets(DEVICE)
 _MOTION = Motion(knots=((0.0, 2 * math.pi * 0.9), (3.0, 2 * math.pi * 0.7)), mass_wobble=0.15)
 
 

@@ -15,18 +15,13 @@ import pytest
 
 from vilma_opt.io import read_theta, write_capture
 from vilma_opt.model import Capture
-from vilma_opt.testing.analytic import Motion, analytic_capture, small_device
+from vilma_opt.testing.analytic import Motion, analytic_capture, device_sets, small_device
 
 from .conftest import assert_nothing_published, assert_one_line_error, invoke
 
 BEAMS = 301
 DEVICE = small_device(BEAMS)
-SETS = [
-    "--set",
-    f"device.upright_down_channel_distance_m={DEVICE.upright_down_channel_distance_m}",
-    "--set",
-    f"device.beams_per_profile={BEAMS}",
-]
+SETS = list(device_sets(DEVICE))
 SPEED = 2 * math.pi * 0.9  # rad/s
 
 

@@ -18,18 +18,13 @@ import pytest
 from vilma_opt.errors import OutputError
 from vilma_opt.io import write_capture
 from vilma_opt.io.atomic import StagedOutputDir
-from vilma_opt.testing.analytic import Motion, analytic_capture, small_device
+from vilma_opt.testing.analytic import Motion, analytic_capture, device_sets, small_device
 
 from .conftest import assert_one_line_error, invoke
 
 BEAMS = 301
 DEVICE = small_device(BEAMS)
-SETS = [
-    "--set",
-    f"device.upright_down_channel_distance_m={DEVICE.upright_down_channel_distance_m}",
-    "--set",
-    f"device.beams_per_profile={BEAMS}",
-]
+SETS = list(device_sets(DEVICE))
 MOTION = Motion(knots=((0.0, 5.0), (2.0, 4.5)))
 
 

@@ -17,19 +17,14 @@ from vilma_opt.errors import InputFileError
 from vilma_opt.io import write_capture, write_theta
 from vilma_opt.model import Capture, MemorySource, ThetaSeries
 from vilma_opt.run.source import check_profile_rate
-from vilma_opt.testing.analytic import Motion, analytic_capture, small_device
+from vilma_opt.testing.analytic import Motion, analytic_capture, device_sets, small_device
 
 from .conftest import assert_nothing_published, assert_one_line_error, invoke
 from .corpus import sample_capture
 
 BEAMS = 301
 DEVICE = small_device(BEAMS)
-SETS = [
-    "--set",
-    f"device.upright_down_channel_distance_m={DEVICE.upright_down_channel_distance_m}",
-    "--set",
-    f"device.beams_per_profile={BEAMS}",
-]
+SETS = list(device_sets(DEVICE))
 SPEED = 2 * math.pi * 0.9  # rad/s
 
 

@@ -154,6 +154,16 @@ def small_device(beams: int = 1201, **changes) -> DeviceConfig:
     return DeviceConfig(**values)
 
 
+def device_sets(device: DeviceConfig) -> tuple[str, ...]:
+    """The CLI's ``--set`` options that make the default config this :func:`small_device`."""
+    return (
+        "--set",
+        f"device.upright_down_channel_distance_m={device.upright_down_channel_distance_m}",
+        "--set",
+        f"device.beams_per_profile={device.beams_per_profile}",
+    )
+
+
 def analytic_capture(
     motion: Motion,
     duration_s: float,
