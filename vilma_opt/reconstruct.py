@@ -136,25 +136,8 @@ def reconstruct(
     The cloud carries each point's own time, intensity, profile index (row of the capture) and
     beam index (column). Profiles are processed in chunks so memory stays bounded.
     """
-    return place_beams(
-        capture,
-        _eq8(capture, theta, device, mode),
-        chunk_profiles=chunk_profiles,
-        progress=progress,
-    )
-
-
-def reconstruct_chunk(
-    chunk: Capture,
-    theta: ThetaSeries,
-    device: DeviceConfig,
-    mode: ReconstructMode = ReconstructMode.PAPER,
-    *,
-    first_profile: int = 0,
-) -> Cloud:
-    """:func:`reconstruct` of one chunk of a longer capture whose first profile has index
-    ``first_profile`` in the whole (the cloud's profile indices are the whole capture's)."""
-    return place_beams(chunk, _eq8(chunk, theta, device, mode), first_profile=first_profile)
+    placement = Eq8Placement(theta, device, mode)
+    return place(capture, placement, chunk_profiles=chunk_profiles, progress=progress)
 
 
 def place_beams(
@@ -167,9 +150,9 @@ def place_beams(
 ) -> Cloud:
     """Every valid beam of ``capture`` as a cloud, its world points from
     ``place(x_m, z_m, t_s, rows)``: sensor-frame X and Z, each beam's own time and its row in
-    ``capture``. The one loop behind Eq. 8 (:func:`reconstruct`, :func:`reconstruct_chunk`) and
-    the slope-heading model (:func:`place` under any :class:`Placement`); ``capture``
-    may be a chunk of a longer capture whose first profile has index ``first_profile``."""
+    ``capture``. The one loop behind every :class:`Placement` (:func:`place`: Eq. 8 and the
+    slope-heading model); ``capture`` may be a chunk of a longer capture whose first profile
+    has index ``first_profile``."""
     n = capture.n_profiles
     step = chunk_profiles or max(n, 1)
     parts: list[Cloud] = []

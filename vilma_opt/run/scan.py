@@ -76,9 +76,13 @@ def scan_capture(
     for a, chunk in iter_chunks(source, chunk_profiles, device=config.device):
         b = a + chunk.n_profiles
         d_up[a:b], d_down[a:b] = channel_distances(chunk, config.device, percentile=percentile)
-        robust[a:b] = np.column_stack(
-            channel_distances(chunk, config.device, percentile=config.estimate.channel_percentile)
-        )
+        if percentile is None:  # the paper's minima: the robust variant is a pass of its own
+            robust_p = config.estimate.channel_percentile
+            robust[a:b] = np.column_stack(
+                channel_distances(chunk, config.device, percentile=robust_p)
+            )
+        else:  # the configured statistic is the robust one already
+            robust[a:b, 0], robust[a:b, 1] = d_up[a:b], d_down[a:b]
         start.add(chunk)
         zenith[a:b] = chunk.zenith_t_s()
         valid[a:b] = chunk.valid.sum(axis=1)

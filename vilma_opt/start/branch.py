@@ -216,21 +216,18 @@ def solve_branch(
             start_state[0],
             start_state[1],
         )
-        keep = b - a  # steps a+1 .. b committed
+        keep = b - a  # steps a+1 .. b committed; the last window commits its overlap too
+        last = end == n_steps - 1
         if a == 0:
             theta_bins[0] = path_i[0]
-        for k in range(1, keep + 1):
+        for k in range(1, (end - a if last else keep) + 1):
             speed[a + k] = path_v[k]
             theta_bins[a + k] = theta_bins[a + k - 1] + path_v[k]
             step_cost[a + k] = obs_cost[k]
-        total += float(cost) if end == n_steps - 1 else 0.0
-        start_state = (int(path_i[keep]), int(path_v[keep]))
-        if end == n_steps - 1:
-            for k in range(keep + 1, end - a + 1):
-                speed[a + k] = path_v[k]
-                theta_bins[a + k] = theta_bins[a + k - 1] + path_v[k]
-                step_cost[a + k] = obs_cost[k]
+        if last:
+            total += float(cost)
             break
+        start_state = (int(path_i[keep]), int(path_v[keep]))
         a = b
     theta = theta_bins * delta
     # start in [-pi, pi)
