@@ -260,11 +260,10 @@ def refine_with_recovery(
             before = branch_cost(refined.theta, start, t0, t1, jerk_scale, jerk_delta)
             after = branch_cost(again.theta, start, t0, t1, jerk_scale, jerk_delta)
             entry["global_cost"], entry["global_mirror_cost"] = round(before, 3), round(after, 3)
-            if after >= before:
-                continue
-            entry["kept"] = True
-            refined, other, (mine, theirs) = again, level, (theirs, mine)
-            level = float(np.median(refined.theta.theta_rad[a:b]))
+            if after < before:  # else kept as it was, and reported below: the mirror fit better
+                entry["kept"] = True
+                refined, other, (mine, theirs) = again, level, (theirs, mine)
+                level = float(np.median(refined.theta.theta_rad[a:b]))
         if theirs - mine < _DECISIVE:
             ambiguous.append(
                 Ambiguity(
