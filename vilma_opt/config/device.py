@@ -27,6 +27,23 @@ class DeviceConfig(_Section):
     upright_down_channel_distance_m: float = Field(
         0.42, description="R2: down-channel minimum floor range when the zenith points up."
     )
+    zenith_offset_deg: float = Field(
+        0.0,
+        description=(
+            "Mounting: the scanner's angle origin off the wheel's zenith, within the scan plane."
+            " A beam the scanner reports at angle a points at a + offset (towards +X) in the"
+            " wheel; applied to every beam as it is read. Estimated by `vilma-opt calibrate`."
+        ),
+    )
+    scan_plane_tilt_deg: float = Field(
+        0.0,
+        description=(
+            "Mounting: the scan plane turned about the scanner's zenith, so it no longer"
+            " contains the axle. The scanner's X axis points cos(tilt) along the axle and"
+            " sin(tilt) along the sensor-frame Y (the scan plane's normal). Estimated by"
+            " `vilma-opt calibrate`."
+        ),
+    )
     profile_rate_hz: float = Field(95.0, description="Profiles per second.")
     field_of_view_deg: float = Field(300.0, description="Scan field of view; the rest is dead.")
     beams_per_profile: int = Field(
@@ -69,6 +86,15 @@ class DeviceConfig(_Section):
         if not 0.0 < v <= 10.0:
             hint = " (it looks like millimetres or centimetres; give metres)" if v > 10 else ""
             raise ValueError(f"{v} m is not a plausible distance{hint}")
+        return v
+
+    @field_validator("zenith_offset_deg", "scan_plane_tilt_deg")
+    @classmethod
+    def _mounting_angle(cls, v: float) -> float:
+        if not math.isfinite(v) or abs(v) > 10.0:
+            raise ValueError(
+                f"a mounting angle of {v} deg is beyond the 10 deg a wheel's mount can be off"
+            )
         return v
 
     @field_validator("profile_rate_hz")
