@@ -2,12 +2,18 @@
 
 from __future__ import annotations
 
+import math
 from enum import Enum
 
-from pydantic import Field, field_validator, model_validator
+from pydantic import Field, ValidationError, ValidationInfo, field_validator, model_validator
 
+from ..errors import ConfigError
 from .base import _Section
-from .device import CloudFormat
+from .device import CloudFormat, DeviceConfig
+
+# A simulated device error beyond these is no longer a calibration problem but a wrong config.
+MAX_RADIUS_ERROR_MM = 20.0
+MAX_ANGLE_ERROR_DEG = 5.0
 
 
 class SlipKind(str, Enum):
@@ -277,6 +283,89 @@ class SimTlsConfig(_Section):
         return self
 
 
+class SimDeviceErrorConfig(_Section):
+    """How far the simulated wheel differs from the ``[device]`` it is configured as.
+
+    The simulator traces every beam with the true device, ``[device]`` plus these errors
+    (:func:`true_device`), while the capture reports the nominal beam angles and the written
+    config keeps ``[device]``: the captures on which self-calibration must recover the truth.
+    All 0 (the default) simulates exactly the configured device.
+    """
+
+    rolling_radius_mm: float = Field(
+        0.0,
+        description="True R0 minus the config's: the true distance per turn is 2 pi (R0 + this).",
+    )
+    ptf_floor_distance_mm: float = Field(0.0, description="True R1 minus the config's.")
+    zenith_offset_deg: float = Field(
+        0.0, description="True device.zenith_offset_deg minus the config's."
+    )
+    scan_plane_tilt_deg: float = Field(
+        0.0, description="True device.scan_plane_tilt_deg minus the config's."
+    )
+
+    @field_validator("rolling_radius_mm", "ptf_floor_distance_mm")
+    @classmethod
+    def _radius_error(cls, v: float, info: ValidationInfo) -> float:
+        if abs(v) > MAX_RADIUS_ERROR_MM:
+            raise ValueError(
+                f"{info.field_name} = {v} mm is beyond the {MAX_RADIUS_ERROR_MM:g} mm a wheel's "
+                "padding or mount can be off (it is in millimetres)"
+            )
+        return v
+
+    @field_validator("zenith_offset_deg", "scan_plane_tilt_deg")
+    @classmethod
+    def _angle_error(cls, v: float, info: ValidationInfo) -> float:
+        if abs(v) > MAX_ANGLE_ERROR_DEG:
+            raise ValueError(
+                f"{info.field_name} = {v} deg is beyond the {MAX_ANGLE_ERROR_DEG:g} deg a "
+                "scanner's mount can be off"
+            )
+        return v
+
+    @property
+    def is_zero(self) -> bool:
+        return not any(
+            (
+                self.rolling_radius_mm,
+                self.ptf_floor_distance_mm,
+                self.zenith_offset_deg,
+                self.scan_plane_tilt_deg,
+            )
+        )
+
+
+def true_device(device: DeviceConfig, error: SimDeviceErrorConfig) -> DeviceConfig:
+    """The device the simulator traces with: ``device`` plus ``error`` (R0, R1, both angles).
+
+    The distance per turn grows by ``2 pi`` times the radius error (exact for a zero error: the
+    same config comes back). R2 stays the config's: it is a measured figure the simulator never
+    uses (the beams' geometry decides the down channel's minimum range). Raises
+    :class:`~vilma_opt.errors.ConfigError` when the sum is not a possible wheel (R1 beyond R0, a
+    mount more than 10 deg off).
+    """
+    if error.is_zero:
+        return device
+    changes = {
+        "distance_per_turn_m": device.distance_per_turn_m
+        + 2.0 * math.pi * error.rolling_radius_mm * 1e-3,
+        "ptf_floor_distance_m": device.ptf_floor_distance_m + error.ptf_floor_distance_mm * 1e-3,
+        "zenith_offset_deg": device.zenith_offset_deg + error.zenith_offset_deg,
+        "scan_plane_tilt_deg": device.scan_plane_tilt_deg + error.scan_plane_tilt_deg,
+    }
+    try:
+        return DeviceConfig.model_validate(device.model_dump() | changes)
+    except ValidationError as exc:
+        first = exc.errors()[0]
+        where = ".".join(str(p) for p in first["loc"]) or "device"
+        msg = first["msg"].removeprefix("Value error, ")
+        raise ConfigError(
+            f"simulate.device_error: the true device ([device] plus the error) is not a possible "
+            f"wheel: {where}: {msg}"
+        ) from None
+
+
 class SimulateConfig(_Section):
     """``simulate``: a rolling-scanner capture with ground truth and a TLS reference."""
 
@@ -296,6 +385,7 @@ class SimulateConfig(_Section):
     motion: SimMotionConfig = SimMotionConfig()
     sensor: SimSensorConfig = SimSensorConfig()
     tls: SimTlsConfig = SimTlsConfig()
+    device_error: SimDeviceErrorConfig = SimDeviceErrorConfig()
 
     @field_validator("duration_s")
     @classmethod

@@ -169,6 +169,20 @@ def _report(sim: Any, cfg: Any, timer: StageTimer, files: list[str]) -> dict:
         "turns": round(float(theta[-1] - theta[0]) / (2 * 3.141592653589793), 4),
         "rolling_radius_m": cfg.device.rolling_radius_m,
         "ptf_floor_distance_m": cfg.device.ptf_floor_distance_m,
+        "true_device": _true_device(sim.true_device),
         "timing_s": {k: round(v, 3) for k, v in {**sim.timing_s, **timer.seconds}.items()},
         "files": files,
+    }
+
+
+def _true_device(device: Any) -> dict[str, float]:
+    """The device the beams were traced with (config + simulate.device_error): the truth a
+    self-calibration recovers; rolling_radius_m and ptf_floor_distance_m above are the config's."""
+    return {
+        "rolling_radius_m": device.rolling_radius_m,
+        "distance_per_turn_m": device.distance_per_turn_m,
+        "ptf_floor_distance_m": device.ptf_floor_distance_m,
+        "sensor_offset_m": device.sensor_offset_m,
+        "zenith_offset_deg": device.zenith_offset_deg,
+        "scan_plane_tilt_deg": device.scan_plane_tilt_deg,
     }

@@ -12,7 +12,11 @@ Ground truth, on the capture's clock:
 * ``theta_floor_truth``: the floor-relative angle ``theta - tilt`` (zenith from the local floor
   normal) at the same instants; this is what the intrinsic estimate observes, and what rolled
   distance is tied to (``S = R0 * theta_floor`` without slip);
-* ``theta_truth_full`` and ``trajectory`` (T_world_sensor) at ``truth_rate_hz``.
+* ``theta_truth_full`` and ``trajectory`` (T_world_sensor) at ``truth_rate_hz``;
+* ``true_device``: the device every beam was traced with, the config's ``device`` plus
+  ``simulate.device_error`` (:func:`~vilma_opt.config.simulate.true_device`): the wheel rolls
+  with its R0, the scanner sits its R0 - R1 from the axle and is mounted at its angles, while
+  the capture reports the nominal beam angles. Without device errors it is ``device`` itself.
 """
 
 from __future__ import annotations
@@ -24,6 +28,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..config import DeviceConfig, SimulateConfig
+from ..config.simulate import true_device
 from ..errors import ConfigError
 from ..model import Capture, Cloud, ThetaSeries, Trajectory
 from .motion import Motion, simulate_motion
@@ -60,6 +65,7 @@ class Simulation:
     motion: Motion
     scene: Scene
     seed: int
+    true_device: DeviceConfig  # what was traced: the config's device plus simulate.device_error
     timing_s: Mapping[str, float] = field(default_factory=dict)
 
     @property
@@ -82,7 +88,8 @@ def simulate(
     Parameters
     ----------
     config : the ``[simulate]`` section (motion, sensor errors, TLS survey, seed).
-    device : the wheel and scanner; ``beams_per_profile`` sets the simulated resolution.
+    device : the wheel and scanner as configured; ``beams_per_profile`` sets the simulated
+        resolution. The beams are traced with it plus ``config.device_error``.
     scene : an already loaded scene (default: ``load_scene(config.scene)``).
     progress : called as ``progress(done, total)`` while profiles are scanned.
 
@@ -98,12 +105,13 @@ def simulate(
         timing[name] = now - clock
         clock = now
 
+    truth = true_device(device, config.device_error)
     if scene is None:
         scene = load_scene(config.scene, relief_scale=config.floor_relief_scale)
     lap("scene")
     motion = simulate_motion(
         scene.floor,
-        device,
+        truth,
         config.motion,
         duration_s=config.duration_s,
         rng=np.random.default_rng([config.seed, 0]),
@@ -113,12 +121,13 @@ def simulate(
     scan = scan_capture(
         scene,
         motion,
-        device,
+        truth,
         config.sensor,
         n_beams=device.beams_per_profile,
         duration_s=config.duration_s,
         seed=config.seed,
         progress=progress,
+        meta_device=device,
     )
     lap("scan")
     zenith_t = scan.capture.zenith_t_s()
@@ -145,6 +154,7 @@ def simulate(
         motion=motion,
         scene=scene,
         seed=config.seed,
+        true_device=truth,
         timing_s=timing,
     )
 

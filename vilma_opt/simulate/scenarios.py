@@ -47,6 +47,7 @@ from typing import Any
 import numpy as np
 
 from ..config import DeviceConfig, SimMotionConfig, VilmaConfig, load_config
+from ..config.simulate import true_device
 from .motion import Motion, brake_time_for_phase, simulate_motion
 from .scene import Floor, load_floor
 
@@ -142,6 +143,11 @@ def _toml(value: Any) -> str:
     if isinstance(value, (list, tuple)):
         return "[" + ", ".join(_toml(v) for v in value) + "]"
     return repr(value)
+
+
+def _rolling_device(cfg: VilmaConfig) -> DeviceConfig:
+    """The device the simulator rolls (config + simulate.device_error): plans use its R0."""
+    return true_device(cfg.device, cfg.simulate.device_error)
 
 
 def _effective_inertia(device: DeviceConfig, cfg: SimMotionConfig) -> float:
@@ -240,7 +246,7 @@ def random_scenario(seed: int, *, floor: str = "any") -> Scenario:
         cfg = load_config(None, overrides(q))
         motion = simulate_motion(
             scene_floor,
-            cfg.device,
+            _rolling_device(cfg),
             cfg.simulate.motion,
             duration_s=duration,
             rng=np.random.default_rng([seed, 0]),  # the path drift simulate() draws
@@ -258,8 +264,9 @@ def random_scenario(seed: int, *, floor: str = "any") -> Scenario:
         times = _push_times(rng, n, duration, p["push_duration_s"])
         share = np.concatenate([[1.0], rng.uniform(0.3, 1.0, n - 1)])
         base = load_config(None, overrides({**p, "push_times_s": [], "push_impulses_N_s": [1.0]}))
-        scale = 1.6 * target * _effective_inertia(base.device, base.simulate.motion)
-        scale /= base.device.rolling_radius_m
+        rolling = _rolling_device(base)
+        scale = 1.6 * target * _effective_inertia(rolling, base.simulate.motion)
+        scale /= rolling.rolling_radius_m
         for _ in range(4):
             impulses = [round(float(min(max(scale * f, 0.5), 200.0)), 3) for f in share]
             q = {**p, "push_times_s": times, "push_impulses_N_s": impulses}
@@ -341,7 +348,7 @@ def _add_brakes(
             for a, b in runs[:3]:
                 found = brake_time_for_phase(
                     scene_floor,
-                    cfg.device,
+                    _rolling_device(cfg),
                     cfg.simulate.motion,
                     phase_rad=math.pi / 2,
                     modulo_rad=math.pi,

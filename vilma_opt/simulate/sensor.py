@@ -41,7 +41,8 @@ each has its own random stream, so switching one off leaves the others and the n
   recovering from a bright return;
 * rim returns (``rim_return_probability``): a beam within ``rim_band_deg`` of either edge of
   the dead angle clips the wheel's own disc ``rim_half_width_m`` to the side of the scan plane
-  and returns from it, at range ``rim_half_width_m / |sin(angle)|`` plus the range noise (lost
+  and returns from it, at range ``rim_half_width_m / |sin(angle)|`` (``|sin|``: the share of
+  the beam's physical direction along the axle, :class:`Mount`) plus the range noise (lost
   below ``min_range_m``); these points are fixed in the sensor frame and repeat in every
   profile: they are the device, not the scene, and they fall into the down channels;
 * timing jitter (``profile_time_jitter_s``): profile ``k`` really starts at
@@ -50,6 +51,10 @@ each has its own random stream, so switching one off leaves the others and the n
 
 Short, long and rim returns are flagged in ``spurious_return``; a beam is flagged either there
 or in ``mixed_pixel``, never in both (a spurious return replaces whatever the beam saw).
+
+Mounting (:class:`Mount`, from the device's ``zenith_offset_deg`` and ``scan_plane_tilt_deg``):
+every beam is cast along the direction it physically takes, while the capture records the
+nominal angle grid above; the scanner does not know how it sits in the wheel.
 """
 
 from __future__ import annotations
@@ -143,12 +148,51 @@ def _quadratic_weights(dt: np.ndarray, sweep_s: float) -> tuple[np.ndarray, np.n
     return (2 * (x - 0.5) * (x - 1)).astype(np.float32), (2 * x * (x - 0.5)).astype(np.float32)
 
 
-def beam_rays(motion: Motion, t0_s: np.ndarray, dt: np.ndarray, angle: np.ndarray) -> np.ndarray:
+@dataclass(frozen=True)
+class Mount:
+    """How the scanner sits in the wheel (``DeviceConfig.zenith_offset_deg``,
+    ``scan_plane_tilt_deg``): a beam reported at angle ``a`` points, in the sensor frame
+    (X along the axle, Z the wheel's zenith), along
+
+        (sin(a + delta) cos(psi), sin(a + delta) sin(psi), cos(a + delta)),
+
+    ``delta`` the angle origin's offset off the zenith within the scan plane, ``psi`` the scan
+    plane turned about the zenith. Both 0: the nominal ``(sin a, 0, cos a)``.
+    """
+
+    zenith_offset_rad: float = 0.0
+    scan_plane_tilt_rad: float = 0.0
+
+    @classmethod
+    def of(cls, device: DeviceConfig) -> Mount:
+        return cls(math.radians(device.zenith_offset_deg), math.radians(device.scan_plane_tilt_deg))
+
+    def directions(self, angle: np.ndarray) -> tuple[np.ndarray, np.ndarray | None, np.ndarray]:
+        """float32 sensor-frame (x, y, z) of the beams reported at ``angle`` (rad); y is None
+        when the scan plane is not tilted (it is 0 there)."""
+        physical = angle + self.zenith_offset_rad  # + 0.0 changes no bit: nominal rays stay
+        s_a = np.sin(physical).astype(np.float32)
+        c_a = np.cos(physical).astype(np.float32)
+        if self.scan_plane_tilt_rad == 0.0:
+            return s_a, None, c_a
+        c_p = np.float32(math.cos(self.scan_plane_tilt_rad))
+        s_p = np.float32(math.sin(self.scan_plane_tilt_rad))
+        return s_a * c_p, s_a * s_p, c_a
+
+
+def beam_rays(
+    motion: Motion,
+    t0_s: np.ndarray,
+    dt: np.ndarray,
+    angle: np.ndarray,
+    mount: Mount = Mount(),
+) -> np.ndarray:
     """(C*B, 6) float32 world rays (origin, unit direction) of every beam of the profiles at t0.
 
-    The arithmetic runs in float32 relative to each profile's mid-sweep pose (theta offsets of a
-    few degrees, centre offsets of centimetres), so nothing loses precision that the float32
-    rays keep.
+    ``angle`` are the reported beam angles; ``mount`` turns them into the sensor-frame
+    directions the beams really take (:class:`Mount`). The arithmetic runs in float32 relative
+    to each profile's mid-sweep pose (theta offsets of a few degrees, centre offsets of
+    centimetres), so nothing loses precision that the float32 rays keep.
     """
     c, b = t0_s.size, dt.size
     sweep = float(dt[-1])
@@ -172,11 +216,14 @@ def beam_rays(motion: Motion, t0_s: np.ndarray, dt: np.ndarray, angle: np.ndarra
     roll = st.roll_rad.reshape(c, 3)[:, 1:2]
     s_h, c_h = np.sin(heading).astype(np.float32), np.cos(heading).astype(np.float32)
     s_r, c_r = np.sin(roll).astype(np.float32), np.cos(roll).astype(np.float32)
-    s_a, c_a = np.sin(angle).astype(np.float32), np.cos(angle).astype(np.float32)
+    s_a, y_a, c_a = mount.directions(angle)
     rays = np.empty((c, b, 6), np.float32)
-    # Sensor direction (sin a, 0, cos a) -> Rx(-theta) -> Ry(roll) -> Rz(heading).
+    # Sensor direction (s_a, y_a, c_a) -> Rx(-theta) -> Ry(roll) -> Rz(heading).
     dy = s_t * c_a
     dz0 = c_t * c_a
+    if y_a is not None:  # a tilted scan plane: the sensor's Y turns to (0, cos theta, -sin theta)
+        dy += c_t * y_a
+        dz0 -= s_t * y_a
     dx1 = c_r * s_a + s_r * dz0
     rays[:, :, 3] = c_h * dx1 - s_h * dy
     rays[:, :, 4] = s_h * dx1 + c_h * dy
@@ -303,7 +350,9 @@ def _rim_returns(
     noise = rng.standard_normal((r.shape[0], band.size))
     rows, k = np.nonzero(hit)
     cols = band[k]
-    s = np.abs(np.sin(angle[cols]))
+    # The beam's share along the axle, the disc's normal (the mount turns it: Mount).
+    mount = Mount.of(device)
+    s = np.abs(np.sin(angle[cols] + mount.zenith_offset_rad)) * math.cos(mount.scan_plane_tilt_rad)
     with np.errstate(divide="ignore"):
         rim = cfg.rim_half_width_m / s
     finite = np.where(np.isfinite(rim), rim, 0.0)
@@ -446,9 +495,17 @@ def scan_capture(
     duration_s: float,
     seed: int,
     progress: Callable[[float, float], None] | None = None,
+    meta_device: DeviceConfig | None = None,
 ) -> ScanResult:
-    """Simulate every profile of a ``duration_s`` capture (module docstring), in chunks."""
+    """Simulate every profile of a ``duration_s`` capture (module docstring), in chunks.
+
+    ``device`` is the device the beams are traced with (the true one, mount included);
+    ``meta_device`` the one the capture's metadata names (the configured one; default
+    ``device``): a capture never tells the truth its calibration must find.
+    """
     rate = device.profile_rate_hz
+    mount = Mount.of(device)
+    named = meta_device or device
     n_profiles = max(1, math.ceil(duration_s * rate - 1e-9))
     angle, dt32 = beam_layout(device, n_beams)
     profile_t = np.arange(n_profiles) / rate
@@ -461,7 +518,7 @@ def scan_capture(
         if cfg.profile_time_jitter_s > 0:  # the real start instants; the capture keeps k / rate
             jitter = np.random.default_rng([seed, _STREAM_JITTER, index])
             t0 = t0 + cfg.profile_time_jitter_s * jitter.standard_normal(t0.size)
-        rays = beam_rays(motion, t0, sink.dt, angle)
+        rays = beam_rays(motion, t0, sink.dt, angle, mount)
         t_hit, cos_inc, refl = (a.reshape(shape) for a in cast(scene, rays))
         rng = np.random.default_rng([seed, 1, index])  # per chunk: reproducible in any order
 
@@ -484,8 +541,8 @@ def scan_capture(
             "simulated": True,
             "scene": scene.name,
             "seed": seed,
-            "rolling_radius_m": device.rolling_radius_m,
-            "ptf_floor_distance_m": device.ptf_floor_distance_m,
+            "rolling_radius_m": named.rolling_radius_m,
+            "ptf_floor_distance_m": named.ptf_floor_distance_m,
             "profile_rate_hz": rate,
             "field_of_view_deg": device.field_of_view_deg,
         },

@@ -12,6 +12,12 @@ the world into the floor frame, so the end walls lean by the slope there; the th
 rolls through is the floor frame's. Each beam is traced at its own time with the true theta of that
 instant (beams ``i = 0..n-1`` at ``i * (fov/360) / (rate * n)`` after the profile's start, angles
 at bin centres over ``[-fov/2, fov/2]``, as in :mod:`vilma_opt.testing.random_data`).
+
+Device errors (``device_error``, :class:`~vilma_opt.config.simulate.SimDeviceErrorConfig`, as
+in the simulator): the beams are traced with the true device, ``device`` plus the errors; a
+beam reported at ``a`` then points along ``sin(a + delta) cos(psi) x + sin(a + delta) sin(psi)
+(0, cos theta, -sin theta) + cos(a + delta) (0, sin theta, cos theta)`` (the device's mounting
+angles delta and psi), while the capture keeps the nominal angles.
 """
 
 from __future__ import annotations
@@ -22,6 +28,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from vilma_opt.config import DeviceConfig
+from vilma_opt.config.simulate import SimDeviceErrorConfig, true_device
 from vilma_opt.model import Capture, ThetaSeries
 
 
@@ -132,6 +139,7 @@ class AnalyticCapture:
     corridor: Corridor
     device: DeviceConfig
     beam_theta_rad: np.ndarray = field(repr=False)  # (P, B) true theta at every beam
+    true_device: DeviceConfig  # what was traced: ``device`` plus the device error
 
     def truth(self) -> ThetaSeries:
         return self.motion.truth(self.capture.profile_t_s[0] - 0.05, self.capture.duration_s + 0.05)
@@ -175,14 +183,17 @@ def analytic_capture(
     seed: int = 0,
     chunk_profiles: int = 256,
     profiles: slice | None = None,
+    device_error: SimDeviceErrorConfig | None = None,
 ) -> AnalyticCapture:
     """Trace every beam of ``duration_s`` of rolling; ``instantaneous`` records a profile at once.
 
     ``profiles``: only these profiles of the capture (a window, for captures generated chunk by
     chunk); their noise then depends only on ``seed`` and each profile's index, so any split into
-    windows gives the same beams.
+    windows gives the same beams. ``device_error``: trace with ``device`` plus it (module
+    docstring); the capture's angles stay nominal.
     """
     device = device or small_device()
+    traced = true_device(device, device_error) if device_error is not None else device
     corridor = corridor or Corridor()
     rate, n = device.profile_rate_hz, device.beams_per_profile
     fov = math.radians(device.field_of_view_deg)
@@ -198,7 +209,8 @@ def analytic_capture(
         rows = rows[profiles]
         profile_t = profile_t[profiles]
     rng = np.random.default_rng(seed)
-    r0, off = device.rolling_radius_m, device.sensor_offset_m
+    r0, off = traced.rolling_radius_m, traced.sensor_offset_m
+    delta, psi = math.radians(traced.zenith_offset_deg), math.radians(traced.scan_plane_tilt_deg)
     planes = corridor.planes()
     ranges, intens, thetas = [], [], []
     for start in range(0, profile_t.size, chunk_profiles):
@@ -208,8 +220,12 @@ def analytic_capture(
         # sensor position and beam direction by component (no (P, B, 3) stacks: this generator
         # also feeds the hour-long streaming benchmark)
         sx, sy, sz = corridor.sensor_x_m, r0 * th + off * sin_th, r0 + off * cos_th
-        sa, ca = np.sin(angles)[None, :], np.cos(angles)[None, :]
+        sa, ca = np.sin(angles + delta)[None, :], np.cos(angles + delta)[None, :]
         ux, uy, uz = sa, ca * sin_th, ca * cos_th
+        if psi:  # the sensor's Y, (0, cos theta, -sin theta), takes sin(psi) of the beam
+            ux = sa * math.cos(psi)
+            uy = uy + sa * math.sin(psi) * cos_th
+            uz = uz - sa * math.sin(psi) * sin_th
         best = np.full(th.shape, np.inf)
         best_i = np.zeros(th.shape, np.float32)
         for normal, c, value in planes:
@@ -239,4 +255,4 @@ def analytic_capture(
         point_dt_s=np.broadcast_to(dt, shape),
         source="analytic corridor",
     )
-    return AnalyticCapture(capture, motion, corridor, device, np.concatenate(thetas))
+    return AnalyticCapture(capture, motion, corridor, device, np.concatenate(thetas), traced)

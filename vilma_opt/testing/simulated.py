@@ -9,6 +9,7 @@ import math
 import numpy as np
 
 from vilma_opt.config import DeviceConfig, VilmaConfig, load_config
+from vilma_opt.config.simulate import true_device
 from vilma_opt.simulate import Simulation, simulate
 from vilma_opt.simulate.motion import Motion, simulate_motion
 from vilma_opt.simulate.scene import AnalyticFloor, HeightField, Scene, load_scene
@@ -65,7 +66,7 @@ def motion_on(
     cfg = config(*overrides)
     m = simulate_motion(
         floor,
-        cfg.device,
+        true_device(cfg.device, cfg.simulate.device_error),  # the device simulate() rolls
         cfg.simulate.motion,
         duration_s=duration_s,
         rng=np.random.default_rng([seed, 0]),
@@ -95,8 +96,15 @@ def simulate_scene(
     return simulate(cfg.simulate, cfg.device), cfg.device
 
 
-def with_geometric_r2(device: DeviceConfig) -> DeviceConfig:
-    """``device`` with R2 (the upright down-channel distance) matched to its beam geometry."""
-    edge = math.radians(device.field_of_view_deg / 2 * (1 - 1 / device.beams_per_profile))
-    r2 = (2 * device.rolling_radius_m - device.ptf_floor_distance_m) / abs(math.cos(edge))
+def with_geometric_r2(device: DeviceConfig, geometry: DeviceConfig | None = None) -> DeviceConfig:
+    """``device`` with R2 (the upright down-channel distance) matched to a beam geometry.
+
+    ``geometry`` is the device whose beams decide R2, the one R2 would be measured on: the
+    simulator's ``Simulation.true_device`` for a capture made with ``simulate.device_error``
+    (R2 as measured on the real wheel, R0 and R1 as the config believes); default ``device``.
+    Its R0 and R1 only: a mount off its nominal moves the edge beams' floor ranges too.
+    """
+    g = geometry or device
+    edge = math.radians(g.field_of_view_deg / 2 * (1 - 1 / g.beams_per_profile))
+    r2 = (2 * g.rolling_radius_m - g.ptf_floor_distance_m) / abs(math.cos(edge))
     return device.model_copy(update={"upright_down_channel_distance_m": r2})
