@@ -273,3 +273,62 @@ def test_simulate_command_records_the_true_device(tmp_path):
     written = (out / "config.toml").read_text()
     assert "rolling_radius_mm = 2.0" in written
     assert "distance_per_turn_m = 1.572" in written
+
+
+def _exact_floor_line(theta: float, h: float, delta: float, psi: float) -> tuple[float, float]:
+    """(slope, intercept) of the floor in the reported (X, Z): the module docstring's line
+    solved for Z."""
+    ct, st = math.cos(theta), math.sin(theta)
+    cd, sd, sp = math.cos(delta), math.sin(delta), math.sin(psi)
+    denominator = ct * cd - st * sp * sd
+    return (ct * sd + st * sp * cd) / denominator, -h / denominator
+
+
+def _height(device, theta: float) -> float:
+    return device.rolling_radius_m + device.sensor_offset_m * math.cos(theta)
+
+
+ALL_ERRORS = {
+    "rolling_radius_mm": 2.0,
+    "ptf_floor_distance_mm": -3.0,
+    "zenith_offset_deg": 0.3,
+    "scan_plane_tilt_deg": 0.3,
+}
+ALL_ANGLES_RAD = (math.radians(0.3), math.radians(0.3))
+
+
+def test_all_errors_at_once_give_the_exact_floor_line():
+    """Every error at once, th = 30 deg: the floor line is the exact one of the true device
+    (slope 1e-6, intercept 1e-5 m), millimetres from the configured device's."""
+    sim = _still(30.0, *(f"simulate.device_error.{k}={v}" for k, v in ALL_ERRORS.items()))
+    th = float(sim.theta_truth.theta_rad[0])
+    slope, intercept, n = _floor_line(sim)
+    assert n > 300
+    want = _exact_floor_line(th, _height(sim.true_device, th), *ALL_ANGLES_RAD)
+    assert slope == pytest.approx(want[0], abs=1e-6)
+    assert intercept == pytest.approx(want[1], abs=EXACT_M)
+    assert abs(intercept - _floor_line(_still(30.0))[1]) > 5e-3
+
+
+def test_analytic_generator_takes_the_same_errors():
+    """vilma_opt.testing.analytic with ``device_error``: the same exact floor line (1e-9: float64
+    ray-plane intersections), the capture's angles nominal; no error traces the device itself."""
+    from vilma_opt.testing.analytic import analytic_capture, constant_speed, small_device
+
+    device = small_device(601)
+    error = SimDeviceErrorConfig(**ALL_ERRORS)
+    th = math.radians(30.0)
+    made = analytic_capture(constant_speed(0.0, th), 0.05, device=device, device_error=error)
+    plain = analytic_capture(constant_speed(0.0, th), 0.05, device=device)
+    assert made.true_device == true_device(device, error) and plain.true_device == device
+    np.testing.assert_array_equal(made.capture.angle_rad, plain.capture.angle_rad)
+    lines = (
+        (made, _exact_floor_line(th, _height(made.true_device, th), *ALL_ANGLES_RAD)),
+        (plain, _exact_floor_line(th, _height(device, th), 0.0, 0.0)),
+    )
+    for analytic, (slope, intercept) in lines:
+        capture = analytic.capture
+        X, Z = capture.points_sensor_xz()
+        floor = capture.valid & (capture.intensity == np.float32(0.3))  # the corridor's floor
+        assert floor.sum() > 300
+        np.testing.assert_allclose(Z[floor], intercept + slope * X[floor], atol=1e-9)
