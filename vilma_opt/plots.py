@@ -489,3 +489,62 @@ def plot_placement(stage, placement) -> None:
 
     if isinstance(placement, SlopeHeadingResult):
         plot_slope_heading(stage.path("slope.png"), placement)
+
+
+def plot_calibration(path: Path, calibration) -> Path:
+    """calibration.png: :func:`calibration_figure`, written to ``path``."""
+    return _save(calibration_figure(calibration), path)
+
+
+def calibration_figure(calibration):
+    """What self-calibration did: the floor's median height along theta's phase under the
+    configured device (its signature at theta = 0 and pi is a radius error, a slope one a
+    mounting error) and under the calibrated one; and each parameter's change from the
+    configured value round by round, in its own units, with the final two-sigma band."""
+    fig = _figure(figsize=(11, 6.5))
+    ax, ax2 = fig.subplots(2, 1, gridspec_kw={"height_ratios": [3, 2]})
+    res = calibration.residuals
+    if res:
+        deg = np.degrees(res["phase_rad"])
+        ax.plot(deg, res["nominal_mm"], "o-", ms=3, lw=1, color="C3", label="configured device")
+        ax.plot(deg, res["calibrated_mm"], "o-", ms=3, lw=1, color="C0", label="calibrated")
+        ax.legend(loc="upper right")
+    ax.axhline(0.0, color="0.5", lw=0.6)
+    for x in (0, 180, 360):
+        ax.axvline(x, color="0.8", lw=0.6, zorder=0)
+    ax.set_xlim(0, 360)
+    ax.set_xlabel("theta modulo one turn (deg): 0 = zenith up (floor 2 R0 - R1 away), 180 = "
+                  "upside down (R1 away)")
+    ax.set_ylabel("floor's median height (mm)")
+    title = "self-calibration"
+    if calibration.refused:
+        title += f": not calibrated ({calibration.refused})"
+    ax.set_title(title)
+    fit = calibration.fit
+    rounds = calibration.rounds
+    if fit is not None and rounds:
+        rep = fit.report()
+        units = {
+            "distance_per_turn_m": ("R0 (mm)", lambda v: v / (2 * math.pi) * 1e3, "R0_mm"),
+            "ptf_floor_distance_m": ("R1 (mm)", lambda v: v * 1e3, "R1_mm"),
+            "zenith_offset_deg": ("zenith offset (0.01 deg)", lambda v: v * 100, "zenith_offset_deg"),
+            "scan_plane_tilt_deg": ("plane tilt (0.01 deg)", lambda v: v * 100, "scan_plane_tilt_deg"),
+        }
+        k = np.arange(len(rounds) + 1)
+        for i, (key, (label, conv, name)) in enumerate(units.items()):
+            entry = rep[name]
+            nominal = entry["nominal"] * (100 if "deg" in name else 1)
+            values = [nominal] + [conv(r[key]) for r in rounds]
+            line = ax2.plot(k, np.array(values) - nominal, "o-", ms=3, color=f"C{i}",
+                            label=label + ("" if entry["estimated"] else ": not estimated"))
+            if entry["estimated"]:
+                s = entry["sigma"] * (100 if "deg" in name else 1)
+                ax2.fill_between([k[-1] - 0.15, k[-1] + 0.15], values[-1] - nominal - 2 * s,
+                                 values[-1] - nominal + 2 * s, color=line[0].get_color(),
+                                 alpha=0.3)
+        ax2.legend(loc="best", fontsize=8)
+    ax2.axhline(0.0, color="0.5", lw=0.6)
+    ax2.set_xlabel("round (0 = configured device; each round refines theta once)")
+    ax2.set_ylabel("change from configured")
+    fig.tight_layout()
+    return fig

@@ -47,7 +47,18 @@ import sys  # noqa: E402
 import typer  # noqa: E402
 
 from .. import __version__  # noqa: E402
-from . import batch, bench, compare, convert, demo, estimate, info, refine, simulate  # noqa: E402
+from . import (  # noqa: E402
+    batch,
+    bench,
+    calibrate,
+    compare,
+    convert,
+    demo,
+    estimate,
+    info,
+    refine,
+    simulate,
+)
 from .usage import HELP_OPTIONS, PROG, Command, Group  # noqa: E402
 
 # The imports are done: the importer (a test runner, a program embedding the app) gets its
@@ -71,6 +82,7 @@ app = typer.Typer(
 app.command("info", cls=Command)(info.info_command)
 app.command("convert", cls=Command)(convert.convert_command)
 app.command("refine", cls=Command)(refine.refine_command)
+app.command("calibrate", cls=Command)(calibrate.calibrate_command)
 app.command("demo", cls=Command)(demo.demo_command)
 app.command("simulate", cls=Command)(simulate.simulate_command)
 app.command("estimate", cls=Command)(estimate.estimate_command)

@@ -20,6 +20,7 @@ from .common import (
     resolve_config,
     warn,
 )
+from .calibrate import calibration_rows, calibration_warnings
 from .usage import choice_parser, choices_metavar
 
 
@@ -50,6 +51,15 @@ def refine_command(
             "where the flat floor does not fit). Default: refine.model.",
         ),
     ] = None,
+    calibrate: Annotated[
+        bool,
+        typer.Option(
+            "--calibrate",
+            help="First measure R0, R1 and the scanner's mount from the capture (as vilma-opt "
+            "calibrate does) and refine with them; config.toml then holds the calibrated device "
+            "and report.json its calibration section.",
+        ),
+    ] = False,
     config: ConfigOpt = None,
     set_: SetOpt = None,
     verbose: VerboseOpt = False,
@@ -82,6 +92,7 @@ def refine_command(
             progress=update,
             plots=True,
             inputs={"--initial": initial, "--config": config},
+            calibrate=calibrate,
         )
     cap, ref, est, st = (
         report["capture"],
@@ -136,11 +147,14 @@ def refine_command(
             ),
             *_slope_rows(report.get("slope_heading")),
             *_fit_rows(report.get("model_fit")),
+            *(calibration_rows(report["calibration"]) if "calibration" in report else []),
             ("cloud points", f"{report['cloud']['points']:,}"),
             ("time", ", ".join(f"{k} {v:.2f} s" for k, v in report["seconds"].items())),
         ],
     )
     warn_model_fit(report)
+    for line in calibration_warnings(report.get("calibration", {})):
+        warn(line)
 
 
 def warn_model_fit(report: dict) -> None:

@@ -9,6 +9,7 @@ The schema (one module per group of stages: :mod:`.device`, :mod:`.theta`, :mod:
 :mod:`.simulate`, and :mod:`.vilma` for the whole) apart from its loader (:mod:`.loader`).
 """
 
+from .calibrate import CalibrateConfig, CalibrationParameter
 from .cloud import (
     CoarseAlignment,
     CompareConfig,
@@ -53,6 +54,8 @@ from .theta import (
 from .vilma import VilmaConfig
 
 __all__ = [
+    "CalibrateConfig",
+    "CalibrationParameter",
     "ChannelStatistic",
     "CloudFormat",
     "CoarseAlignment",

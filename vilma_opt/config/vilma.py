@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from .base import _Section
+from .calibrate import CalibrateConfig
 from .cloud import CompareConfig, FilterConfig, ReconstructConfig
 from .device import DeviceConfig, InputConfig, OutputConfig
 from .simulate import SimulateConfig
@@ -23,3 +24,4 @@ class VilmaConfig(_Section):
     refine: RefineConfig = RefineConfig()
     slope: SlopeConfig = SlopeConfig()
     compare: CompareConfig = CompareConfig()
+    calibrate: CalibrateConfig = CalibrateConfig()

@@ -17,6 +17,7 @@ SET_MARKERS = {
     "reconstruct": "reconstruct.json",
     "compare": "metrics.json",
     "simulate": "simulation.json",
+    "calibrate": "calibration.json",
 }
 """Each command's report: published last, it says the folder holds that command's complete set."""
 
@@ -33,10 +34,12 @@ SET_OUTPUTS: dict[str, frozenset[str]] = {
             "slope_states.csv",
             "refine.png",
             "slope.png",
+            "calibration.png",
             *(f"cloud.{ext}" for ext in _CLOUDS),
         }
     ),
     "estimate": frozenset({"estimate.json", "config.toml", "theta.csv"}),
+    "calibrate": frozenset({"calibration.json", "device.toml", "theta.csv", "calibration.png"}),
     "reconstruct": frozenset(
         {"reconstruct.json", "config.toml", "trajectory.tum", *(f"cloud.{e}" for e in _CLOUDS)}
     ),

@@ -14,7 +14,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -43,6 +43,9 @@ from .cloud import scratch_dir, write_cloud_stream
 from .folder import Inputs, output_dir, write_resolved_config
 from .source import open_capture
 from .theta import StageProgress, ThetaRun, refine_source, stage_progress
+
+if TYPE_CHECKING:
+    from .calibrate import Calibration
 
 
 @dataclass(frozen=True, eq=False)
@@ -120,6 +123,8 @@ def refine_to_folder(
     plots: bool = False,
     check_input: Callable[[], None] | None = None,
     capture: tuple[str, str] | None = None,
+    run: ThetaRun | None = None,
+    calibration: Calibration | None = None,
 ) -> tuple[ThetaRun, dict[str, Any]]:
     """Refine a capture and stream every output into ``stage`` (published by the caller's
     context manager only if this returns). Returns theta and the report (also report.json).
@@ -131,14 +136,20 @@ def refine_to_folder(
     ``capture``: (name, :func:`~vilma_opt.io.fingerprint.content_fingerprint`) of the capture's
     file, recorded in report.json's ``provenance`` with the SHA-256 of the theta and states
     files (:mod:`vilma_opt.run.provenance`: ``reconstruct`` checks them).
+    ``run`` and ``calibration``: theta already refined, with ``config.device`` calibrated by
+    :func:`~vilma_opt.run.calibrate.calibrate_source` (``refine --calibrate``): report.json
+    gains its ``calibration`` section and, with ``plots``, calibration.png is drawn.
     """
     check_input = check_input or (lambda: None)
     source = as_source(source)
     work = scratch_dir(stage)
     spill = None if isinstance(source, MemorySource) else work
-    run = refine_source(source, config, initial=initial, spill_dir=spill, progress=progress)
+    if run is None:
+        run = refine_source(source, config, initial=initial, spill_dir=spill, progress=progress)
     run.scan.candidates.release()  # theta is solved: free their memory or disk for the cloud pass
     seconds = {"read": read_s, **run.seconds} if read_s else dict(run.seconds)
+    if calibration is not None:  # its rounds' refines, then this theta's own stages
+        seconds = {"calibrate": calibration.seconds, **seconds}
     t0 = time.perf_counter()
     origin = source.time_origin_ns  # relative inside, absolute in the files
     write_theta(stage.path("theta.csv"), run.theta, origin)
@@ -159,6 +170,8 @@ def refine_to_folder(
     )
     seconds["cloud"] = time.perf_counter() - t0
     report = _report(run, config, cloud, seconds)
+    if calibration is not None:
+        report["calibration"] = calibration.report()
     if capture is not None:
         theta_files = [n for n in THETA_FILES if n in stage.names]
         report[provenance.SECTION] = provenance.provenance(stage, dict([capture]), theta_files)
@@ -167,6 +180,10 @@ def refine_to_folder(
     shutil.rmtree(work, ignore_errors=True)
     if plots:
         _plots(stage, run, report)
+        if calibration is not None:
+            from ..plots import plot_calibration
+
+            plot_calibration(stage.path("calibration.png"), calibration)
     check_input()
     return run, report
 
@@ -180,8 +197,12 @@ def refine_file(
     progress: StageProgress | None = None,
     plots: bool = False,
     inputs: Inputs | None = None,
+    calibrate: bool = False,
 ) -> dict[str, Any]:
     """``vilma-opt refine`` as a library call: read, refine, write all outputs into ``out_dir``.
+
+    ``calibrate``: first measure the device from the capture (:func:`~vilma_opt.run.calibrate.
+    calibrate_source`) and refine with it (config.toml then holds the calibrated device).
 
     Native ``.npz`` captures are read chunk by chunk (any length); other formats are read whole.
     Outputs are staged and published together only when every stage succeeded (a failed or
@@ -204,13 +225,26 @@ def refine_file(
         if progress:
             progress("read", 1, 1)
         fingerprint = watched.fingerprint.content()
+        read_s = time.perf_counter() - t0
+        run, calibration = None, None
+        if calibrate:
+            from .calibrate import calibrate_source, calibrated_config
+
+            spill = None if isinstance(watched.source, MemorySource) else scratch_dir(stage)
+            calibration = calibrate_source(
+                watched.source, config, initial=initial, spill_dir=spill, progress=progress
+            )
+            config = calibrated_config(config, calibration)
+            run = calibration.run
         _, report = refine_to_folder(
             watched.source,
             stage,
             config,
+            run=run,
+            calibration=calibration,
             initial=initial,
             progress=progress,
-            read_s=time.perf_counter() - t0,
+            read_s=read_s,
             plots=plots,
             check_input=watched.check_unchanged,
             capture=(str(capture_path), fingerprint),
