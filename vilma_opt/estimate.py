@@ -50,6 +50,12 @@ and keeps its limits. Per profile:
    that set's slope (DETECT); after the last it is extrapolated with the last set's slope.
 
 Each profile's theta belongs to its zenith beam's instant (:meth:`Capture.zenith_t_s`).
+
+The scanner's mount: its zenith offset is in the channels' angles (the beams are read through
+:func:`~vilma_opt.model.usable_beams`); a scan plane turned off the axle
+(``device.scan_plane_tilt_deg`` psi) is left out, as the paper knows none: it shortens the up
+channel's nearest floor range by the factor ``1 - sin(psi)^2 tan(tilt)^2 / 2`` (1.5e-4 tan^2 at
+1 deg), far inside this estimate's errors; the refinement applies it.
 """
 
 from __future__ import annotations

@@ -7,7 +7,12 @@ Frames and conventions (the same in every reader and writer):
 
 * **Sensor frame**: X is the wheel's rotation axis, Z the scanner zenith; the scan plane is X-Z.
   A beam's angle is ``atan2(X, Z)`` in radians, 0 at the zenith, in (-pi, pi]; the dead angle is
-  centred on +-pi.
+  centred on +-pi. A scanner mounted off the wheel's axes (``device.zenith_offset_deg``
+  delta, ``device.scan_plane_tilt_deg`` psi) puts a beam reported at angle a with range r at
+  ``r (sin(a + delta) cos psi, sin(a + delta) sin psi, cos(a + delta))`` in the wheel's frame
+  (X the axle, Z the wheel's zenith); :func:`usable_beams` adds delta to every angle, Eq. 8
+  (:mod:`vilma_opt.reconstruct`) and the floor observations (:mod:`vilma_opt.refine.observe`)
+  apply psi.
 * **World frame** (paper Eq. 5 and 8): x along the wheel axis, y the rolling direction, z up, the
   floor at z = 0 under the wheel's start.
 * **Time**: seconds on the capture's own clock, *relative inside*: the readers subtract the
@@ -176,7 +181,9 @@ class Capture:
     def zenith_t_s(self) -> np.ndarray:
         """(P,) time at which each profile's beam nearest the zenith (angle 0) was recorded.
 
-        This is the instant a per-profile value such as the paper's theta describes.
+        This is the instant a per-profile value such as the paper's theta describes. The
+        pipeline asks it of :func:`usable_beams`' chunks, whose angle 0 is the wheel's zenith
+        (the device's zenith offset applied), not the scanner's own angle origin.
         """
         a = np.where(np.isfinite(self.angle_rad), np.abs(self.angle_rad), np.inf)
         col = np.argmin(a, axis=1)
@@ -283,20 +290,48 @@ class MemorySource:
         return self.capture.select_profiles(slice(start, stop))
 
 
+ZENITH_OFFSET_META = "zenith_offset_rad"
+"""The key of :attr:`Capture.meta` recording the zenith offset already added to ``angle_rad``."""
+
+
 def usable_beams(chunk: Capture, device: DeviceConfig) -> Capture:
-    """``chunk`` with returns outside the device's range limits marked invalid.
+    """``chunk`` with returns outside the device's range limits marked invalid, and its beam
+    angles turned by the device's mounting offset.
 
     A return nearer than ``device.min_range_m`` or farther than ``max_range_m`` is not one the
     scanner can measure (a glitch, or a placeholder such as 1e9); the bag reader applies the
-    same limits from the messages. Every pipeline stage sees the beams through this.
+    same limits from the messages. A beam the scanner reports at angle a points at
+    a + ``device.zenith_offset_deg`` from the wheel's zenith, so every stage reads that angle
+    (and :meth:`Capture.zenith_t_s` finds the beam along the wheel's zenith). The offset added
+    is recorded in ``meta`` (:data:`ZENITH_OFFSET_META`), so a chunk passed through twice is
+    turned once. Every pipeline stage sees the beams through this; outputs that are the capture
+    itself (``convert``) keep the file's own angles.
     """
     with np.errstate(invalid="ignore"):
         outside = chunk.valid & (
             (chunk.range_m < device.min_range_m) | (chunk.range_m > device.max_range_m)
         )
-    if not outside.any():
+    offset = math.radians(device.zenith_offset_deg)
+    turn = offset - chunk.meta.get(ZENITH_OFFSET_META, 0.0)
+    if not turn and not outside.any():
         return chunk
-    return replace(chunk, valid=chunk.valid & ~outside)
+    changes: dict[str, Any] = {}
+    if outside.any():
+        changes["valid"] = chunk.valid & ~outside
+    if turn:
+        changes["angle_rad"] = _wrapped(chunk.angle_rad + turn)
+        changes["meta"] = {**chunk.meta, ZENITH_OFFSET_META: offset}
+    return replace(chunk, **changes)
+
+
+def _wrapped(angle_rad: np.ndarray) -> np.ndarray:
+    """Angles back in (-pi, pi] (a 360 deg field of view turned by the offset), NaN kept."""
+    with np.errstate(invalid="ignore"):
+        return np.where(
+            angle_rad > np.pi,
+            angle_rad - 2 * np.pi,
+            np.where(angle_rad <= -np.pi, angle_rad + 2 * np.pi, angle_rad),
+        )
 
 
 def as_source(capture: Capture | CaptureSource) -> CaptureSource:

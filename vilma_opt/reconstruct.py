@@ -11,6 +11,15 @@ beam, the instant a per-profile theta describes) for all of its points, or per p
 interpolated at each beam's own time. The wheel turns while the mirror sweeps the 300 deg of a
 profile (about 8.8 ms at 95 Hz), so the paper's way skews the ends of every profile by up to
 ``omega * 4.4 ms`` (0.028 rad at one turn per second); per point removes that skew.
+
+A scanner mounted off the wheel's axes (:mod:`vilma_opt.model`, *Sensor frame*): its zenith
+offset is in the angles already (:func:`~vilma_opt.model.usable_beams`); a scan plane turned by
+psi about the zenith puts the return at ``(X cos psi, X sin psi, Z)`` in the wheel's frame, so
+Eq. 8 becomes, with ``Y' = X sin psi``,
+
+    x = X cos psi
+    y = R0 theta + (R0 - R1) sin theta + sin(theta) Z + cos(theta) Y'
+    z = R0 + (R0 - R1) cos theta + cos(theta) Z - sin(theta) Y'
 """
 
 from __future__ import annotations
@@ -20,10 +29,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
 
+import math
+
 import numpy as np
 
 from .config import DeviceConfig, ReconstructMode
-from .model import Capture, Cloud, ThetaSeries, Trajectory
+from .model import Capture, Cloud, ThetaSeries, Trajectory, usable_beams
 from .numerics import ProgressFn
 
 PlaceFn = Callable[[np.ndarray, np.ndarray, np.ndarray, np.ndarray], np.ndarray]
@@ -105,20 +116,27 @@ def sensor_to_world(
     """Eq. 8 for arrays of sensor-frame (X, Z) and their theta: (..., 3) world points.
 
     The same arithmetic as :func:`sensor_position_yz` plus the rotation, with each sine and
-    cosine computed once and written straight into the output (this runs on every beam).
+    cosine computed once and written straight into the output (this runs on every beam). With
+    ``device.scan_plane_tilt_deg`` psi the return leaves the plane x = X (the module's
+    docstring); psi = 0 costs nothing.
     """
     r0, offset = device.rolling_radius_m, device.sensor_offset_m
+    psi = math.radians(device.scan_plane_tilt_deg)
     th = np.asarray(theta_rad, dtype=np.float64)
     x_m, z_m = np.asarray(x_m, dtype=np.float64), np.asarray(z_m, dtype=np.float64)
     out = np.empty(np.broadcast_shapes(x_m.shape, z_m.shape, th.shape) + (3,))
     s, c = np.sin(th), np.cos(th)
-    out[..., 0] = x_m
+    out[..., 0] = x_m if psi == 0 else math.cos(psi) * x_m
     y = out[..., 1]
     np.multiply(s, z_m, out=y)
     y += r0 * th + offset * s
     z = out[..., 2]
     np.multiply(c, z_m, out=z)
     z += r0 + offset * c
+    if psi != 0:
+        y_wheel = math.sin(psi) * x_m  # the wheel frame's Y of the return
+        y += c * y_wheel
+        z -= s * y_wheel
     return out
 
 
@@ -137,7 +155,9 @@ def reconstruct(
     beam index (column). Profiles are processed in chunks so memory stays bounded.
     """
     placement = Eq8Placement(theta, device, mode)
-    return place(capture, placement, chunk_profiles=chunk_profiles, progress=progress)
+    return place(
+        usable_beams(capture, device), placement, chunk_profiles=chunk_profiles, progress=progress
+    )
 
 
 def place_beams(
@@ -192,14 +212,43 @@ def trajectory_from_theta(theta: ThetaSeries, device: DeviceConfig) -> Trajector
 
     Position ``(0, R0 theta + (R0-R1) sin theta, R0 + (R0-R1) cos theta)``; orientation a rotation
     about x by ``-theta`` (the sensor's zenith Z maps to ``(0, sin theta, cos theta)``), as the
-    quaternion ``(sin(-theta/2), 0, 0, cos(-theta/2))``.
+    quaternion ``(sin(-theta/2), 0, 0, cos(-theta/2))``. A scanner mounted off the wheel's axes
+    turns by its mount after that: ``Rx(-theta) Rz(psi) Ry(delta)`` (the device's
+    ``scan_plane_tilt_deg`` psi, ``zenith_offset_deg`` delta), the scanner's own frame, in which
+    a return the file reports at angle a and range r is ``r (sin a, 0, cos a)``: the pose maps
+    the file's points to the cloud's.
     """
     th = theta.theta_rad
     y, z = sensor_position_yz(th, device)
     half = -0.5 * th
     zeros = np.zeros_like(th)
-    return Trajectory(
-        t_s=theta.t_s,
-        positions_xyz=np.stack([zeros, y, z], axis=1),
-        quat_xyzw=np.stack([np.sin(half), zeros, zeros, np.cos(half)], axis=1),
+    quat = np.stack([np.sin(half), zeros, zeros, np.cos(half)], axis=1)
+    if device.zenith_offset_deg or device.scan_plane_tilt_deg:
+        quat = _quat_product(quat, _mount_quat(device))
+    return Trajectory(t_s=theta.t_s, positions_xyz=np.stack([zeros, y, z], axis=1), quat_xyzw=quat)
+
+
+def _mount_quat(device: DeviceConfig) -> np.ndarray:
+    """(4,) x, y, z, w of the mount's rotation Rz(psi) Ry(delta): the scanner's frame in the
+    wheel's (its reported (sin a, 0, cos a) to the wheel's (sin(a+delta) cos psi,
+    sin(a+delta) sin psi, cos(a+delta)))."""
+    d = 0.5 * math.radians(device.zenith_offset_deg)
+    p = 0.5 * math.radians(device.scan_plane_tilt_deg)
+    z_turn = np.array([0.0, 0.0, math.sin(p), math.cos(p)])
+    y_turn = np.array([0.0, math.sin(d), 0.0, math.cos(d)])
+    return _quat_product(z_turn[None], y_turn)[0]
+
+
+def _quat_product(q: np.ndarray, r: np.ndarray) -> np.ndarray:
+    """Hamilton products ``q r`` of (N, 4) and (4,) or (N, 4) quaternions in x, y, z, w order."""
+    qx, qy, qz, qw = np.moveaxis(q, -1, 0)
+    rx, ry, rz, rw = np.moveaxis(np.broadcast_to(r, q.shape), -1, 0)
+    return np.stack(
+        [
+            qw * rx + qx * rw + qy * rz - qz * ry,
+            qw * ry - qx * rz + qy * rw + qz * rx,
+            qw * rz + qx * ry - qy * rx + qz * rw,
+            qw * rw - qx * rx - qy * ry - qz * rz,
+        ],
+        axis=-1,
     )

@@ -14,7 +14,18 @@ the current theta guess, the mean height residual of the half is *exactly*
     A_m = mean_j (R0 - R1 + Z_j) cos(delta_j),  B_m = mean_j (R0 - R1 + Z_j) sin(delta_j),
 
 a world height in metres, zero on a flat floor, with no division by cos(theta) (which fails
-where the scanner turns parallel to the floor). The floor points are chosen and cleaned
+where the scanner turns parallel to the floor).
+
+A scan plane turned by psi about the zenith (``device.scan_plane_tilt_deg``) puts the return
+at Y'_j = X_j sin(psi) off it in the wheel's frame (:mod:`vilma_opt.reconstruct`), which adds
+-Y'_j sin(theta(t_j)) to its height; the residual keeps its form with
+
+    A_m = mean_j [(R0 - R1 + Z_j) cos(delta_j) - Y'_j sin(delta_j)],
+    B_m = mean_j [(R0 - R1 + Z_j) sin(delta_j) + Y'_j cos(delta_j)],
+
+so the solver does not know about the mount. (The flatness test of the floor candidates leaves
+psi out: it changes a floor's slope along the beams by sin(psi) sin(theta), a tenth of
+``max_slope`` at 3 deg.) The floor points are chosen and cleaned
 robustly (median and interquartile range of their heights under the guess); the standard error of the mean
 height is the observation's uncertainty. Re-extracting after the solve updates delta_j and
 the selection with the refined theta.
@@ -79,6 +90,9 @@ class FloorCandidates:
     right: np.ndarray  # bool (K,): beam angle >= 0
     t_s: np.ndarray  # float64 (K,)
     z_m: np.ndarray  # float64 (K,)
+    # float32 (K,): sensor-frame X, for a scan plane turned off the axle (its height term is
+    # X sin(psi), where float32's 0.2 um at 4 m is nothing; it halves the field's memory)
+    x_m: np.ndarray
     t_prev_s: np.ndarray
     t_next_s: np.ndarray
     z_prev_m: np.ndarray
@@ -139,6 +153,7 @@ def floor_candidates(
                 right=a[p, b] >= 0,
                 t_s=t[p, b],
                 z_m=z[p, b],
+                x_m=x[p, b].astype(np.float32),
                 t_prev_s=t[p, b - step],
                 t_next_s=t[p, b + step],
                 z_prev_m=zp,
@@ -248,6 +263,7 @@ def observe_floor(
 ) -> FloorObservations:
     """Floor observations of every profile half under the theta guess ``theta``."""
     r0, offset = device.rolling_radius_m, device.sensor_offset_m
+    sin_psi = np.sin(np.radians(device.scan_plane_tilt_deg))
     c = candidates
     noise = 3.0 * np.sqrt(2.0) * opt.range_noise_m
 
@@ -257,6 +273,8 @@ def observe_floor(
         return r0 + (offset + z) * cos_th, th  # Eq. 8: the world height of the return
 
     h, th = height(c.t_s, c.z_m)
+    if sin_psi:  # the return's Y' = X sin(psi) off the scan plane (the module's docstring)
+        h = h - (sin_psi * c.x_m.astype(np.float64)) * np.sin(th)
     # Horizontal surfaces. The floor is the line Z = const of the scan plane: along the beams
     # its sensor-frame Z stays put (a wall's changes one for one: ``straight``) and its world
     # height stays put under any guess (a wall's changes with |cos theta|). Neighbours are
@@ -269,6 +287,7 @@ def observe_floor(
     idx = c.order[keep[c.order]]  # kept candidates, sorted by (half, Z)
     seg = 2 * c.profile[idx] + c.right[idx]  # two halves per profile (sorted like ``order``)
     tt, th, u, h = c.t_s[idx], th[idx], offset + c.z_m[idx], h[idx]
+    v = sin_psi * c.x_m[idx].astype(np.float64) if sin_psi else None
     starts = np.flatnonzero(np.r_[True, seg[1:] != seg[:-1]]) if seg.size else np.zeros(0, int)
     counts = np.diff(np.r_[starts, seg.size])
     group = np.repeat(np.arange(starts.size), counts)
@@ -289,8 +308,13 @@ def observe_floor(
         # theta at t_m under the guess, and each beam's turn away from it
         th_m = theta.interpolate(np.nan_to_num(t_m))
         delta = th - th_m[group]
-        a = gsum(u * np.cos(delta)) / n_in
-        b = gsum(u * np.sin(delta)) / n_in
+        cos_d, sin_d = np.cos(delta), np.sin(delta)
+        if v is None:
+            a = gsum(u * cos_d) / n_in
+            b = gsum(u * sin_d) / n_in
+        else:
+            a = gsum(u * cos_d - v * sin_d) / n_in
+            b = gsum(u * sin_d + v * cos_d) / n_in
         mean_h = gsum(h) / n_in
         spread = np.sqrt(np.maximum(gsum((h - mean_h[group]) ** 2) / n_in, 0.0))
         sigma = np.maximum(spread, opt.range_noise_m) / np.sqrt(n_in)
@@ -321,6 +345,8 @@ _NO_CANDIDATES = FloorCandidates(
             if k in ("profile", "order")
             else bool
             if k in ("right", "straight")
+            else np.float32
+            if k == "x_m"
             else np.float64,
         )
         for k in FloorCandidates.__dataclass_fields__

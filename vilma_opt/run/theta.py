@@ -85,7 +85,8 @@ class ModelFit:
     model: RefineModel  # the model whose result was written: THETA or SLOPE_HEADING
     requested: RefineModel  # refine.model
     slope_rejected: bool = False  # the slope-heading model ran, and its result was not used
-    slope_possible: bool = True  # False: it does not support this capture (rolling backwards)
+    slope_possible: bool = True  # False: it does not support this capture (rolling backwards,
+    # or a scan plane turned off the axle)
 
     @property
     def fits(self) -> bool:
@@ -102,7 +103,10 @@ class ModelFit:
         if self.slope_rejected:
             return f"{what}, and the slope-heading result was rejected (report.json slope_heading)"
         if not self.slope_possible:
-            return f"{what} (the slope-heading model supports forward rolling only)"
+            return (
+                f"{what} (the slope-heading model supports forward rolling only, with the scan "
+                "plane through the axle)"
+            )
         return f"{what}; try --model slope-heading (or refine.model = 'auto')"
 
     def report(self) -> dict[str, Any]:
@@ -133,6 +137,10 @@ def refine_source(
     (spilled to ``spill_dir`` when given), never the whole beam grid.
     """
     source = as_source(source)
+    if config.refine.model is RefineModel.SLOPE_HEADING:
+        from ..slope.kinematics import check_mount  # (the slope package loads the solver)
+
+        check_mount(config.device)  # before the pass over the beams
     seconds: dict[str, float] = {}
     t0 = time.perf_counter()
     scan = scan_capture(
@@ -222,7 +230,10 @@ def _choose_model(
     where the floor misfit says the flat-floor model does not fit), with the judgement."""
     model, misfit = config.refine.model, run.refined.floor_misfit
     threshold = config.refine.floor_misfit_max
-    possible = config.input.rolling_direction is not RollingDirection.BACKWARD
+    possible = (
+        config.input.rolling_direction is not RollingDirection.BACKWARD
+        and not config.device.scan_plane_tilt_deg  # (slope.kinematics.check_mount)
+    )
     slope = model is RefineModel.SLOPE_HEADING or (
         model is RefineModel.AUTO and misfit > threshold and possible
     )

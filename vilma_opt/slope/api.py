@@ -16,7 +16,16 @@ from ..errors import InputFileError
 from ..model import ThetaSeries
 from ..numerics import Loss, ProgressFn
 from .associate import SweepGeometry, ceiling_levels, registration_pairs, vertical_pairs
-from .kinematics import ELEVATION, HEADING, LATERAL, PITCH, ROLL, SlopeHeadingModel, SlowStates
+from .kinematics import (
+    ELEVATION,
+    HEADING,
+    LATERAL,
+    PITCH,
+    ROLL,
+    SlopeHeadingModel,
+    SlowStates,
+    check_mount,
+)
 from .observe import SlopeData, SurfaceObservations, collect
 from .problem import Context, Layout, Pairs, Priors, surfaces
 from .result import SlopeHeadingResult
@@ -71,9 +80,12 @@ def refine_slope_heading(
     once more, chunk by chunk, unless ``data`` (from :func:`collect`) is given;
     ``collect_progress`` follows that pass, ``progress`` the solve.
     ``refine_config``: theta's priors (jerk, start anchor), as the 1-DoF refinement's.
+    Raises :class:`~vilma_opt.errors.ConfigError` for a scan plane turned off the axle
+    (:func:`~vilma_opt.slope.kinematics.check_mount`) before reading any beam.
     """
     from threadpoolctl import threadpool_limits
 
+    check_mount(device)
     # BLAS on one thread: the solve's dense blocks are a few hundred wide, where threads only
     # contend (20x slower on a loaded 2-core machine)
     with threadpool_limits(limits=1, user_api="blas"):

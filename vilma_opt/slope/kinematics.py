@@ -26,6 +26,10 @@ W = R0 - R1 + Z, c(s) = (x(s), y(s), e(s)) with y(s) = s + integral of (cos psi 
 (the along-track shortening by heading and slope, from the current states). With all five
 states zero this is exactly Eq. 8. The sensor's pose is R_world_sensor = Rz(psi) Ry(r) Rx(-theta
 - p), the simulator's convention (:mod:`vilma_opt.simulate.motion`).
+
+The model takes the scan plane to contain the axle: a scanner's zenith offset is in the beams'
+angles already (:func:`~vilma_opt.model.usable_beams`), a scan plane turned off the axle is
+refused (:func:`check_mount`).
 """
 
 from __future__ import annotations
@@ -35,11 +39,23 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..config import DeviceConfig
+from ..errors import ConfigError
 from ..model import ThetaSeries, Trajectory
 
 STATE_NAMES = ("pitch", "roll", "heading", "lateral", "elevation")
 PITCH, ROLL, HEADING, LATERAL, ELEVATION = range(5)
 N_STATES = 5
+
+
+def check_mount(device: DeviceConfig) -> None:
+    """Raise :class:`ConfigError` for a scan plane turned off the axle, which this model does
+    not place (its returns are (X, W) of the scan plane; the 1-DoF model's Eq. 8 does)."""
+    if device.scan_plane_tilt_deg:
+        raise ConfigError(
+            "device.scan_plane_tilt_deg is applied by the 1-DoF model only; the slope-heading "
+            f"model needs it 0 (it is {device.scan_plane_tilt_deg:g} deg): use refine.model = "
+            "'theta'"
+        )
 
 
 @dataclass(frozen=True, eq=False)
@@ -170,6 +186,7 @@ class SlopeHeadingModel:
 
     @staticmethod
     def of(theta: ThetaSeries, states: SlowStates, device: DeviceConfig) -> SlopeHeadingModel:
+        check_mount(device)
         return SlopeHeadingModel(theta, states, device.rolling_radius_m, device.sensor_offset_m)
 
     def s_at(self, t_s: np.ndarray) -> np.ndarray:

@@ -10,7 +10,7 @@ import numpy as np
 from ..config import DeviceConfig
 from ..errors import InputFileError
 from ..model import ThetaSeries
-from .kinematics import STATE_NAMES, SlopeHeadingModel, SlowStates
+from .kinematics import STATE_NAMES, SlopeHeadingModel, SlowStates, check_mount
 
 
 def write_states_csv(path, states: SlowStates) -> None:
@@ -34,7 +34,10 @@ def read_states_csv(path, theta: ThetaSeries, device: DeviceConfig) -> SlopeHead
     """The model written by ``vilma-opt refine --model slope-heading``: its ``slope_states.csv``
     (:func:`write_states_csv`) and its theta (``theta.csv``, the floor-relative theta the states
     belong to). Raises :class:`InputFileError` naming the file for a missing column, a knot grid
-    that is not uniform, non-finite values or a theta the states do not cover."""
+    that is not uniform, non-finite values or a theta the states do not cover; a
+    :class:`~vilma_opt.errors.ConfigError` for a device whose scan plane is turned off the axle
+    (:func:`~vilma_opt.slope.kinematics.check_mount`)."""
+    check_mount(device)
     path = Path(path)
     try:
         with path.open(encoding="utf-8") as f:

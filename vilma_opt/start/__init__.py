@@ -293,7 +293,10 @@ class Start:
         scanner rests nearly parallel to the floor): per half, the line that fits ``guess``
         (within 3 sigma), as R0 + u0 cos(theta) = 0 at the line's mean instant. Their scale
         grows with the line's distance (``distance_sigma`` per metre: a far floor line sees
-        the floor away from the wheel, where a slope has moved it)."""
+        the floor away from the wheel, where a slope has moved it). A scan plane turned off
+        the axle (``device.scan_plane_tilt_deg`` psi) only tilts a floor line, by
+        sin(psi) tan(theta) (:mod:`vilma_opt.refine.observe`): u0, its value at X = 0, is
+        exact without it."""
         lines = self.lines
         n_prof = lines.n_profiles
         seen = np.zeros(n_prof, bool)
