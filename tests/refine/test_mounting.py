@@ -15,6 +15,7 @@ import math
 
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
 from vilma_opt.config import RefineConfig
 from vilma_opt.estimate import estimate_theta
@@ -73,7 +74,9 @@ def _mounted_capture(
     )
     u = np.einsum("pbij,bj->pbi", _rx(-theta), body)
     r0, off = device.rolling_radius_m, device.sensor_offset_m
-    origin = np.stack([np.zeros_like(theta), r0 * theta + off * np.sin(theta), r0 + off * np.cos(theta)], -1)
+    origin = np.stack(
+        [np.zeros_like(theta), r0 * theta + off * np.sin(theta), r0 + off * np.cos(theta)], -1
+    )
     with np.errstate(divide="ignore", invalid="ignore"):
         hits = [
             -origin[..., 2] / u[..., 2],  # floor
@@ -116,9 +119,8 @@ def test_reconstruct_with_the_mount_is_exact_and_without_it_misplaces_by_the_mou
     cloud = reconstruct(capture, truth, MOUNTED, "per-point")
     p = np.full(capture.range_m.shape + (3,), np.nan)
     p[cloud.profile_index, cloud.beam_index] = cloud.points_xyz
-    on_floor = floor & (np.abs(p[..., 2]) < 1e-6)
-    assert on_floor.sum() > 0.5 * floor.sum()  # the floor returns are on the floor...
-    np.testing.assert_allclose(p[floor][:, 2], 0.0, atol=1e-9)  # ...all of them, exactly
+    assert floor.sum() > 30_000
+    np.testing.assert_allclose(p[floor][:, 2], 0.0, atol=1e-9)
     on_wall = np.abs(np.abs(p[..., 0]) - WALL_X_M) < 1e-6
     assert on_wall.sum() > 1000
     wall_or_floor_or_ceiling = (
@@ -132,11 +134,10 @@ def test_reconstruct_with_the_mount_is_exact_and_without_it_misplaces_by_the_mou
     q = np.full_like(p, np.nan)
     q[zero.profile_index, zero.beam_index] = zero.points_xyz
     r, a = capture.range_m, capture.angle_rad
-    th = theta
     d, psi = math.radians(DELTA_DEG), math.radians(PSI_DEG)
-    expected = r * (np.cos(a) - np.cos(a + d)) * np.cos(th) + r * np.sin(a + d) * math.sin(
+    expected = r * (np.cos(a) - np.cos(a + d)) * np.cos(theta) + r * np.sin(a + d) * math.sin(
         psi
-    ) * np.sin(th)
+    ) * np.sin(theta)
     np.testing.assert_allclose(q[floor][:, 2], expected[floor], atol=1e-9)
     assert np.nanmax(np.abs(q[floor][:, 2])) > 0.01  # centimetres at the grazing ends
 
@@ -178,18 +179,20 @@ def test_trajectory_pose_maps_the_reported_points_to_the_cloud(mounted):
     angle a, is the cloud's point."""
     capture, theta, _ = mounted
     k = np.arange(0, capture.n_profiles, 17)
-    one = capture.select_profiles(k)  # theta per profile, at the profile's zenith instant
+    one = capture.select_profiles(k)  # poses at the instants of one beam per profile
     series = ThetaSeries(t_s=one.point_t_s()[:, 150], theta_rad=theta[k, 150])
     traj = trajectory_from_theta(series, MOUNTED)
-    from scipy.spatial.transform import Rotation
-
     r, a = one.range_m[:, 150], one.angle_rad[:, 150]
     local = np.stack([r * np.sin(a), np.zeros_like(r), r * np.cos(a)], 1)
     by_pose = traj.positions_xyz + Rotation.from_quat(traj.quat_xyzw).apply(local)
-    seen = usable_beams(one, MOUNTED)
-    ra = seen.range_m[:, 150], seen.angle_rad[:, 150]
-    by_eq8 = sensor_to_world(ra[0] * np.sin(ra[1]), ra[0] * np.cos(ra[1]), series.theta_rad, MOUNTED)
+    a_wheel = usable_beams(one, MOUNTED).angle_rad[:, 150]
+    by_eq8 = sensor_to_world(r * np.sin(a_wheel), r * np.cos(a_wheel), series.theta_rad, MOUNTED)
     np.testing.assert_allclose(by_pose, by_eq8, atol=1e-12)
+    x, z = by_pose[:, 0], by_pose[:, 2]
+    off_scene = np.min(
+        [np.abs(z), np.abs(z - CEILING_M), np.abs(np.abs(x) - WALL_X_M)], axis=0
+    )
+    assert np.all(off_scene < 1e-9)  # and it is the scene's
     flat = trajectory_from_theta(series, PERFECT)
     half = -0.5 * series.theta_rad
     assert np.array_equal(flat.quat_xyzw[:, 0], np.sin(half))  # a perfect mount: as before
@@ -240,3 +243,27 @@ def test_a_perfect_mount_reads_no_sensor_x(mounted):
     r0, off = PERFECT.rolling_radius_m, PERFECT.sensor_offset_m
     eq8 = np.stack([x, s * z + (r0 * th + off * s), c * z + (r0 + off * c)], 1)
     assert np.array_equal(sensor_to_world(x, z, th, PERFECT), eq8)
+
+
+def test_the_pipeline_with_the_mount_is_as_exact_as_with_a_perfect_mount():
+    """run_refine (the scan pass, the start, the refinement with recovery, the cloud): theta
+    and the floor of the cloud, for the mounted scanner with and without its mount, and for a
+    perfectly mounted one."""
+    from vilma_opt.config import VilmaConfig
+    from vilma_opt.run import run_refine
+
+    def run(device, capture_device) -> tuple[float, float]:
+        capture, _, floor = _mounted_capture(capture_device, 3.0)
+        config = VilmaConfig(device=device.model_dump(), filter={"enabled": False})
+        result = run_refine(capture, config)
+        e = result.theta.theta_rad - _theta(result.theta.t_s)
+        c = result.cloud
+        z = c.points_xyz[floor[c.profile_index, c.beam_index], 2]
+        return float(np.sqrt(np.mean(e**2))), float(np.percentile(np.abs(z), 95))
+
+    right, wrong, perfect = run(MOUNTED, MOUNTED), run(PERFECT, MOUNTED), run(PERFECT, PERFECT)
+    # theta RMS 2.5e-4 rad and the floor's p95 0.1 mm with the mount or a perfect one;
+    # the mount left out: 9 mrad and 9 mm
+    assert right[0] < 1.1 * perfect[0] and right[1] < 1.1 * perfect[1], (right, perfect)
+    assert right[0] < 1e-3 and right[1] < 3e-4, right
+    assert wrong[0] > 10 * right[0] and wrong[1] > 10 * right[1], (wrong, right)

@@ -57,3 +57,22 @@ def test_every_entry_refuses_before_reading(tmp_path):
     )
     with pytest.raises(ConfigError, match=MESSAGE):
         refine_source(_Unreadable(), config)
+
+
+def test_zero_states_give_eq8s_poses_with_the_zenith_offset():
+    """The zenith offset is in the beams' angles; the poses turn by it too, as Eq. 8's do, so
+    pose * (the file's point) is the cloud's point in both models."""
+    from scipy.spatial.transform import Rotation
+
+    from vilma_opt.reconstruct import trajectory_from_theta
+
+    device = small_device(601, zenith_offset_deg=0.7)
+    theta = _theta()
+    model = SlopeHeadingModel.of(theta, SlowStates.zeros(0.0, 4.0, 0.5, 0.0), device)
+    slope, eq8 = model.trajectory(), trajectory_from_theta(theta, device)
+    np.testing.assert_allclose(slope.positions_xyz, eq8.positions_xyz, atol=1e-12)
+    a, b = (Rotation.from_quat(t.quat_xyzw).as_matrix() for t in (slope, eq8))
+    np.testing.assert_allclose(a, b, atol=1e-12)
+    plain = SlopeHeadingModel.of(theta, model.states, small_device(601)).trajectory()
+    turn = Rotation.from_quat(plain.quat_xyzw).inv() * Rotation.from_quat(slope.quat_xyzw)
+    np.testing.assert_allclose(np.degrees(turn.magnitude()), 0.7, rtol=1e-9)

@@ -6,6 +6,7 @@ source contributed; the result places the cloud and gives the TUM poses through 
 
 from __future__ import annotations
 
+import math
 import time
 from typing import Any
 
@@ -216,6 +217,7 @@ def _refine(
         full.with_values(values, sigma),
         r0,
         device.sensor_offset_m,
+        math.radians(device.zenith_offset_deg),  # (the poses' orientation)
     )
     for key in ("associate", "solve", "uncertainty"):
         seconds[key] = float(sum(o["seconds"][key] for o in outs))
@@ -392,6 +394,7 @@ def _solve_window(
             model.states.with_values(V),
             r0,
             device.sensor_offset_m,
+            model.zenith_offset_rad,
         )
         history.append(
             {

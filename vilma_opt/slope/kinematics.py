@@ -34,6 +34,7 @@ refused (:func:`check_mount`).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -183,11 +184,19 @@ class SlopeHeadingModel:
     states: SlowStates
     r0_m: float
     sensor_offset_m: float
+    # the device's zenith offset: in the beams' angles already, and in the poses' orientation
+    zenith_offset_rad: float = 0.0
 
     @staticmethod
     def of(theta: ThetaSeries, states: SlowStates, device: DeviceConfig) -> SlopeHeadingModel:
         check_mount(device)
-        return SlopeHeadingModel(theta, states, device.rolling_radius_m, device.sensor_offset_m)
+        return SlopeHeadingModel(
+            theta,
+            states,
+            device.rolling_radius_m,
+            device.sensor_offset_m,
+            math.radians(device.zenith_offset_deg),
+        )
 
     def s_at(self, t_s: np.ndarray) -> np.ndarray:
         return self.r0_m * self.theta.interpolate(t_s)
@@ -233,7 +242,10 @@ class SlopeHeadingModel:
             self.r0_m,
         )
         euler = np.column_stack([st[:, HEADING], st[:, ROLL], -(th + st[:, PITCH])])
-        q = Rotation.from_euler("ZYX", euler).as_quat()
+        pose = Rotation.from_euler("ZYX", euler)
+        if self.zenith_offset_rad:  # the scanner's own frame, as Eq. 8's trajectory
+            pose = pose * Rotation.from_euler("y", self.zenith_offset_rad)
+        q = pose.as_quat()
         flip = np.concatenate([[False], np.einsum("ij,ij->i", q[1:], q[:-1]) < 0])
         q = q * np.where(np.logical_xor.accumulate(flip), -1.0, 1.0)[:, None]
         return Trajectory(t_s=t, positions_xyz=pos, quat_xyzw=q)
