@@ -24,12 +24,11 @@ Eq. 8 becomes, with ``Y' = X sin psi``,
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
-
-import math
 
 import numpy as np
 

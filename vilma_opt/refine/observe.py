@@ -14,7 +14,10 @@ the current theta guess, the mean height residual of the half is *exactly*
     A_m = mean_j (R0 - R1 + Z_j) cos(delta_j),  B_m = mean_j (R0 - R1 + Z_j) sin(delta_j),
 
 a world height in metres, zero on a flat floor, with no division by cos(theta) (which fails
-where the scanner turns parallel to the floor).
+where the scanner turns parallel to the floor). The floor points are chosen and cleaned
+robustly (median and interquartile range of their heights under the guess); the standard error of the mean
+height is the observation's uncertainty. Re-extracting after the solve updates delta_j and
+the selection with the refined theta.
 
 A scan plane turned by psi about the zenith (``device.scan_plane_tilt_deg``) puts the return
 at Y'_j = X_j sin(psi) off it in the wheel's frame (:mod:`vilma_opt.reconstruct`), which adds
@@ -23,12 +26,9 @@ at Y'_j = X_j sin(psi) off it in the wheel's frame (:mod:`vilma_opt.reconstruct`
     A_m = mean_j [(R0 - R1 + Z_j) cos(delta_j) - Y'_j sin(delta_j)],
     B_m = mean_j [(R0 - R1 + Z_j) sin(delta_j) + Y'_j cos(delta_j)],
 
-so the solver does not know about the mount. (The flatness test of the floor candidates leaves
-psi out: it changes a floor's slope along the beams by sin(psi) sin(theta), a tenth of
-``max_slope`` at 3 deg.) The floor points are chosen and cleaned
-robustly (median and interquartile range of their heights under the guess); the standard error of the mean
-height is the observation's uncertainty. Re-extracting after the solve updates delta_j and
-the selection with the refined theta.
+so the solver does not know about the mount. The floor's height then changes along the beams
+by up to sin(psi) per metre: the flatness test of the floor candidates allows that much more
+slope.
 """
 
 from __future__ import annotations
@@ -281,7 +281,9 @@ def observe_floor(
     # +-2 deg away, so that range noise does not swamp the test at short range.
     dh = height(c.t_next_s, c.z_next_m)[0] - height(c.t_prev_s, c.z_prev_m)[0]
     with np.errstate(invalid="ignore"):
-        flat = c.straight & (np.abs(dh) < opt.max_slope * c.ds_m + noise)
+        # (a turned scan plane slopes the floor's height along the beams by sin(psi) sin(theta))
+        max_slope = opt.max_slope + abs(sin_psi)
+        flat = c.straight & (np.abs(dh) < max_slope * c.ds_m + noise)
         below = c.z_m * np.cos(th) < -0.05  # the floor is below the sensor, the ceiling above
         keep = flat & below & (np.abs(h) < opt.gate_m)
     idx = c.order[keep[c.order]]  # kept candidates, sorted by (half, Z)
