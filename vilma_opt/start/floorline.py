@@ -47,7 +47,11 @@ class FloorLineOptions:
     window_m: float = 0.03  # width of the |u| windows (noise, cross slope, turn within a half)
     candidates_per_side: int = 2  # dense windows kept per half and side
     min_points: int = 6  # fewest returns of a candidate line
-    max_slope: float = 0.2  # |du/dX| of a floor line (cross slope / cos theta)
+    # |du/dX| of a floor line (cross slope / cos theta). A scan plane turned off the axle by psi
+    # (device.scan_plane_tilt_deg, ignored here: u0 at X = 0 is exact without it) adds
+    # sin(psi) tan(theta): at 1 deg the lines within 5 deg of a vertical exceed it, where the
+    # refinement's own floor candidates, which apply psi, still see the floor.
+    max_slope: float = 0.2
     noise_m: float = 0.002  # floor of the line-fit scatter in the clipping
     # a line spans this much of X at least (a wall is a line of constant X)
     min_span_m: float = 0.15
