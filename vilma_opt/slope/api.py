@@ -6,6 +6,7 @@ source contributed; the result places the cloud and gives the TUM poses through 
 
 from __future__ import annotations
 
+import math
 import time
 from typing import Any
 
@@ -16,7 +17,16 @@ from ..errors import InputFileError
 from ..model import ThetaSeries
 from ..numerics import Loss, ProgressFn
 from .associate import SweepGeometry, ceiling_levels, registration_pairs, vertical_pairs
-from .kinematics import ELEVATION, HEADING, LATERAL, PITCH, ROLL, SlopeHeadingModel, SlowStates
+from .kinematics import (
+    ELEVATION,
+    HEADING,
+    LATERAL,
+    PITCH,
+    ROLL,
+    SlopeHeadingModel,
+    SlowStates,
+    check_mount,
+)
 from .observe import SlopeData, SurfaceObservations, collect
 from .problem import Context, Layout, Pairs, Priors, surfaces
 from .result import SlopeHeadingResult
@@ -71,9 +81,12 @@ def refine_slope_heading(
     once more, chunk by chunk, unless ``data`` (from :func:`collect`) is given;
     ``collect_progress`` follows that pass, ``progress`` the solve.
     ``refine_config``: theta's priors (jerk, start anchor), as the 1-DoF refinement's.
+    Raises :class:`~vilma_opt.errors.ConfigError` for a scan plane turned off the axle
+    (:func:`~vilma_opt.slope.kinematics.check_mount`) before reading any beam.
     """
     from threadpoolctl import threadpool_limits
 
+    check_mount(device)
     # BLAS on one thread: the solve's dense blocks are a few hundred wide, where threads only
     # contend (20x slower on a loaded 2-core machine)
     with threadpool_limits(limits=1, user_api="blas"):
@@ -204,6 +217,7 @@ def _refine(
         full.with_values(values, sigma),
         r0,
         device.sensor_offset_m,
+        math.radians(device.zenith_offset_deg),  # (the poses' orientation)
     )
     for key in ("associate", "solve", "uncertainty"):
         seconds[key] = float(sum(o["seconds"][key] for o in outs))
@@ -380,6 +394,7 @@ def _solve_window(
             model.states.with_values(V),
             r0,
             device.sensor_offset_m,
+            model.zenith_offset_rad,
         )
         history.append(
             {
