@@ -40,14 +40,14 @@ from typing import Any
 
 import numpy as np
 
-from ..config import CalibrateConfig, DeviceConfig
+from ..config import CalibrateConfig, DeviceConfig, RefineConfig
 from ..model import CaptureSource, ThetaSeries, as_source, iter_chunks
 
 PARAMS = ("rolling_radius", "ptf_floor_distance", "zenith_offset", "scan_plane_tilt", "floor_cross_slope")
 """The parameters, as :class:`~vilma_opt.config.CalibrationParameter` names; values in m, rad, m/m."""
 R0, R1, DELTA, PSI, BANK = range(5)
 _WINDOW_RAD = math.pi / 6  # windows of 30 deg centred on every multiple of 30 deg
-_PRIOR = np.array([0.003, 0.02, 0.1])  # rad, rad/rad, rad/rad^2: priors on theta's correction
+_PRIOR = np.array([0.05, 0.2, 1.0])  # rad, rad/rad, rad/rad^2: weak priors on theta's correction
 
 
 @dataclass(frozen=True)
@@ -65,9 +65,13 @@ class FloorFitOptions:
     # nominal value and the fit says why.
     max_sigma: tuple[float, ...] = (2.0e-4, 2.0e-4, math.radians(0.02), math.radians(0.02), 1e-3)
     min_extreme_windows: int = 2  # windows at theta ~ 0 and at theta ~ pi each, for R0 and R1
+    range_noise_m: float = 0.002  # along the beam: a height error g * this (g: the beam's
+    floor_flatness_m: float = 0.001  # vertical share), plus the floor's own, in quadrature
 
     @classmethod
-    def from_config(cls, cfg: CalibrateConfig) -> FloorFitOptions:
+    def from_config(
+        cls, cfg: CalibrateConfig, refine: RefineConfig | None = None
+    ) -> FloorFitOptions:
         radius = cfg.max_sigma_radius_mm * 1e-3
         angle = math.radians(cfg.max_sigma_angle_deg)
         return cls(
@@ -75,6 +79,11 @@ class FloorFitOptions:
             max_range_m=cfg.max_floor_range_m,
             points_per_profile=cfg.points_per_profile,
             max_sigma=(radius, radius, angle, angle, 1e-3),
+            **(
+                {"range_noise_m": refine.range_noise_m, "floor_flatness_m": refine.floor_flatness_m}
+                if refine is not None
+                else {}
+            ),
         )
 
 
@@ -171,6 +180,14 @@ def nominal_values(device: DeviceConfig) -> np.ndarray:
 def _raw_device(device: DeviceConfig) -> DeviceConfig:
     """``device`` without its mounting angles: the beams as the scanner reported them."""
     return device.model_copy(update={"zenith_offset_deg": 0.0, "scan_plane_tilt_deg": 0.0})
+
+
+def vertical_share(values: np.ndarray, a: np.ndarray, theta: np.ndarray) -> np.ndarray:
+    """g = dh/dr of each beam: how much of a range error becomes a height error."""
+    zero = np.zeros_like(a)
+    return _model(values, zero + 1.0, a, theta, jacobian=False)[0] - _model(
+        values, zero, a, theta, jacobian=False
+    )[0]
 
 
 def heights(values: np.ndarray, pts: FloorPoints, theta: np.ndarray) -> np.ndarray:
@@ -328,22 +345,31 @@ def fit_floor(
     wcls = cls[np.unique(inverse[use])]
     u = th - wcentre[w_idx]
     corr = np.zeros((n_w, 3))
-    weight = np.ones(r.size)
+    # Weights: one over each height's variance, (g sigma_r)^2 + sigma_floor^2; a return whose
+    # normalised residual lies beyond clip_sigmas robust sigmas gets none (a cable, a mixed
+    # pixel). The normalisation matters: near the zenith at theta ~ pi a range error is all
+    # height, at grazing beams little of it, so one clip on raw heights would cut the first
+    # hard and keep the second's outliers.
+    var = (vertical_share(values, a, th) * options.range_noise_m) ** 2 + options.floor_flatness_m**2
+    keep = np.ones(r.size, bool)
     it = 0
     for it in range(1, options.iterations + 1):
-        step, info, jg, jn, res, theta_now = _gauss_newton(
+        weight = keep / var
+        step, jg, jn, res, theta_now = _gauss_newton(
             values, corr, r, a, th, u, w_idx, n_w, weight, free
         )
         values[free] += step[0]
         corr += step[1]
         res = _model(values, r, a, theta_now + _poly(step[1], u, w_idx), jacobian=False)[0]
-        scale = 1.4826 * np.median(np.abs(res[weight > 0])) if np.any(weight > 0) else 0.0
-        weight = (np.abs(res) <= options.clip_sigmas * max(scale, 1e-4)).astype(float)
-        if np.max(np.abs(step[0] / np.array(options.max_sigma)[free])) < 1e-3 and it > 2:
+        z = res / np.sqrt(var)
+        scale = 1.4826 * np.median(np.abs(z[keep])) if keep.any() else 1.0
+        keep = np.abs(z) <= options.clip_sigmas * max(scale, 1e-6)
+        if np.max(np.abs(step[0] / np.array(options.max_sigma)[free]), initial=0.0) < 1e-3 and it > 2:
             break
     # Final linearisation at the solution: sigmas, shares, guards.
-    _, info, jg, jn, res, _ = _gauss_newton(values, corr, r, a, th, u, w_idx, n_w, weight, free)
-    sigma, share = _covariance(jg, jn, res * weight, w_idx, n_w, wcls, free)
+    weight = keep / var
+    _, jg, jn, res, _ = _gauss_newton(values, corr, r, a, th, u, w_idx, n_w, weight, free)
+    sigma, share = _covariance(jg, jn, res, weight, w_idx, n_w, wcls, free)
     est = free.copy()
     for i, p in enumerate(PARAMS):
         if est[i] and not (sigma[i] <= options.max_sigma[i]):
@@ -358,9 +384,9 @@ def fit_floor(
         )
         again.reasons.update(reasons)
         return again
-    resid_rms = float(np.sqrt(np.mean(res[weight > 0] ** 2)))
+    resid_rms = float(np.sqrt(np.mean(res[keep] ** 2)))
     corr_rms = float(np.sqrt(np.mean(_poly(corr, u, w_idx) ** 2)))
-    return _result(values, sigma, est, reasons, nominal, share, int(np.count_nonzero(weight)),
+    return _result(values, sigma, est, reasons, nominal, share, int(np.count_nonzero(keep)),
                    n_windows, resid_rms, corr_rms, it, notes)
 
 
@@ -370,6 +396,8 @@ def _poly(corr: np.ndarray, u: np.ndarray, w_idx: np.ndarray) -> np.ndarray:
 
 
 def _gauss_newton(values, corr, r, a, th, u, w_idx, n_w, weight, free):
+    """One Gauss-Newton step of the weighted fit: the device parameters ``free`` and every
+    window's theta correction, the corrections eliminated window by window (Schur)."""
     theta_now = th + _poly(corr, u, w_idx)
     h, jg, dth = _model(values, r, a, theta_now, jacobian=True)
     jg = jg[:, free]
@@ -377,7 +405,7 @@ def _gauss_newton(values, corr, r, a, th, u, w_idx, n_w, weight, free):
     wj_g = jg * weight[:, None]
     wj_n = jn * weight[:, None]
     ng = jg.shape[1]
-    # Per-window blocks: D_k = Jn^T Jn + prior, B_k = Jg^T Jn, and the gradients.
+    # Per-window blocks: D_k = Jn^T W Jn + prior, B_k = Jg^T W Jn, and the gradients.
     D = np.zeros((n_w, 3, 3))
     B = np.zeros((n_w, ng, 3))
     gn = np.zeros((n_w, 3))
@@ -387,7 +415,7 @@ def _gauss_newton(values, corr, r, a, th, u, w_idx, n_w, weight, free):
         gn[:, i] = np.bincount(w_idx, wj_n[:, i] * h, minlength=n_w)
         for g in range(ng):
             B[:, g, i] = np.bincount(w_idx, wj_g[:, g] * jn[:, i], minlength=n_w)
-    prior = 1.0 / _PRIOR**2 * 1e-6  # weak: (residuals in m, so scale by a 1 mm floor noise)
+    prior = 1.0 / _PRIOR**2
     D += np.eye(3)[None] * prior[None, :]
     gn += corr * prior[None, :]
     A = wj_g.T @ jg
@@ -398,10 +426,10 @@ def _gauss_newton(values, corr, r, a, th, u, w_idx, n_w, weight, free):
     rhs = ga - np.einsum("kgj,kj->g", BD, gn)
     dg = -np.linalg.solve(S, rhs) if ng else np.zeros(0)
     dn = -np.einsum("kij,kj->ki", Dinv, gn + np.einsum("kgi,g->ki", B, dg))
-    return (dg, dn), S, jg, jn, h, theta_now
+    return (dg, dn), jg, jn, h, theta_now
 
 
-def _covariance(jg, jn, res, w_idx, n_w, wcls, free):
+def _covariance(jg, jn, res, weight, w_idx, n_w, wcls, free):
     """Cluster-robust (by window) sigma of the free parameters, and each window class's share
     of each parameter's (eliminated) information."""
     ng = jg.shape[1]
@@ -409,13 +437,17 @@ def _covariance(jg, jn, res, w_idx, n_w, wcls, free):
     share: dict[str, dict[str, float]] = {}
     if ng == 0:
         return sigma, share
+    sw = np.sqrt(weight)
+    g_all, n_all, e_all = jg * sw[:, None], jn * sw[:, None], res * sw
+    order = np.argsort(w_idx, kind="stable")
+    bounds = np.searchsorted(w_idx[order], np.arange(n_w + 1))
     Sk = np.zeros((n_w, ng, ng))
     score = np.zeros((n_w, ng))
+    prior = np.diag(1.0 / _PRIOR**2)
     for k in range(n_w):
-        m = w_idx == k
-        g, n_, e = jg[m], jn[m], res[m]
-        D = n_.T @ n_ + np.diag(1e-6 / _PRIOR**2)
-        P = g - n_ @ np.linalg.solve(D, n_.T @ g)  # parameters' columns, window's theta removed
+        m = order[bounds[k] : bounds[k + 1]]
+        g, n_, e = g_all[m], n_all[m], e_all[m]
+        P = g - n_ @ np.linalg.solve(n_.T @ n_ + prior, n_.T @ g)  # the window's theta removed
         Sk[k] = P.T @ P
         score[k] = P.T @ e
     S = Sk.sum(axis=0)

@@ -7,7 +7,8 @@ and fits the device to the floor under that theta (:func:`~vilma_opt.calibrate.f
 which corrects theta window by window as it fits); the next round refines theta again with the
 new device, starting from the last theta. Both steps lower one cost (the floor's heights), so
 the rounds converge; they stop once no parameter moves more than ``calibrate.tolerance_sigmas``
-of its sigma (each round shrinks a device error about fivefold).
+of its sigma (on simulated captures two or three rounds: the floor fit corrects theta itself,
+so the first round already lands within a few sigmas).
 """
 
 from __future__ import annotations
