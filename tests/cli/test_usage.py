@@ -193,13 +193,16 @@ def test_estimate_without_out_writes_the_default_folder(tmp_path, monkeypatch):
     assert (tmp_path / "vilma-out" / "hall-estimate" / "theta.csv").is_file()
 
 
-@pytest.mark.parametrize("suffix", [".e57", ".ply", ".laz"])
-def test_a_cloud_given_as_a_capture_is_called_a_cloud(tmp_path, cloud, suffix):
-    """refine given a point cloud says it is one (an E57 cloud had "far too sparse profiles" or
-    "the points lie off the X-Z scan plane"; a PLY "not a capture format")."""
+@pytest.mark.parametrize(
+    "command, suffix",
+    [("refine", ".e57"), ("refine", ".ply"), ("refine", ".laz"), ("calibrate", ".ply")],
+)
+def test_a_cloud_given_as_a_capture_is_called_a_cloud(tmp_path, cloud, command, suffix):
+    """refine (and calibrate) given a point cloud says it is one (an E57 cloud had "far too
+    sparse profiles" or "the points lie off the X-Z scan plane"; a PLY "not a capture format")."""
     path = tmp_path / f"scan{suffix}"
     write_cloud(path, cloud)
-    result = _invoke("refine", path, "--out", tmp_path / "out")
+    result = _invoke(command, path, "--out", tmp_path / "out")
     assert result.exit_code == 2, result.output
     line = result.output.strip().splitlines()[-1]
     assert line.startswith(f"vilma-opt: error: {path}: a point cloud"), line

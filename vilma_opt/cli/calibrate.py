@@ -100,11 +100,22 @@ def calibration_rows(report: dict[str, Any]) -> list[tuple[str, str]]:
 
 
 def calibration_warnings(report: dict[str, Any]) -> list[str]:
+    """What the user must know: a calibration not done, parameters kept, two R0s that disagree."""
+    if not report:
+        return []
+    if report.get("refused"):
+        return [f"not calibrated ({report['refused']}): the configured device was used"]
+    out = []
+    for name, e in report.get("parameters", {}).items():
+        if name != "floor_cross_slope" and isinstance(e, dict) and not e.get("estimated", True):
+            reason = e.get("not_estimated", "")
+            if "held at the configured value" not in reason:
+                out.append(f"{name} not calibrated ({reason}): the configured value was kept")
     turns = report.get("turn_registration") or {}
     if turns.get("agree") is False:
-        return [
+        out.append(
             f"R0 by the distance rolled per turn is {turns['minus_floor_R0_mm']:+.3f} mm from "
             f"the floor's ({turns['difference_sigmas']:+.1f} sigma): the wheel slips or the "
-            "floor is soft; lengths along the track follow the rolled distance"
-        ]
-    return []
+            "floor is soft, and lengths along the track follow the rolled distance"
+        )
+    return out

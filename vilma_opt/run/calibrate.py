@@ -31,6 +31,7 @@ from ..calibrate.floor import (
     nominal_values,
 )
 from ..config import DeviceConfig, VilmaConfig
+from ..errors import InputFileError
 from ..model import Capture, CaptureSource, MemorySource, ThetaSeries, as_source
 from .folder import Inputs
 from .theta import StageProgress, ThetaRun, refine_source, stage_progress
@@ -260,6 +261,16 @@ def _moved_sigmas(before: FloorFit | None, after: FloorFit) -> float | None:
     return float(np.max(change))
 
 
+def not_calibrated(calibration: Calibration) -> str:
+    """Why nothing was calibrated, in one line."""
+    if calibration.refused:
+        return calibration.refused
+    if calibration.fit is None:
+        return "no floor fit"
+    reasons = {r for p, r in calibration.fit.reasons.items() if p != "floor_cross_slope"}
+    return "; ".join(sorted(reasons)) or "no parameter is observable on this capture"
+
+
 def calibration_header(calibration: Calibration, capture: str) -> str:
     """TOML comments above a calibrated configuration: what was measured, with sigmas."""
     lines = [
@@ -324,6 +335,8 @@ def calibrate_file(
             spill.mkdir(exist_ok=True)
         calibration = calibrate_source(source, config, spill_dir=spill, progress=progress)
         watched.check_unchanged()
+        if not calibration.changed:  # nothing to write that would not look like a calibration
+            raise InputFileError(capture_path, "cannot calibrate the device: " + not_calibrated(calibration))
         calibrated = calibrated_config(config, calibration)
         with atomic_path(stage.path("device.toml")) as tmp:
             tmp.write_text(
