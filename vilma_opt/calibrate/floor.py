@@ -26,10 +26,13 @@ parameters and eliminated window by window (Schur complement). The refine then r
 with the calibrated device (:func:`vilma_opt.run.calibrate.calibrate_source`), so theta and the
 device end up consistent: the alternation of two exact minimisations of one cost.
 
-The uncertainty of each parameter is the cluster-robust (sandwich) covariance over windows,
-not the textbook one: floor points of one pass share its floor's relief and the range bias,
-so they are not independent. Each window's share of each parameter's information (exact:
-the windows' eliminated informations add) says which observation carried it.
+The weights are one over each height's variance (the range noise along the beam, scaled by
+the beam's vertical share, and the floor's flatness), with robust clipping of the rest. Each
+parameter's sigma is the larger of the cluster-robust (sandwich) one, clustered by profile (a
+profile's returns share its theta error and its patch of floor, so they are not independent),
+and the model's scaled by the residuals' own variance. What carried a parameter: the share of
+its information lost without each class of windows (exact: the windows' eliminated
+informations add).
 """
 
 from __future__ import annotations
@@ -106,7 +109,7 @@ class FloorFit:
     """What the floor says about the device: estimates, sigmas, and which windows carried them."""
 
     values: np.ndarray  # (5,) in PARAMS order, SI units (nominal where not estimated)
-    sigma: np.ndarray  # (5,) one-sigma (cluster-robust); NaN where not estimated
+    sigma: np.ndarray  # (5,) one-sigma (module docstring); NaN where not estimated
     estimated: np.ndarray  # (5,) bool
     reasons: dict[str, str]  # why a parameter kept its nominal value
     nominal: np.ndarray  # (5,)
@@ -369,7 +372,7 @@ def fit_floor(
     # Final linearisation at the solution: sigmas, shares, guards.
     weight = keep / var
     _, jg, jn, res, _ = _gauss_newton(values, corr, r, a, th, u, w_idx, n_w, weight, free)
-    sigma, share = _covariance(jg, jn, res, weight, w_idx, n_w, wcls, free)
+    sigma, share = _covariance(jg, jn, res, weight, w_idx, n_w, wcls, free, pts.profile[use])
     est = free.copy()
     for i, p in enumerate(PARAMS):
         if est[i] and not (sigma[i] <= options.max_sigma[i]):
@@ -429,9 +432,9 @@ def _gauss_newton(values, corr, r, a, th, u, w_idx, n_w, weight, free):
     return (dg, dn), jg, jn, h, theta_now
 
 
-def _covariance(jg, jn, res, weight, w_idx, n_w, wcls, free):
-    """Cluster-robust (by window) sigma of the free parameters, and each window class's share
-    of each parameter's (eliminated) information."""
+def _covariance(jg, jn, res, weight, w_idx, n_w, wcls, free, profile):
+    """Sigma of the free parameters (see below), and each window class's share of each
+    parameter's (eliminated) information."""
     ng = jg.shape[1]
     sigma = np.full(5, np.nan)
     share: dict[str, dict[str, float]] = {}
@@ -442,20 +445,28 @@ def _covariance(jg, jn, res, weight, w_idx, n_w, wcls, free):
     order = np.argsort(w_idx, kind="stable")
     bounds = np.searchsorted(w_idx[order], np.arange(n_w + 1))
     Sk = np.zeros((n_w, ng, ng))
-    score = np.zeros((n_w, ng))
+    prow = np.zeros_like(g_all)  # each return's row of the eliminated design, times its residual
     prior = np.diag(1.0 / _PRIOR**2)
     for k in range(n_w):
         m = order[bounds[k] : bounds[k + 1]]
         g, n_, e = g_all[m], n_all[m], e_all[m]
         P = g - n_ @ np.linalg.solve(n_.T @ n_ + prior, n_.T @ g)  # the window's theta removed
         Sk[k] = P.T @ P
-        score[k] = P.T @ e
+        prow[m] = P * e[:, None]
     S = Sk.sum(axis=0)
     Sinv = np.linalg.pinv(S)
-    meat = score.T @ score
-    cov = Sinv @ meat @ Sinv * (n_w / max(n_w - ng, 1))
     idx = np.flatnonzero(free)
-    sigma[idx] = np.sqrt(np.maximum(np.diag(cov), 0.0))
+    # Two honest sigmas, the larger kept: cluster-robust by profile (a profile's returns share
+    # its theta error and its patch of floor) and the model's, scaled by the residuals' own
+    # variance. Clusters by window (a dozen passes upside down in 10 s) understated R1's
+    # sigma twofold on simulated captures.
+    ids, inv = np.unique(profile, return_inverse=True)
+    sc = np.zeros((ids.size, ng))
+    np.add.at(sc, inv, prow)
+    robust = Sinv @ (sc.T @ sc) @ Sinv * (ids.size / max(ids.size - ng, 1))
+    dof = max(int(np.count_nonzero(weight)) - ng - 3 * n_w, 1)
+    model = Sinv * float(e_all @ e_all) / dof
+    sigma[idx] = np.sqrt(np.maximum(np.maximum(np.diag(robust), np.diag(model)), 0.0))
     # What each class of windows carries: the share of a parameter's (marginal) information
     # lost without it, 1 - var(all) / var(without): 1 where nothing else observes it.
     var_all = np.diag(Sinv)
