@@ -198,3 +198,19 @@ def test_floor_fit_on_the_true_theta_is_exact_without_noise():
     assert fit.values[1] == pytest.approx(t.ptf_floor_distance_m, abs=2e-6)
     assert math.degrees(fit.values[2]) == pytest.approx(t.zenith_offset_deg, abs=2e-4)
     assert math.degrees(fit.values[3]) == pytest.approx(t.scan_plane_tilt_deg, abs=2e-4)
+
+
+def test_a_sloped_floor_is_refused_even_when_the_device_is_off():
+    """The fit's model is the flat floor's: on a sloped car park even the calibrated device
+    leaves the floor unexplained, and the numbers would not be the device's."""
+    sim, _ = simulate_scene(
+        "carpark",
+        10.0,
+        BEAMS,
+        1,
+        clean=False,
+        sets=("simulate.floor_relief_scale=1", "simulate.device_error.rolling_radius_mm=2"),
+    )
+    cal = calibrate_source(sim.capture, _config())
+    assert cal.refused is not None and "the floor is not flat" in cal.refused
+    assert not cal.changed and cal.device == _config().device

@@ -30,7 +30,7 @@ from ..calibrate.floor import (
     fit_floor,
     nominal_values,
 )
-from ..config import DeviceConfig, VilmaConfig
+from ..config import DeviceConfig, RefineModel, VilmaConfig
 from ..errors import InputFileError
 from ..model import Capture, CaptureSource, MemorySource, ThetaSeries, as_source
 from .folder import Inputs
@@ -44,7 +44,7 @@ class Calibration:
     nominal: DeviceConfig  # the configured device
     device: DeviceConfig  # calibrated (the nominal values where a parameter was not estimated)
     fit: FloorFit | None  # the last round's floor fit (None: refused before any fit)
-    run: ThetaRun  # theta refined with ``device``
+    run: ThetaRun  # theta refined with ``device`` (refused: the last round's, 1-DoF model)
     rounds: list[dict[str, Any]] = field(default_factory=list)
     refused: str | None = None  # nothing was calibrated: why
     turns: Any = None  # vilma_opt.calibrate.turns.TurnRadius, when measured
@@ -54,7 +54,7 @@ class Calibration:
 
     @property
     def changed(self) -> bool:
-        return self.fit is not None and bool(self.fit.estimated[:4].any())
+        return self.refused is None and self.fit is not None and bool(self.fit.estimated[:4].any())
 
     def report(self) -> dict[str, Any]:
         out: dict[str, Any] = {"calibrated": self.changed}
@@ -136,6 +136,14 @@ def calibrate_source(
     cal = config.calibrate
     options = FloorFitOptions.from_config(cal)
     hold = tuple(p.value for p in cal.hold)
+    model = config.refine.model
+    if model is not RefineModel.THETA and "scan_plane_tilt" not in hold:
+        hold += ("scan_plane_tilt",)  # the slope-heading model refuses a tilted scan plane
+    # The rounds refine with the flat floor's model, the fit's own; the final theta with the
+    # configured one.
+    rounds_config = config.model_copy(
+        update={"refine": config.refine.model_copy(update={"model": RefineModel.THETA})}
+    )
     nominal = config.device
     device = nominal
     say = stage_progress(progress, "calibrate")
@@ -148,7 +156,7 @@ def calibrate_source(
         if say:
             say(k, cal.max_iterations)
         t0 = time.perf_counter()
-        cfg = config.model_copy(update={"device": device})
+        cfg = rounds_config.model_copy(update={"device": device})
         run = refine_source(source, cfg, initial=theta, spill_dir=spill_dir, progress=progress)
         theta = run.theta
         turns = (theta.theta_rad[-1] - theta.theta_rad[0]) / (2 * math.pi)
@@ -188,6 +196,17 @@ def calibrate_source(
         if moved is not None and moved <= cal.tolerance_sigmas:
             break
     assert run is not None and fit is not None
+    misfit = run.model_fit.misfit if run.model_fit is not None else float("nan")
+    limit = config.refine.floor_misfit_max
+    if fit.estimated[:4].any() and misfit > limit:
+        # The fit's model is the flat floor's: where even the calibrated device leaves the floor
+        # unexplained, the numbers are not the device's.
+        refused = (
+            f"the floor is not flat: even the calibrated device leaves a floor misfit of "
+            f"{misfit:.3g} > refine.floor_misfit_max = {limit:g} (calibrate on a flat floor)"
+        )
+        return Calibration(nominal, nominal, fit, run, rounds, refused,
+                           seconds=time.perf_counter() - t_start)
     if fit.estimated[:4].any():
         # The final theta comes from the calibrated device alone (not from the rounds' last
         # theta), so `refine --config device.toml` repeats it exactly.

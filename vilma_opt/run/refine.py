@@ -234,8 +234,9 @@ def refine_file(
             calibration = calibrate_source(
                 watched.source, config, initial=initial, spill_dir=spill, progress=progress
             )
-            config = calibrated_config(config, calibration)
-            run = calibration.run
+            if calibration.changed:
+                config = calibrated_config(config, calibration)
+                run = calibration.run  # else refined again below, with the configured model
         _, report = refine_to_folder(
             watched.source,
             stage,

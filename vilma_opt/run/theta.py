@@ -107,7 +107,10 @@ class ModelFit:
                 f"{what} (the slope-heading model supports forward rolling only, with the scan "
                 "plane through the axle)"
             )
-        return f"{what}; try --model slope-heading (or refine.model = 'auto')"
+        return (
+            f"{what}; try --model slope-heading (or refine.model = 'auto'), or --calibrate if "
+            "the floor is flat (a device a few mm off misfits too)"
+        )
 
     def report(self) -> dict[str, Any]:
         return {
