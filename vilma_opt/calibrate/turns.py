@@ -7,24 +7,31 @@ Placed with Eq. 8 under a nominal radius R0n, a return at rotation theta lands a
 The phase-only terms (the sensor offset ``R0 - R1`` rotating with theta, the refined theta's
 own bias, which a wrong R0 makes a function of the phase) are the same in every turn, so the
 cloud of turn k+1 (theta in ``[theta0 + 2 pi (k+1), theta0 + 2 pi (k+2))``) is the cloud of
-turn k moved along the track by ``2 pi (R0n - R0)``. Point-to-plane ICP (Chen and Medioni
-1992) of turn k+1 onto turn k measures that move as its y translation ``t_y``, and::
+turn k moved along the track by ``2 pi (R0n - R0)``. Point-to-plane registration (Chen and
+Medioni 1992) of turn k+1 onto turn k measures that move as its y translation ``t_y``, and::
 
     R0 = R0n + t_y / (2 pi)
 
-whatever theta's phase-dependent errors are. Only surfaces facing along the track (pillars,
-end walls, cars, door frames) carry it: a corridor seen only by its side walls, floor and
-ceiling says nothing about y, and is refused.
+Only surfaces facing along the track (pillars, end walls, cars, door frames) carry it: a
+corridor seen only by its side walls, floor and ceiling says nothing about y, and is refused.
 
-Memory: the capture is read chunk by chunk and each turn's points are voxel-downsampled as
-they come; only the downsampled turns being filled and the previous one are held.
+Two things keep the clouds from being exact copies, and the pairs scatter by a few tenths of
+a millimetre of R0: a surface is seen from a viewpoint one turn further on, so at another
+phase, where theta's phase-dependent error differs (with R0n off, one pass recovers most of
+the offset but not all of it: refine theta again with the R0 found, and run it again); and
+the wheel's heading drifts (the paper's 0.1 m per 10 m), which Eq. 8's straight track bends
+into each sweep a little differently. The pairs are combined robustly, and ``sigma_m`` is
+their scatter, which the first of these, a bias shared by all pairs, does not show.
+
+Memory: the capture is read chunk by chunk and each turn's points are thinned to one per
+voxel as they come; only the thinned turns being filled and the previous one are held.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Iterator
-from dataclasses import dataclass, field, replace
+from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -47,14 +54,14 @@ REFIT_REACH = 2.0  # the refit's pairs lie within this many voxels (ICP's: three
 class TurnPair:
     """One registration of turn ``turn + 1`` onto turn ``turn``.
 
-    ``shift_y_m``: ICP's translation along the track (``t_y``), the sweep's centre as origin;
-    ``information_y``: how many correspondences the y translation rests on, the Schur
-    complement of the point-to-plane Hessian's y entry (sum of ``n_y^2`` with the other five
-    degrees of freedom free; unit-less, a count of points facing straight along the track);
-    ``sigma_y_m``: ICP's formal standard error of ``t_y`` (residuals taken as independent,
-    which neighbouring voxels are not: a lower bound); ``rotation_deg``: the rest of the
-    transform, which should stay near identity; ``used``: the pair entered R0, else ``note``
-    says why not.
+    ``shift_y_m``: the registration's translation along the track (``t_y``), with the axle at
+    the start of turn k+1 as origin; ``information_y``: how many correspondences the y
+    translation rests on, the Schur complement of the point-to-plane Hessian's y entry (sum
+    of ``n_y^2`` with the other five degrees of freedom free; unit-less, a count of points
+    facing straight along the track); ``sigma_y_m``: the formal standard error of ``t_y``
+    (residuals taken as independent, which neighbouring points are not: a lower bound);
+    ``rotation_deg`` and ``translation_xz_m``: the rest of the transform, which should stay
+    near identity; ``used``: the pair entered R0, else ``note`` says why not.
     """
 
     turn: int
@@ -74,10 +81,12 @@ class TurnPair:
 class TurnRadius:
     """R0 from the turns' registrations, or why the capture cannot give it.
 
-    ``r0_m`` is the nominal ``R0n`` when not ``observable``; ``sigma_m`` is empirical, the
-    standard error of the mean of the used pairs' radii (with one used pair, that pair's
-    formal ICP error); ``shifts_m`` and ``information_y`` hold every pair's ``t_y`` and y
-    information in turn order (:class:`TurnPair` for the rest). Falsy when not observable.
+    ``r0_m`` is the mean of the used pairs' radii, or the nominal ``R0n`` when not
+    ``observable`` (``sigma_m`` infinite); ``sigma_m`` is empirical: the standard error of
+    the mean from the scatter of every pair that passed the checks, before the outlier cut
+    (with one such pair, its formal error); ``shifts_m`` and ``information_y`` hold every
+    pair's ``t_y`` and y information in turn order (:class:`TurnPair` for the rest). Falsy
+    when not observable.
     """
 
     r0_m: float
@@ -108,7 +117,7 @@ class TurnRadius:
             "nominal_r0_m": self.nominal_r0_m,
             "n_turns": self.n_turns,
             "n_pairs": self.n_pairs,
-            "pairs": [p.__dict__ for p in self.pairs],
+            "pairs": [asdict(p) for p in self.pairs],
         }
 
 
@@ -130,9 +139,12 @@ def radius_from_turns(
     Parameters
     ----------
     source : the capture (in memory or streamed).
-    theta : the refined theta, placed with ``device`` (Eq. 8, theta per point).
+    theta : the refined theta (refined with ``device``), placed per point with Eq. 8.
     device : the device the cloud is placed with; its ``rolling_radius_m`` is R0n.
-    voxel_m : voxel edge of the downsampled turns; correspondences are sought within three.
+    voxel_m : each turn keeps one point per voxel of this edge; the ICP seeks correspondences
+        within three voxels, the refit within ``REFIT_REACH``.
+    normal_radius_m : the neighbourhood a point's plane is fitted in; it must span the
+        stripes neighbouring profiles leave on a surface a few metres away.
     max_range_m : returns farther from the scanner are left out (sparse, and theta's error
         grows with range there).
     min_information : a pair whose y information (:class:`TurnPair`) is below this many
@@ -149,17 +161,20 @@ def radius_from_turns(
         return _unobservable(r0n, int(max(turns_rolled, 0)), refuse)
     n_turns = int(turns_rolled)
     pairs: list[TurnPair] = []
-    previous: tuple[int, np.ndarray] | None = None
+    previous: tuple[int, np.ndarray, np.ndarray] | None = None
     for k, points in _turn_clouds(
         source, theta, device, theta0, n_turns, voxel_m, max_range_m, chunk_profiles, progress
     ):
+        points, normals = _planar_points(points, normal_radius_m)
         if previous is not None and previous[0] == k - 1:
             # origin: the axle at the start of turn k, about which a turn's cloud turns when the
             # wheel pitches (a rotation about the floor would move it along y by R0 times that)
             origin = np.array([0.0, r0n * (theta0 + TWO_PI * k), r0n])
-            pair = _register(previous[1] - origin, points - origin, voxel_m, normal_radius_m, k - 1)
+            pair = _register(
+                (previous[1] - origin, previous[2]), (points - origin, normals), voxel_m, k - 1
+            )
             pairs.append(_judge(pair, min_information, max_rotation_deg))
-        previous = (k, points)
+        previous = (k, points, normals)
     return _combine(pairs, r0n, n_turns)
 
 
@@ -232,22 +247,27 @@ def _turn_clouds(
 
 
 def _register(
-    target: np.ndarray, source: np.ndarray, voxel_m: float, normal_radius_m: float, turn: int
+    target: tuple[np.ndarray, np.ndarray],
+    source: tuple[np.ndarray, np.ndarray],
+    voxel_m: float,
+    turn: int,
 ) -> TurnPair:
-    """Turn k+1 (``source``) onto turn k (``target``), the axle at the start of turn k+1 as
-    origin: Open3D's point-to-plane ICP from identity (the shift sought is millimetres, far
-    inside the basin), then :func:`_refit` from there."""
+    """Turn k+1 (``source``: planar points and their normals) onto turn k (``target``), the
+    axle at the start of turn k+1 as origin: Open3D's point-to-plane ICP from identity (the
+    shift sought is millimetres, far inside the basin), then :func:`_refit` from there."""
     o3d = import_open3d()
     reg = o3d.pipelines.registration
-    target, target_normals = _planar_points(target, normal_radius_m)
-    source, source_normals = _planar_points(source, normal_radius_m)
+    (target, target_normals), (source, source_normals) = target, source
+    if min(len(source), len(target)) < 6:
+        note = "a turn without planar surfaces within range"
+        return TurnPair(turn, 0.0, 0.0, math.inf, 0.0, 0.0, 0.0, math.nan, 0, False, note)
     result = reg.registration_icp(
         o3d_cloud(source),
         o3d_cloud(target, target_normals),
         3 * voxel_m,
         np.eye(4),
         reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=voxel_m)),
-        reg.ICPConvergenceCriteria(1e-9, 1e-9, 60),
+        reg.ICPConvergenceCriteria(1e-9, 1e-9, 30),
     )
     fit = _refit(
         np.array(result.transformation), source, source_normals, target, target_normals, voxel_m
@@ -304,7 +324,7 @@ def _refit(
             break
         turn = _rotation(step[:3])
         R, t = turn @ R, turn @ t + step[3:]
-        if np.max(np.abs(step)) < 1e-8:
+        if np.max(np.abs(step)) < 1e-7:  # 0.1 um, 0.1 urad
             break
     T = np.eye(4)
     T[:3, :3], T[:3, 3] = R, t
@@ -379,6 +399,8 @@ def _y_information(H: np.ndarray, w: np.ndarray, r: np.ndarray) -> tuple[float, 
 
 
 def _judge(pair: TurnPair, min_information: float, max_rotation_deg: float) -> TurnPair:
+    if not pair.used:
+        return pair
     if not pair.information_y >= min_information:
         note = (
             f"y information {pair.information_y:.1f} < {min_information:g}: no surface faces "
@@ -399,8 +421,12 @@ def _combine(pairs: list[TurnPair], r0n: float, n_turns: int) -> TurnRadius:
     if not used:
         notes = "; ".join(sorted({p.note for p in pairs})) or "no pair registered"
         return _unobservable(
-            r0n, n_turns, f"no pair of turns constrains the shift along the track ({notes})",
-            pairs=tuple(pairs), shifts=shifts, info=info,
+            r0n,
+            n_turns,
+            f"no pair of turns constrains the shift along the track ({notes})",
+            pairs=tuple(pairs),
+            shifts=shifts,
+            info=info,
         )
     r0 = np.array([r0n + p.shift_y_m / TWO_PI for p in used])
     # The scatter of every pair that passed, before the outlier cut: sigma stays honest when
