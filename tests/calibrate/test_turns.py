@@ -106,7 +106,7 @@ def test_r0_recovered_from_a_config_2mm_off_and_from_the_right_one(off_m):
     # phase errors, within the pairs' scatter (a few mm: 0.5 mm of R0 is 3.1 mm of shift)
     miss = np.array([p.shift_y_m for p in res.pairs if p.used]) - 2 * math.pi * -off_m
     assert np.all(np.abs(miss) < 2 * math.pi * 1.1e-3) and np.median(np.abs(miss)) < 3e-3, miss
-    assert all(p.rotation_deg < 1.0 and p.information_y >= 60 for p in res.pairs if p.used)
+    assert all(p.rotation_deg < 3.0 and p.information_y >= 60 for p in res.pairs if p.used)
 
 
 def test_second_pass_from_a_config_2mm_off_reaches_the_right_configs_level():

@@ -130,7 +130,7 @@ def radius_from_turns(
     normal_radius_m: float = 0.4,
     max_range_m: float = 40.0,
     min_information: float = 60.0,
-    max_rotation_deg: float = 1.0,
+    max_rotation_deg: float = 3.0,
     chunk_profiles: int = 512,
     progress: ProgressFn | None = None,
 ) -> TurnRadius:
@@ -150,7 +150,8 @@ def radius_from_turns(
     min_information : a pair whose y information (:class:`TurnPair`) is below this many
         points facing along the track is not used.
     max_rotation_deg : a pair whose registration turns more than this is not used (a wrong
-        convergence, or a turn the wheel's heading changed in).
+        convergence); the floor's relief pitches a turn's cloud by a degree or so, and the
+        heading's drift turns it.
     """
     r0n = device.rolling_radius_m
     source = as_source(source)
