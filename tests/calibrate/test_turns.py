@@ -176,3 +176,16 @@ def test_error_over_ten_seeds(off_m):
         assert np.all(np.abs(errors) <= 3 * sigmas), errors / sigmas
     else:  # one pass recovers 80 % of the offset: the rest is a bias sigma cannot see
         assert np.all((errors > -0.1e-3) & (errors < 0.3 * off_m)), errors
+
+
+def test_chunking_does_not_change_the_result():
+    """Turns are thinned chunk by chunk on a grid fixed in the world: the same points, so the
+    same shifts, whether the capture is read 64 profiles at a time or whole."""
+    sim = _capture(0, 6.0)
+    device = _device(OFF_M)
+    small = radius_from_turns(sim.capture, sim.theta_truth_full, device, chunk_profiles=64)
+    whole = radius_from_turns(sim.capture, sim.theta_truth_full, device, chunk_profiles=10**6)
+    assert small.observable and small.n_pairs >= 2
+    # (to the last digits, which Open3D's threads may sum in another order)
+    assert np.allclose(small.shifts_m, whole.shifts_m, rtol=0, atol=1e-9)
+    assert small.r0_m == pytest.approx(whole.r0_m, abs=1e-9)

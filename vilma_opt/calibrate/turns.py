@@ -37,7 +37,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from .._deps import import_open3d
-from ..compare.geometry import o3d_cloud, rotation_angle_deg, voxel_subsample
+from ..compare.geometry import o3d_cloud, rotation_angle_deg
 from ..config import DeviceConfig, ReconstructMode
 from ..model import Capture, CaptureSource, ThetaSeries, as_source, iter_chunks
 from ..numerics import ProgressFn
@@ -48,6 +48,7 @@ PLANAR_SPREAD = 0.05  # a neighbourhood's second eigenvalue over its largest, at
 PLANAR_THIN = 0.1  # its smallest over its second, at most
 NORMALS_AGREE = 0.9  # |n_source . n_target| of a correspondence, at least
 REFIT_REACH = 2.0  # the refit's pairs lie within this many voxels (ICP's: three)
+_GRID_HALF = 1 << 20  # voxel indices in [-2^20, 2^20) per axis: 100 km at 0.1 m, 21 bits each
 
 
 @dataclass(frozen=True)
@@ -205,9 +206,13 @@ def _refusal(theta: ThetaSeries, source: CaptureSource, turns_rolled: float) -> 
 
 
 def _thin(points_xyz: np.ndarray, voxel_m: float) -> np.ndarray:
-    """One real point per occupied voxel: a voxel's centroid at a corner or an edge lies off
-    every surface, a real point on one."""
-    return points_xyz[voxel_subsample(points_xyz, voxel_m)] if len(points_xyz) else points_xyz
+    """The first point in each occupied voxel of a grid fixed in the world (so thinning chunk
+    by chunk and then the turn gives the turn's own thinning, whatever the chunks): a real
+    point lies on a surface, where a voxel's centroid at a corner or an edge lies off all."""
+    ijk = np.floor(points_xyz / voxel_m).astype(np.int64) + _GRID_HALF
+    key = (ijk[:, 0] << 42) | (ijk[:, 1] << 21) | ijk[:, 2]
+    _, first = np.unique(key, return_index=True)
+    return points_xyz[np.sort(first)]
 
 
 def _turn_clouds(
