@@ -7,10 +7,10 @@ by up to ~10 mrad, which the floor-relative theta does not follow, and that bend
 cloud differently (pairs then scatter by about a millimetre).
 
 Tolerances come from sweeps over seeds 0-9 (10 s, 600 beams, flat car park, refined theta):
-with the right config |error| has median 0.06 mm, worst 0.45 mm; with the config 2 mm off one
-pass leaves +0.38 mm (median; worst 0.53 mm): the refined theta's errors under the wrong R0 are
-not quite the same every turn, so one pass recovers ~80 % of the offset, and a second pass
-(refined again with the first pass's R0) brings it to the right config's level.
+with the right config |error| has median 0.08 mm, worst 0.45 mm; with the config 2 mm off one
+pass leaves +0.43 mm (median; all +0.12..+0.52 mm): the refined theta's errors under the wrong
+R0 are not quite the same every turn, so one pass recovers ~80 % of the offset, and a second
+pass (refined again with the first pass's R0) leaves median 0.08 mm, worst 0.19 mm.
 """
 
 from __future__ import annotations
@@ -32,7 +32,7 @@ from vilma_opt.testing.simulated import CLEAN, QUIET, STILL, config, run
 BEAMS = 600
 R0 = config().device.rolling_radius_m
 OFF_M = 0.002
-TOLERANCE_M = 0.6e-3  # one pass; the sweeps' worst is 0.45 mm (right config), 0.53 (2 mm off)
+TOLERANCE_M = 0.6e-3  # one pass; the sweeps' worst: 0.45 mm (right config), 0.52 mm (2 mm off)
 
 CORRIDOR = """
 name = "corridor"
@@ -176,6 +176,16 @@ def test_error_over_ten_seeds(off_m):
         assert np.all(np.abs(errors) <= 3 * sigmas), errors / sigmas
     else:  # one pass recovers 80 % of the offset: the rest is a bias sigma cannot see
         assert np.all((errors > -0.1e-3) & (errors < 0.3 * off_m)), errors
+
+
+@pytest.mark.slow
+def test_two_passes_from_a_config_2mm_off_over_ten_seeds():
+    results = [_second_pass(seed, _radius(seed, OFF_M)) for seed in range(10)]
+    errors = np.array([r.r0_m - R0 for r in results])
+    sigmas = np.array([r.sigma_m for r in results])
+    assert np.max(np.abs(errors)) <= 0.25e-3, errors
+    assert np.median(np.abs(errors)) <= 0.12e-3, errors
+    assert np.all(np.abs(errors) <= 3 * sigmas), errors / sigmas
 
 
 def test_chunking_does_not_change_the_result():
