@@ -214,3 +214,23 @@ def test_a_sloped_floor_is_refused_even_when_the_device_is_off():
     cal = calibrate_source(sim.capture, _config())
     assert cal.refused is not None and "the floor is not flat" in cal.refused
     assert not cal.changed and cal.device == _config().device
+
+
+def test_the_distance_rolled_per_turn_gives_a_second_r0_that_agrees():
+    """With turn registration on (the default), the report holds R0 from the sweeps, measured
+    independently of the floor, and how far it is from the floor's."""
+    sim, _ = simulate_scene(
+        "carpark",
+        10.0,
+        600,
+        2,
+        clean=False,
+        sets=("simulate.floor_relief_scale=0", "simulate.device_error.rolling_radius_mm=2"),
+    )
+    cfg = load_config(None, ["device.beams_per_profile=600"])
+    cal = calibrate_source(sim.capture, cfg)
+    turns = cal.report()["turn_registration"]
+    assert turns["observable"], turns
+    assert abs(turns["R0_mm"] - sim.true_device.rolling_radius_m * 1e3) < 0.5
+    assert turns["agree"] is True
+    assert abs(turns["minus_floor_R0_mm"]) < 0.5

@@ -37,6 +37,9 @@ from .folder import Inputs
 from .theta import StageProgress, ThetaRun, refine_source, stage_progress
 
 
+TURNS_AGREE_M = 5e-4  # the two R0s agree within 3 sigma or this
+
+
 @dataclass(frozen=True, eq=False)
 class Calibration:
     """The outcome of :func:`calibrate_source`."""
@@ -95,7 +98,9 @@ def _turns_report(turns: Any, fit: FloorFit | None) -> dict[str, Any]:
         both = math.hypot(turns.sigma_m, fit.sigma[0])
         out["minus_floor_R0_mm"] = diff * 1e3
         out["difference_sigmas"] = diff / both if both > 0 else math.inf
-        out["agree"] = bool(abs(diff) <= 3.0 * both)
+        # The registration has its own biases (up to ~0.2 mm in the simulated hallway): a
+        # slipping wheel or a soft floor shows as millimetres, not tenths.
+        out["agree"] = bool(abs(diff) <= max(3.0 * both, TURNS_AGREE_M))
     return out
 
 
@@ -157,7 +162,8 @@ def calibrate_source(
             say(k, cal.max_iterations)
         t0 = time.perf_counter()
         cfg = rounds_config.model_copy(update={"device": device})
-        run = refine_source(source, cfg, initial=theta, spill_dir=spill_dir, progress=progress)
+        # One bar for the rounds (each a whole refine), not a bar per round and phase.
+        run = refine_source(source, cfg, initial=theta, spill_dir=spill_dir)
         theta = run.theta
         turns = (theta.theta_rad[-1] - theta.theta_rad[0]) / (2 * math.pi)
         if turns < cal.min_turns:
@@ -224,7 +230,9 @@ def calibrate_source(
     if cal.turn_registration:
         from ..calibrate.turns import radius_from_turns
 
-        turns_result = radius_from_turns(source, run.theta, device)
+        turns_result = radius_from_turns(
+            source, run.theta, device, progress=stage_progress(progress, "turn registration")
+        )
     return Calibration(
         nominal,
         device,
