@@ -32,9 +32,11 @@ def test_everything_off_is_the_previous_clean_model():
     sim = run(*CLEAN, *SMALL, "simulate.seed=3", scene=carpark())
     c = sim.capture
     assert int(c.valid.sum()) == 56626
-    assert float(np.nansum(c.range_m)) == pytest.approx(240289.3253836281, rel=1e-9)
+    # float32 ray arithmetic rounds differently on other CPUs (2.8e-9 of the sum seen between
+    # two machines of this workplace); the counts above and below are exact everywhere
+    assert float(np.nansum(c.range_m)) == pytest.approx(240289.3253836281, rel=2e-8)
     assert float(np.nansum(c.intensity)) == pytest.approx(18662.09375, rel=1e-6)
-    assert float(sim.truth_cloud.points_xyz.sum()) == pytest.approx(115073.29078759806, rel=1e-9)
+    assert float(sim.truth_cloud.points_xyz.sum()) == pytest.approx(115073.29078759806, rel=2e-8)
     assert int(sim.mixed_pixel.sum()) == 44
     assert not sim.spurious_return.any()
 
