@@ -354,6 +354,12 @@ def fit_floor(
     # height, at grazing beams little of it, so one clip on raw heights would cut the first
     # hard and keep the second's outliers.
     var = (vertical_share(values, a, th) * options.range_noise_m) ** 2 + options.floor_flatness_m**2
+    # Poses: profiles within POSE_RAD of theta of each other look at one patch of floor. A wheel
+    # slowing upside down (its off-centre mass at the bottom) takes hundreds of profiles of the
+    # same patch: they share its errors, so they count as one cluster in the sigmas and weigh
+    # at most POSE_PROFILES profiles' worth in the fit (else one patch sets R1).
+    pose, per_pose = _poses(pts.profile[use], th)
+    var = var * np.maximum(per_pose / POSE_PROFILES, 1.0)
     keep = np.ones(r.size, bool)
     it = 0
     for it in range(1, options.iterations + 1):
@@ -372,7 +378,7 @@ def fit_floor(
     # Final linearisation at the solution: sigmas, shares, guards.
     weight = keep / var
     _, jg, jn, res, _ = _gauss_newton(values, corr, r, a, th, u, w_idx, n_w, weight, free)
-    sigma, share = _covariance(jg, jn, res, weight, w_idx, n_w, wcls, free, pts.profile[use])
+    sigma, share = _covariance(jg, jn, res, weight, w_idx, n_w, wcls, free, pose)
     est = free.copy()
     for i, p in enumerate(PARAMS):
         if est[i] and not (sigma[i] <= options.max_sigma[i]):
@@ -391,6 +397,26 @@ def fit_floor(
     corr_rms = float(np.sqrt(np.mean(_poly(corr, u, w_idx) ** 2)))
     return _result(values, sigma, est, reasons, nominal, share, int(np.count_nonzero(keep)),
                    n_windows, resid_rms, corr_rms, it, notes)
+
+
+POSE_RAD = 0.01  # profiles closer in theta than this see the same floor
+POSE_PROFILES = 2.0  # the weight one pose can have, in profiles
+
+
+def _poses(profile: np.ndarray, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Each return's pose (consecutive profiles whose mean theta stays within ``POSE_RAD``) and
+    the number of profiles in it."""
+    ids, inv = np.unique(profile, return_inverse=True)
+    mean = np.bincount(inv, theta) / np.bincount(inv)
+    pose = np.zeros(ids.size, np.int64)
+    start = mean[0] if ids.size else 0.0
+    for i in range(1, ids.size):
+        if abs(mean[i] - start) > POSE_RAD:
+            pose[i], start = pose[i - 1] + 1, mean[i]
+        else:
+            pose[i] = pose[i - 1]
+    count = np.bincount(pose)
+    return pose[inv], count[pose][inv].astype(float)
 
 
 def _poly(corr: np.ndarray, u: np.ndarray, w_idx: np.ndarray) -> np.ndarray:
@@ -432,7 +458,7 @@ def _gauss_newton(values, corr, r, a, th, u, w_idx, n_w, weight, free):
     return (dg, dn), jg, jn, h, theta_now
 
 
-def _covariance(jg, jn, res, weight, w_idx, n_w, wcls, free, profile):
+def _covariance(jg, jn, res, weight, w_idx, n_w, wcls, free, cluster):
     """Sigma of the free parameters (see below), and each window class's share of each
     parameter's (eliminated) information."""
     ng = jg.shape[1]
@@ -456,11 +482,11 @@ def _covariance(jg, jn, res, weight, w_idx, n_w, wcls, free, profile):
     S = Sk.sum(axis=0)
     Sinv = np.linalg.pinv(S)
     idx = np.flatnonzero(free)
-    # Two honest sigmas, the larger kept: cluster-robust by profile (a profile's returns share
-    # its theta error and its patch of floor) and the model's, scaled by the residuals' own
-    # variance. Clusters by window (a dozen passes upside down in 10 s) understated R1's
-    # sigma twofold on simulated captures.
-    ids, inv = np.unique(profile, return_inverse=True)
+    # Two honest sigmas, the larger kept: cluster-robust by pose (a profile's returns share its
+    # theta error, a rest's profiles their patch of floor) and the model's, scaled by the
+    # residuals' own variance. Clusters by window (a dozen passes upside down in 10 s)
+    # understated R1's sigma twofold on simulated captures.
+    ids, inv = np.unique(cluster, return_inverse=True)
     sc = np.zeros((ids.size, ng))
     np.add.at(sc, inv, prow)
     robust = Sinv @ (sc.T @ sc) @ Sinv * (ids.size / max(ids.size - ng, 1))
