@@ -30,7 +30,7 @@ z = error / sigma; the floor fit's rounds and what it held and why. In A and B a
 distances (:func:`vilma_opt.compare.pillars.compare_pillars`) of the Eq. 8 cloud
 (per-point, the row's theta and device) against the TLS reference placed in the world frame
 with the simulation's exact ``T_tls_world`` (no registration noise), both cropped to the
-pillar rows (|x| < 5 m). A and B run without heading drift (``heading_drift_m_per_10m = 0``):
+pillar rows beside the aisle (2.9 m < |x| < 3.9 m). A and B run without heading drift (``heading_drift_m_per_10m = 0``):
 Eq. 8 places a straight path, and the paper's 0.1 m per 10 m bends the pillar rows by about
 5 cm between two pillars (``benchmarks.accuracy``: 63 mm RMS with the true theta), which
 would hide the scale error the calibration removes. Each pair's error is a ratio
@@ -72,7 +72,10 @@ CASE_A_ERROR = {  # simulate.device_error of case A
 C_RANGES = {"rolling_radius_mm": 3.0, "ptf_floor_distance_mm": 3.0,
             "zenith_offset_deg": 0.5, "scan_plane_tilt_deg": 0.5}  # uniform +-
 MAX_BEAMS = 1067
-PILLAR_CORRIDOR_M = 5.0
+# The pillar rows beside the aisle (centres at |x| = 3.55 m, 0.6 m square): a band around them,
+# not |x| < 5 m, since the bays' car fronts reach |x| ~ 3.8-4.6 m and in a warped cloud (the
+# uncalibrated one) their slices pass as pillars, join the rows and break every pair.
+PILLAR_BAND_M = (2.9, 3.9)
 CORRECT = "correctly configured"
 UNCAL = "device 2 mm off: uncalibrated"
 CAL = "device 2 mm off: calibrated"
@@ -199,7 +202,8 @@ class PillarScorer:
 
 
 def _corridor(points_xyz: np.ndarray) -> np.ndarray:
-    return points_xyz[np.abs(points_xyz[:, 0]) < PILLAR_CORRIDOR_M]
+    x = np.abs(points_xyz[:, 0])
+    return points_xyz[(x > PILLAR_BAND_M[0]) & (x < PILLAR_BAND_M[1])]
 
 
 def _calibration_entry(cal, truth) -> dict:
@@ -492,7 +496,8 @@ def summarize(rows: list[dict], meta: dict) -> str:
         "offset +0.3 deg and scan plane tilt +0.3 deg together. C: `random_scenario(seed, "
         f"floor=\"flat\")`, seeds {_seeds(rows, 'C')}, beams capped at {MAX_BEAMS}, device errors "
         "uniform R0, R1 +-3 mm, both angles +-0.5 deg. Pillar distances: Eq. 8 cloud against "
-        "the TLS reference placed with the exact `T_tls_world`, |x| < 5 m; a pair's error as "
+        "the TLS reference placed with the exact `T_tls_world`, both cropped to the pillar rows "
+        "(2.9 m < |x| < 3.9 m); a pair's error as "
         "|error| / distance, 1:N. `calibrate.turn_registration` "
         f"{'on' if meta.get('turns') else 'off'}.",
         "",
