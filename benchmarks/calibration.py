@@ -130,11 +130,26 @@ def case_c_overrides(seed: int, floor: str) -> tuple[list[str], dict]:
     return out, info
 
 
-def theta_rms_mrad(theta, truth) -> float:
-    """RMS of theta - truth at theta's instants (whole turns removed), mrad."""
+ROLLING_RAD_S = 0.1  # the true wheel speed above which a profile counts as rolling
+
+
+def theta_errors(theta, truth, prefix: str = "theta") -> dict[str, float]:
+    """theta - truth at theta's instants (whole turns removed), mrad: RMS, median and p95 of
+    |error|, max, and the RMS over the profiles where the wheel rolls (true speed above
+    ``ROLLING_RAD_S``; the rests, where the floor lines alone hold theta, left out)."""
     d = theta.theta_rad - truth.interpolate(theta.t_s)
     d = d - 2 * math.pi * np.round(np.median(d) / (2 * math.pi))
-    return 1e3 * float(np.sqrt(np.mean(d * d)))
+    speed = np.interp(theta.t_s, truth.t_s, np.gradient(truth.theta_rad, truth.t_s))
+    a, rolling = np.abs(d), np.abs(speed) > ROLLING_RAD_S
+    return {
+        f"{prefix}_rms_mrad": 1e3 * float(np.sqrt(np.mean(d * d))),
+        f"{prefix}_median_mrad": 1e3 * float(np.median(a)),
+        f"{prefix}_p95_mrad": 1e3 * float(np.percentile(a, 95)),
+        f"{prefix}_max_mrad": 1e3 * float(a.max()),
+        f"{prefix}_rolling_rms_mrad": 1e3 * float(np.sqrt(np.mean(d[rolling] ** 2)))
+        if rolling.any() else math.nan,
+        f"{prefix}_rolling_share": float(np.mean(rolling)),
+    }
 
 
 def parameter_errors(device, truth, fit=None) -> dict[str, dict]:
@@ -251,9 +266,9 @@ def run_capture(kind: str, seed: int, *, turns: bool = False) -> list[dict]:
         pillars = PillarScorer(sim) if kind in ("A", "B") else None
 
         def theta_metrics(theta) -> dict:
-            out = {"theta_rms_mrad": theta_rms_mrad(theta, sim.theta_truth)}
+            out = theta_errors(theta, sim.theta_truth)
             if kind == "sloped":
-                out["theta_floor_rms_mrad"] = theta_rms_mrad(theta, sim.theta_floor_truth)
+                out |= theta_errors(theta, sim.theta_floor_truth, "theta_floor")
             return out
 
         def refine_row(method: str, device) -> dict:
@@ -318,30 +333,36 @@ def _ok(rows: list[dict]) -> list[dict]:
     return [r for r in rows if "error" not in r]
 
 
-def _ratio_to_correct(rows: list[dict], kind: str, method: str, reference: str) -> np.ndarray:
-    ref = {r["seed"]: r["theta_rms_mrad"] for r in _ok(_rows(rows, kind, reference))}
-    return np.array([r["theta_rms_mrad"] / ref[r["seed"]] for r in _ok(_rows(rows, kind, method))
+def _ratio_to_correct(
+    rows: list[dict], kind: str, method: str, reference: str, key: str = "theta_rms_mrad"
+) -> np.ndarray:
+    ref = {r["seed"]: r[key] for r in _ok(_rows(rows, kind, reference))}
+    return np.array([r[key] / ref[r["seed"]] for r in _ok(_rows(rows, kind, method))
                      if r["seed"] in ref])
 
 
 def _setting_table(rows: list[dict], kind: str, methods: tuple[str, ...]) -> list[str]:
     """Case A or B: one line per method, medians and worst over the seeds."""
     out = [
-        "| method | captures (failed) | theta RMS median / worst (mrad) | theta RMS / correctly "
-        "configured, worst | pillar pairs | pillar error, median pair: median / worst capture "
+        "| method | captures (failed) | theta RMS median / worst (mrad) | theta p95 median / "
+        "worst (mrad) | / correct: RMS, RMS rolling, p95 (worst) | pillar pairs | pillar error, median pair: median / worst capture "
         "| worst pair | \\|R0\\| error median / worst (mm) | \\|R1\\| (mm) | \\|zenith offset\\| (deg) "
         "| \\|scan plane tilt\\| (deg) | max \\|z\\| | rounds | seconds median |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     reference = CORRECT if kind == "A" else NOM_REFINE
     for method in methods:
         sub = _rows(rows, kind, method)
         ok = _ok(sub)
         if not ok:
-            out.append(f"| {method} | 0 ({len(sub)}) |" + " – |" * 12)
+            out.append(f"| {method} | 0 ({len(sub)}) |" + " – |" * 13)
             continue
         th = np.array([r["theta_rms_mrad"] for r in ok])
-        ratio = _ratio_to_correct(rows, kind, method, reference)
+        p95 = np.array([r["theta_p95_mrad"] for r in ok])
+        ratios = [
+            _ratio_to_correct(rows, kind, method, reference, key)
+            for key in ("theta_rms_mrad", "theta_rolling_rms_mrad", "theta_p95_mrad")
+        ]
         pil = [r["pillars"] for r in ok if r.get("pillars", {}).get("pairs")]
         pairs = sum(p["pairs"] for p in pil)
         med = [p["median_ratio"] for p in pil]
@@ -349,7 +370,9 @@ def _setting_table(rows: list[dict], kind: str, methods: tuple[str, ...]) -> lis
         cells = [
             f"{len(ok)} ({len(sub) - len(ok)})",
             f"{np.median(th):.3f} / {th.max():.3f}",
-            f"{ratio.max():.3f}" if method != reference and ratio.size else "1",
+            f"{np.median(p95):.3f} / {p95.max():.3f}",
+            " / ".join(f"{r.max():.2f}" for r in ratios)
+            if method != reference and all(r.size for r in ratios) else "1",
             f"{pairs}",
             f"{_one_in(float(np.median(med)) if med else math.nan)} / "
             f"{_one_in(max(med) if med else math.nan)}",
@@ -376,14 +399,18 @@ def _verdict(rows: list[dict], kind: str, method: str, reference: str) -> str:
         name: sum(abs(r["parameters"][name]["error"]) <= t for r in ok) for name, t in TARGETS.items()
     }
     ratio = _ratio_to_correct(rows, kind, method, reference)
+    rolling = _ratio_to_correct(rows, kind, method, reference, "theta_rolling_rms_mrad")
+    p95 = _ratio_to_correct(rows, kind, method, reference, "theta_p95_mrad")
     pil = [r["pillars"] for r in ok if r.get("pillars", {}).get("pairs")]
     pillar_ok = sum(p["worst_ratio"] <= 1 / PILLAR_TARGET_N for p in pil)
     parts = [f"{name} {within[name]}/{len(ok)}" for name in TARGETS]
     return (
         f"Within target ({', '.join(f'{k} {v:g}' for k, v in TARGETS.items())}): "
         + ", ".join(parts)
-        + f"; theta RMS within {100 * (THETA_RATIO_MAX - 1):.0f} % of {reference!r}: "
-        f"{int(np.sum(ratio <= THETA_RATIO_MAX))}/{ratio.size}; every pillar pair within "
+        + f"; theta within {100 * (THETA_RATIO_MAX - 1):.0f} % of {reference!r}: RMS "
+        f"{int(np.sum(ratio <= THETA_RATIO_MAX))}/{ratio.size}, RMS while rolling "
+        f"{int(np.sum(rolling <= THETA_RATIO_MAX))}/{rolling.size}, p95 "
+        f"{int(np.sum(p95 <= THETA_RATIO_MAX))}/{p95.size}; every pillar pair within "
         f"1:{PILLAR_TARGET_N:.0f}: {pillar_ok}/{len(pil)} captures."
     )
 
@@ -409,15 +436,17 @@ def _distribution_table(rows: list[dict], kind: str) -> list[str]:
             f"| {name} (target {target:g}) | {len(est)}/{len(ok)} | {dist} | {within}/{len(ok)} | "
             f"{int(np.sum(z <= 2))}/{len(est)} | {held} |"
         )
-    ratio = _ratio_to_correct(rows, kind, C_CAL, CORRECT)
-    if ratio.size:
-        out += [
-            "",
-            f"theta RMS calibrated / correctly configured: median {np.median(ratio):.3f}, p95 "
-            f"{np.percentile(ratio, 95):.3f}, worst {ratio.max():.3f}; within "
-            f"{100 * (THETA_RATIO_MAX - 1):.0f} %: {int(np.sum(ratio <= THETA_RATIO_MAX))}/"
-            f"{ratio.size}.",
-        ]
+    out += ["", "theta calibrated / correctly configured, over the captures:", "",
+            "| ratio of | median | p95 | worst | within 10 % |", "|---|---|---|---|---|"]
+    for label, key in (("RMS", "theta_rms_mrad"), ("RMS while rolling", "theta_rolling_rms_mrad"),
+                       ("p95 of \\|error\\|", "theta_p95_mrad")):
+        ratio = _ratio_to_correct(rows, kind, C_CAL, CORRECT, key)
+        ratio = ratio[np.isfinite(ratio)]
+        if ratio.size:
+            out.append(
+                f"| {label} | {np.median(ratio):.3f} | {np.percentile(ratio, 95):.3f} | "
+                f"{ratio.max():.3f} | {int(np.sum(ratio <= THETA_RATIO_MAX))}/{ratio.size} |"
+            )
     reasons: dict[str, int] = {}
     refused = 0
     for r in ok:
@@ -469,9 +498,9 @@ def _capture_list(rows: list[dict], kind: str) -> list[str]:
             for k, p in r["parameters"].items()
         )
         ref = {q["seed"]: q for q in _ok(_rows(rows, kind, CORRECT))}.get(r["seed"])
-        th = f"theta RMS {r['theta_rms_mrad']:.2f} mrad"
+        th = f"theta RMS {r['theta_rms_mrad']:.2f} mrad, p95 {r['theta_p95_mrad']:.2f}"
         if ref:
-            th += f" (true device {ref['theta_rms_mrad']:.2f})"
+            th += f" (true device {ref['theta_rms_mrad']:.2f}, {ref['theta_p95_mrad']:.2f})"
         if "theta_floor_rms_mrad" in r:
             th += f", floor-relative {r['theta_floor_rms_mrad']:.2f}"
             if ref:
