@@ -37,8 +37,8 @@ would hide the scale error the calibration removes. Each pair's error is a ratio
 ``|error| / distance``, written 1:N.
 
 Writes ``benchmarks/results/calibration.json`` (every row, written as captures finish) and
-``calibration.md``. ``calibrate.turn_registration`` is off unless ``--turns`` (it needs
-``vilma_opt.calibrate.turns``).
+``calibration.md``. ``calibrate.turn_registration`` (R0 by the distance rolled per turn,
+reported beside the floor's) runs with ``--turns``; its R0 error is recorded per capture.
 """
 
 from __future__ import annotations
@@ -227,11 +227,25 @@ def _calibration_entry(cal, truth) -> dict:
         "refused": cal.refused,
         "rounds": len(cal.rounds),
         "calibrate_s": cal.seconds,
-        "parameters": parameter_errors(cal.device, truth, cal.fit),
+        "parameters": parameter_errors(cal.device, truth, None if cal.refused else cal.fit),
         "notes": (report.get("parameters") or {}).get("notes", []),
     }
+    if cal.refused:
+        for entry in out["parameters"].values():
+            entry["held"] = "refused"
+        if cal.fit is not None:  # what the refused fit said (the device kept the nominal values)
+            out["refused_fit"] = parameter_errors(cal.fit.device(cal.nominal), truth, cal.fit)
     if "turn_registration" in report:
         out["turn_registration"] = report["turn_registration"]
+    turns = cal.turns
+    if turns is not None and turns.observable:
+        # R0 by the distance rolled per turn, against the truth (not used by the device)
+        error = 1e3 * (turns.r0_m - truth.rolling_radius_m)
+        sigma = 1e3 * turns.sigma_m
+        out["turns_R0"] = {"error": error, "sigma": sigma,
+                           "z": error / sigma if sigma > 0 else None, "pairs": turns.n_pairs}
+    elif turns is not None:
+        out["turns_R0"] = {"unobservable": turns.reason}
     return out
 
 
@@ -415,6 +429,34 @@ def _verdict(rows: list[dict], kind: str, method: str, reference: str) -> str:
     )
 
 
+def _turns_line(rows: list[dict], kind: str, method: str) -> list[str]:
+    """R0 by turn registration (calibrate.turn_registration), against the truth."""
+    ok = [r for r in _ok(_rows(rows, kind, method)) if "turns_R0" in r]
+    if not ok:
+        return []
+    got = [r["turns_R0"] for r in ok if "error" in r["turns_R0"]]
+    why: dict[str, int] = {}
+    for r in ok:
+        if "unobservable" in r["turns_R0"]:
+            key = r["turns_R0"]["unobservable"].split(":")[0]
+            why[key] = why.get(key, 0) + 1
+    if not got:
+        return ["", f"R0 by turn registration: unobservable in all {len(ok)} captures ({why})."]
+    e = np.abs([g["error"] for g in got])
+    z = np.abs([g["z"] for g in got if g["z"] is not None])
+    line = (
+        f"R0 by turn registration (reported beside the floor's, not used): {len(got)}/{len(ok)} "
+        f"captures observable; |error| median {np.median(e):.3f}, p95 "
+        f"{np.percentile(e, 95):.3f}, worst {e.max():.3f} mm; within 0.1 mm "
+        f"{int(np.sum(e <= TARGETS['R0_mm']))}/{e.size}; |error| <= 2 sigma "
+        f"{int(np.sum(z <= 2))}/{z.size}; median sigma "
+        f"{np.median([g['sigma'] for g in got]):.3f} mm."
+    )
+    if why:
+        line += " Unobservable: " + "; ".join(f"{k} ({v})" for k, v in why.items()) + "."
+    return ["", line]
+
+
 def _distribution_table(rows: list[dict], kind: str) -> list[str]:
     sub = _rows(rows, kind, C_CAL)
     ok = _ok(sub)
@@ -447,6 +489,7 @@ def _distribution_table(rows: list[dict], kind: str) -> list[str]:
                 f"| {label} | {np.median(ratio):.3f} | {np.percentile(ratio, 95):.3f} | "
                 f"{ratio.max():.3f} | {int(np.sum(ratio <= THETA_RATIO_MAX))}/{ratio.size} |"
             )
+    out += _turns_line(rows, kind, C_CAL)
     reasons: dict[str, int] = {}
     refused = 0
     for r in ok:
@@ -455,7 +498,7 @@ def _distribution_table(rows: list[dict], kind: str) -> list[str]:
             key = "refused: " + r["refused"].split(";")[0]
             reasons[key] = reasons.get(key, 0) + 1
         for name, p in r["parameters"].items():
-            if not p["estimated"] and "held" in p:
+            if not p["estimated"] and "held" in p and p["held"] != "refused":
                 key = f"{name} held: " + _reason_kind(p["held"])
                 reasons[key] = reasons.get(key, 0) + 1
     failed = [r for r in sub if "error" in r]
@@ -506,6 +549,10 @@ def _capture_list(rows: list[dict], kind: str) -> list[str]:
             if ref:
                 th += f" (true device {ref['theta_floor_rms_mrad']:.2f})"
         refused = f"; refused: {r['refused']}" if r.get("refused") else ""
+        if "refused_fit" in r:
+            refused += "; the refused fit's errors: " + ", ".join(
+                f"{k.split('_')[0]} {p['error']:+.4f}" for k, p in r["refused_fit"].items()
+            )
         out.append(f"{head}: {err}; {th}; rounds {r['rounds']}{refused}")
     return out
 
@@ -535,12 +582,14 @@ def summarize(rows: list[dict], meta: dict) -> str:
         *_setting_table(rows, "A", (CORRECT, UNCAL, CAL)),
         "",
         _verdict(rows, "A", CAL, CORRECT),
+        *_turns_line(rows, "A", CAL),
         "",
         "## B: the nominal device (nothing gets worse)",
         "",
         *_setting_table(rows, "B", (NOM_REFINE, NOM_CAL)),
         "",
         _verdict(rows, "B", NOM_CAL, NOM_REFINE),
+        *_turns_line(rows, "B", NOM_CAL),
         "",
         "## C: random flat-floor captures, random device errors",
         "",
