@@ -226,6 +226,7 @@ def _calibration_entry(cal, truth) -> dict:
     out = {
         "refused": cal.refused,
         "rounds": len(cal.rounds),
+        "moved_sigmas": [r["moved_sigmas"] for r in cal.rounds],
         "calibrate_s": cal.seconds,
         "parameters": parameter_errors(cal.device, truth, None if cal.refused else cal.fit),
         "notes": (report.get("parameters") or {}).get("notes", []),
@@ -478,11 +479,14 @@ def _distribution_table(rows: list[dict], kind: str) -> list[str]:
             f"| {name} (target {target:g}) | {len(est)}/{len(ok)} | {dist} | {within}/{len(ok)} | "
             f"{int(np.sum(z <= 2))}/{len(est)} | {held} |"
         )
-    out += ["", "theta calibrated / correctly configured, over the captures:", "",
+    calibrated = [r for r in rows if not (r["kind"] == kind and r["method"] == C_CAL
+                                          and r.get("refused"))]
+    out += ["", "theta calibrated / correctly configured, over the captures calibrated (not "
+            "refused; a refused capture's theta is the configured device's):", "",
             "| ratio of | median | p95 | worst | within 10 % |", "|---|---|---|---|---|"]
     for label, key in (("RMS", "theta_rms_mrad"), ("RMS while rolling", "theta_rolling_rms_mrad"),
                        ("p95 of \\|error\\|", "theta_p95_mrad")):
-        ratio = _ratio_to_correct(rows, kind, C_CAL, CORRECT, key)
+        ratio = _ratio_to_correct(calibrated, kind, C_CAL, CORRECT, key)
         ratio = ratio[np.isfinite(ratio)]
         if ratio.size:
             out.append(
@@ -532,6 +536,13 @@ def _capture_list(rows: list[dict], kind: str) -> list[str]:
     for r in sorted(_rows(rows, kind, C_CAL) + _rows(rows, kind, "skipped")
                     + _rows(rows, kind, "simulate"), key=lambda r: r["seed"]):
         head = f"* seed {r['seed']}: {r.get('label', r.get('scene', ''))}"
+        if "beams" in r:
+            head += f" (run with {r['beams']} beams)"
+        if r.get("device_error"):
+            head += "; device error " + ", ".join(
+                f"{k.split('_')[0]} {v:+.3f}" for k, v in r["device_error"].items()
+            )
+        head += "; calibrated errors"
         if "error" in r:
             out.append(f"{head}: **{r['method']} failed**: {r['error']}")
             continue
