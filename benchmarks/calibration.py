@@ -439,7 +439,7 @@ def _turns_line(rows: list[dict], kind: str, method: str) -> list[str]:
     why: dict[str, int] = {}
     for r in ok:
         if "unobservable" in r["turns_R0"]:
-            key = r["turns_R0"]["unobservable"].split(":")[0]
+            key = _numbers_out(r["turns_R0"]["unobservable"].split(" (")[0])
             why[key] = why.get(key, 0) + 1
     if not got:
         return ["", f"R0 by turn registration: unobservable in all {len(ok)} captures ({why})."]
@@ -468,7 +468,7 @@ def _distribution_table(rows: list[dict], kind: str) -> list[str]:
     ]
     for name, target in TARGETS.items():
         est = [r for r in ok if r["parameters"][name]["estimated"]]
-        e = np.abs([r["parameters"][name]["error"] for r in ok]) if ok else np.array([])
+        e = np.abs([r["parameters"][name]["error"] for r in est])
         z = np.abs([r["parameters"][name]["z"] for r in est])
         within = int(np.sum(e <= target))
         held = len(ok) - len(est)
@@ -476,9 +476,11 @@ def _distribution_table(rows: list[dict], kind: str) -> list[str]:
             f"{np.median(e):.4f} / {np.percentile(e, 95):.4f} / {e.max():.4f}" if e.size else "–"
         )
         out.append(
-            f"| {name} (target {target:g}) | {len(est)}/{len(ok)} | {dist} | {within}/{len(ok)} | "
+            f"| {name} (target {target:g}) | {len(est)}/{len(ok)} | {dist} | {within}/{len(est)} | "
             f"{int(np.sum(z <= 2))}/{len(est)} | {held} |"
         )
+    out += ["", "Errors, targets and sigmas over the captures where the parameter was estimated; "
+            "a held or refused parameter keeps the configured value (its error is the drawn one)."]
     calibrated = [r for r in rows if not (r["kind"] == kind and r["method"] == C_CAL
                                           and r.get("refused"))]
     out += ["", "theta calibrated / correctly configured, over the captures calibrated (not "
@@ -499,7 +501,7 @@ def _distribution_table(rows: list[dict], kind: str) -> list[str]:
     for r in ok:
         if r.get("refused"):
             refused += 1
-            key = "refused: " + r["refused"].split(";")[0]
+            key = "refused: " + _numbers_out(r["refused"].split(";")[0])
             reasons[key] = reasons.get(key, 0) + 1
         for name, p in r["parameters"].items():
             if not p["estimated"] and "held" in p and p["held"] != "refused":
@@ -519,6 +521,13 @@ def _distribution_table(rows: list[dict], kind: str) -> list[str]:
         out += ["", "Failures:", ""]
         out += [f"* seed {r['seed']}: {r['error']}" for r in failed]
     return out
+
+
+def _numbers_out(text: str) -> str:
+    """``text`` with its numbers as N (so reasons that differ only in them count together)."""
+    import re
+
+    return re.sub(r"\d+(\.\d+)?", "N", text)
 
 
 def _reason_kind(reason: str) -> str:
