@@ -30,7 +30,8 @@ z = error / sigma; the floor fit's rounds and what it held and why. In A and B a
 distances (:func:`vilma_opt.compare.pillars.compare_pillars`) of the Eq. 8 cloud
 (per-point, the row's theta and device) against the TLS reference placed in the world frame
 with the simulation's exact ``T_tls_world`` (no registration noise), both cropped to the
-pillar rows beside the aisle (2.9 m < |x| < 3.9 m). A and B run without heading drift (``heading_drift_m_per_10m = 0``):
+pillar rows beside the aisle (2.9 m < |x| < 3.9 m). A and B run without heading drift
+(``heading_drift_m_per_10m = 0``):
 Eq. 8 places a straight path, and the paper's 0.1 m per 10 m bends the pillar rows by about
 5 cm between two pillars (``benchmarks.accuracy``: 63 mm RMS with the true theta), which
 would hide the scale error the calibration removes. Each pair's error is a ratio
@@ -360,7 +361,8 @@ def _setting_table(rows: list[dict], kind: str, methods: tuple[str, ...]) -> lis
     """Case A or B: one line per method, medians and worst over the seeds."""
     out = [
         "| method | captures (failed) | theta RMS median / worst (mrad) | theta p95 median / "
-        "worst (mrad) | / correct: RMS, RMS rolling, p95 (worst) | pillar pairs | pillar error, median pair: median / worst capture "
+        "worst (mrad) | / correct: RMS, RMS rolling, p95 (worst) | pillar pairs "
+        "| pillar error, median pair: median / worst capture "
         "| worst pair | \\|R0\\| error median / worst (mm) | \\|R1\\| (mm) | \\|zenith offset\\| (deg) "
         "| \\|scan plane tilt\\| (deg) | max \\|z\\| | rounds | seconds median |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
@@ -397,7 +399,7 @@ def _setting_table(rows: list[dict], kind: str, methods: tuple[str, ...]) -> lis
         for name in TARGETS:
             e = np.abs([r["parameters"][name]["error"] for r in ok])
             cells.append(f"{np.median(e):.4f} / {e.max():.4f}")
-            zs += [abs(r["parameters"][name]["z"]) for r in ok if r["parameters"][name]["z"] is not None]
+            zs += [abs(z) for r in ok if (z := r["parameters"][name]["z"]) is not None]
         cells.append(f"{max(zs):.1f}" if zs else "–")
         rounds = [r["rounds"] for r in ok if "rounds" in r]
         cells.append(f"{min(rounds)}-{max(rounds)}" if rounds else "–")
@@ -411,7 +413,8 @@ def _verdict(rows: list[dict], kind: str, method: str, reference: str) -> str:
     if not ok:
         return "no capture calibrated."
     within = {
-        name: sum(abs(r["parameters"][name]["error"]) <= t for r in ok) for name, t in TARGETS.items()
+        name: sum(abs(r["parameters"][name]["error"]) <= t for r in ok)
+        for name, t in TARGETS.items()
     }
     ratio = _ratio_to_correct(rows, kind, method, reference)
     rolling = _ratio_to_correct(rows, kind, method, reference, "theta_rolling_rms_mrad")
