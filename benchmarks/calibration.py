@@ -363,7 +363,8 @@ def _setting_table(rows: list[dict], kind: str, methods: tuple[str, ...]) -> lis
         "| method | captures (failed) | theta RMS median / worst (mrad) | theta p95 median / "
         "worst (mrad) | / correct: RMS, RMS rolling, p95 (worst) | pillar pairs "
         "| pillar error, median pair: median / worst capture "
-        "| worst pair | \\|R0\\| error median / worst (mm) | \\|R1\\| (mm) | \\|zenith offset\\| (deg) "
+        "| worst pair | \\|R0\\| error median / worst (mm) | \\|R1\\| (mm) "
+        "| \\|zenith offset\\| (deg) "
         "| \\|scan plane tilt\\| (deg) | max \\|z\\| | rounds | seconds median |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
