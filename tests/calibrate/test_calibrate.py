@@ -110,7 +110,7 @@ def test_report_says_which_observation_carried_each_parameter(off_device):
     assert rep["R0_mm"]["carried_by"]["theta ~ pi (R1)"] > 0.5
     # the tilt's slope grows as tan(theta): away from 0 and pi
     assert rep["scan_plane_tilt_deg"]["carried_by"]["between"] > 0.9
-    assert len(cal.rounds) <= 6
+    assert len(cal.rounds) <= 8
 
 
 def test_nominal_device_is_left_within_its_sigma():

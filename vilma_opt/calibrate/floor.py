@@ -359,11 +359,12 @@ def fit_floor(
     # same patch: they share its errors, so they count as one cluster in the sigmas and weigh
     # at most POSE_PROFILES profiles' worth in the fit (else one patch sets R1).
     pose, per_pose = _poses(pts.profile[use], th)
-    var = var * np.maximum(per_pose / POSE_PROFILES, 1.0)
+    dilute = np.maximum(per_pose / POSE_PROFILES, 1.0)  # the weight's divisor; the clip below
+    # judges each residual by its noise alone (a rest's many returns would else set the scale)
     keep = np.ones(r.size, bool)
     it = 0
     for it in range(1, options.iterations + 1):
-        weight = keep / var
+        weight = keep / (var * dilute)
         step, jg, jn, res, theta_now = _gauss_newton(
             values, corr, r, a, th, u, w_idx, n_w, weight, free
         )
@@ -376,7 +377,7 @@ def fit_floor(
         if np.max(np.abs(step[0] / np.array(options.max_sigma)[free]), initial=0.0) < 1e-3 and it > 2:
             break
     # Final linearisation at the solution: sigmas, shares, guards.
-    weight = keep / var
+    weight = keep / (var * dilute)
     _, jg, jn, res, _ = _gauss_newton(values, corr, r, a, th, u, w_idx, n_w, weight, free)
     sigma, share = _covariance(jg, jn, res, weight, w_idx, n_w, wcls, free, pose)
     est = free.copy()

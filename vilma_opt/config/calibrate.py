@@ -25,7 +25,7 @@ class CalibrateConfig(_Section):
         (), description="Parameters kept at their [device] values (e.g. [\"scan_plane_tilt\"])."
     )
     max_iterations: int = Field(
-        6, ge=1, le=20, description="Refine-calibrate rounds at most (each refines theta once)."
+        8, ge=1, le=20, description="Refine-calibrate rounds at most (each refines theta once)."
     )
     tolerance_sigmas: float = Field(
         0.25, gt=0, description="Stop once no parameter moves more than this many of its sigmas."

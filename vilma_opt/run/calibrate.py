@@ -7,8 +7,9 @@ and fits the device to the floor under that theta (:func:`~vilma_opt.calibrate.f
 which corrects theta window by window as it fits); the next round refines theta again with the
 new device, starting from the last theta. Both steps lower one cost (the floor's heights), so
 the rounds converge; they stop once no parameter moves more than ``calibrate.tolerance_sigmas``
-of its sigma (on simulated captures two or three rounds: the floor fit corrects theta itself,
-so the first round already lands within a few sigmas).
+of its sigma from the device the round started with (on simulated captures 2 to 8 rounds: the
+fit corrects theta itself, but a refine under a wrong device absorbs part of the error in theta,
+so each round leaves about 0.2 to 0.5 of the last one's step).
 """
 
 from __future__ import annotations
@@ -181,7 +182,7 @@ def calibrate_source(
         # the current device): its result does not depend on the path taken.
         new = fit_floor(points, device, options, hold=hold)
         new = _rebased(new, nominal)
-        moved = _moved_sigmas(fit, new)
+        moved = _moved_sigmas(fit, new, nominal_values(device))
         fit = new
         device = calibrated_device(nominal, fit)
         rounds.append(
@@ -276,15 +277,16 @@ def _rebased(fit: FloorFit, nominal: DeviceConfig) -> FloorFit:
     return replace(fit, values=np.where(fit.estimated, fit.values, base), nominal=base)
 
 
-def _moved_sigmas(before: FloorFit | None, after: FloorFit) -> float | None:
-    """The largest change of an estimated parameter between two rounds, in its sigmas."""
+def _moved_sigmas(before: FloorFit | None, after: FloorFit, start: np.ndarray) -> float | None:
+    """How far the fit landed from the device the round started with (``start``), in sigmas:
+    the largest over the estimated device parameters (None in the first round)."""
     if before is None:
         return None
     both = before.estimated & after.estimated
     both[len(PARAMS) - 1] = False  # the floor's cross slope is not the device's
     if not both.any():
         return 0.0
-    change = np.abs(after.values - before.values)[both] / after.sigma[both]
+    change = np.abs(after.values - start)[both] / after.sigma[both]
     return float(np.max(change))
 
 
