@@ -63,9 +63,7 @@ def test_sighup_and_sigquit_mid_run_clean_up_like_sigterm(capture, tmp_path, sig
     out = tmp_path / "out"
     proc = start_cli("refine", capture, "--out", out, *SETS)
     _wait_for_staging(out, proc)
-    # At once: the small capture's whole run can end within 0.2 s of its staging folder
-    # appearing on an idle machine (seen in CI), and the signal would then find no run.
-    rc, stderr = _signal_after(proc, sig, 0.0)
+    rc, stderr = _signal_after(proc, sig, 0.2)
     assert rc == code, stderr
     assert stderr.splitlines() == [ONE_LINE]
     assert_nothing_published(out)
