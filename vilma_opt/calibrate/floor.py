@@ -185,12 +185,21 @@ def _raw_device(device: DeviceConfig) -> DeviceConfig:
     return device.model_copy(update={"zenith_offset_deg": 0.0, "scan_plane_tilt_deg": 0.0})
 
 
+def _height_terms(values, a, theta):
+    """(h0, g): the scanner's height above the floor and each beam's dh/dr, so that a return at
+    range r is ``h0 + r g`` above the floor (see :func:`_model`)."""
+    r0, r1, d, p, b = (float(v) for v in values)
+    ad = a + d
+    sa, ca = np.sin(ad), np.cos(ad)
+    c, s = np.cos(theta), np.sin(theta)
+    h0 = r0 + (r0 - r1) * c
+    g = ca * c - sa * math.sin(p) * s - b * sa * math.cos(p)
+    return h0, g
+
+
 def vertical_share(values: np.ndarray, a: np.ndarray, theta: np.ndarray) -> np.ndarray:
     """g = dh/dr of each beam: how much of a range error becomes a height error."""
-    zero = np.zeros_like(a)
-    return _model(values, zero + 1.0, a, theta, jacobian=False)[0] - _model(
-        values, zero, a, theta, jacobian=False
-    )[0]
+    return _height_terms(values, a, theta)[1]
 
 
 def heights(values: np.ndarray, pts: FloorPoints, theta: np.ndarray) -> np.ndarray:
@@ -209,16 +218,15 @@ def _model(values, r, a, theta, *, jacobian: bool):
     it in, the noise correlates with the theta corrections' columns (errors in variables) and
     pulls R0 and R1 down by ~0.03 mm at 2 mm range noise, growing as its square.
     """
+    h0, g = _height_terms(values, a, theta)
+    h = h0 + r * g
+    if not jacobian:
+        return h, None, None
     r0, r1, d, p, b = (float(v) for v in values)
     ad = a + d
     sa, ca = np.sin(ad), np.cos(ad)
     cp, sp = math.cos(p), math.sin(p)
     c, s = np.cos(theta), np.sin(theta)
-    h0 = r0 + (r0 - r1) * c
-    g = ca * c - sa * sp * s - b * sa * cp
-    h = h0 + r * g
-    if not jacobian:
-        return h, None, None
     with np.errstate(divide="ignore", invalid="ignore"):
         rf = np.where(g < 0, -h0 / g, r)
     x, z = rf * sa, rf * ca
@@ -260,8 +268,7 @@ def collect_floor_points(
         # The range cut is on the range the floor would have along the beam, not on the
         # measured one: a cut on a noisy range keeps the short draws near the cut, which would
         # lift the floor by a few hundredths of a millimetre.
-        h0 = _model(values, np.zeros_like(r), ang, th, jacobian=False)[0]  # scanner's height
-        slope = _model(values, np.ones_like(r), ang, th, jacobian=False)[0] - h0  # dh / dr
+        h0, slope = _height_terms(values, ang, th)  # the scanner's height, dh / dr
         with np.errstate(divide="ignore", invalid="ignore"):
             r_floor = np.where(slope < 0, -h0 / slope, np.inf)
         h = h0 + r * slope

@@ -15,6 +15,7 @@ so each round leaves about 0.2 to 0.5 of the last one's step).
 from __future__ import annotations
 
 import math
+import shutil
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -29,11 +30,13 @@ from ..calibrate.floor import (
     FloorFitOptions,
     collect_floor_points,
     fit_floor,
+    heights,
     nominal_values,
 )
 from ..config import DeviceConfig, RefineModel, VilmaConfig
 from ..errors import InputFileError
 from ..model import Capture, CaptureSource, MemorySource, ThetaSeries, as_source
+from .cloud import scratch_dir
 from .folder import Inputs
 from .theta import StageProgress, ThetaRun, refine_source, stage_progress
 
@@ -140,7 +143,7 @@ def calibrate_source(
     t_start = time.perf_counter()
     source = as_source(source)
     cal = config.calibrate
-    options = FloorFitOptions.from_config(cal)
+    options = FloorFitOptions.from_config(cal, config.refine)  # refine's noise model
     hold = tuple(p.value for p in cal.hold)
     model = config.refine.model
     if model is not RefineModel.THETA and "scan_plane_tilt" not in hold:
@@ -250,8 +253,6 @@ def calibrate_source(
 def _phase_residuals(first, last, nominal: DeviceConfig, fit: FloorFit, bins: int = 72):
     """The floor's median height (mm) in bins of theta's phase: under the nominal device and
     its theta (the first round), and under the calibrated device and its theta (the last)."""
-    from ..calibrate.floor import heights, nominal_values
-
     edges = np.linspace(0.0, 2 * math.pi, bins + 1)
     out = {"phase_rad": 0.5 * (edges[1:] + edges[:-1])}
     for name, points, values in (
@@ -358,10 +359,7 @@ def calibrate_file(
         if progress:
             progress("read", 1, 1)
         source = watched.source
-        spill = None
-        if not isinstance(source, MemorySource):
-            spill = stage.staging_dir / ".work"
-            spill.mkdir(exist_ok=True)
+        spill = None if isinstance(source, MemorySource) else scratch_dir(stage)
         calibration = calibrate_source(source, config, spill_dir=spill, progress=progress)
         watched.check_unchanged()
         if not calibration.changed:  # nothing to write that would not look like a calibration
@@ -383,8 +381,6 @@ def calibrate_file(
             **calibration.report(),
         }
         if spill is not None:
-            import shutil
-
             shutil.rmtree(spill, ignore_errors=True)
         if plots:
             from ..plots import plot_calibration
