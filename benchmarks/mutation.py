@@ -1,18 +1,25 @@
 """Mutation testing of the core: how much of what the core computes the tests actually guard.
 
-    python -m benchmarks.mutation            # run mutmut (resumes; only changed code re-runs), report
-    python -m benchmarks.mutation --report   # report the last run without running
+    python -m benchmarks.mutation                 # the core suite: run mutmut (resumes), report
+    python -m benchmarks.mutation --suite slope   # the slope-heading model's suite
+    python -m benchmarks.mutation --report        # report the last runs without running
 
 mutmut (https://github.com/boxed/mutmut, configured in pyproject.toml ``[tool.mutmut]``) copies
 the package to ``mutants/``, makes every small change it knows to the core modules (an operator,
 a constant, a comparison, an argument dropped: one *mutant* each) and runs the tests that cover
 the changed function. A mutant that no test notices *survived*: a bug of that shape would pass CI.
 
+Two suites, because a survivor runs every selected test that covers it: ``core`` (the paper's
+estimate, Eq. 8, the refine, the paper's outlier rule; pyproject.toml ``[tool.mutmut]``, so a
+bare ``mutmut run`` runs it too) against their unit tests, and ``slope`` (``vilma_opt/slope``)
+against ``tests/slope``, whose tests take seconds each. The slope suite runs in a copy of the
+checkout (``.mutation/slope``) with its own ``[tool.mutmut]``.
+
 Every survivor must be accounted for: killed by a test, or argued equivalent in one line in
 ``benchmarks/mutation_equivalent/*.txt`` (``MUTANT: why no result can change``). The report
 (``benchmarks/results/mutation.md`` and ``.json``) gives, per module, the mutants, the killed
 ones, the argued ones and the score ``caught / (all - argued)`` (a timeout counts as caught: the
-mutant hung the tests), then every survivor not argued, with its diff, and every argument. An
+mutant hung the tests; a mutant the run has not reached counts against it), then every survivor not argued, with its diff, and every argument. An
 argument naming a mutant that no longer survives is listed as stale.
 """
 
@@ -22,6 +29,8 @@ import argparse
 import importlib.metadata
 import json
 import os
+import re
+import shutil
 import subprocess
 import sys
 import time
@@ -32,6 +41,40 @@ ROOT = Path(__file__).resolve().parents[1]
 EQUIVALENT_DIR = ROOT / "benchmarks" / "mutation_equivalent"
 RESULTS = ROOT / "benchmarks" / "results"
 CAUGHT = ("killed", "timeout")
+NOT_RUN = "not checked"  # mutmut's status of a mutant the run has not reached (yet)
+SUITES = {  # name: (modules mutated, tests selected); core is pyproject.toml's [tool.mutmut]
+    "core": None,
+    "slope": (["vilma_opt/slope/*"], ["tests/slope"]),
+}
+
+
+def suite_root(suite: str) -> Path:
+    """The checkout a suite runs in: the repository for core, a copy for the others (made, or
+    refreshed from the repository's vilma_opt/, tests/ and pyproject.toml, on each run)."""
+    if SUITES[suite] is None:
+        return ROOT
+    return ROOT / ".mutation" / suite
+
+
+def prepare_suite(suite: str) -> Path:
+    root = suite_root(suite)
+    if SUITES[suite] is None:
+        return root
+    modules, tests = SUITES[suite]
+    root.mkdir(parents=True, exist_ok=True)
+    for name in ("vilma_opt", "tests"):
+        shutil.copytree(ROOT / name, root / name, dirs_exist_ok=True,
+                        ignore=shutil.ignore_patterns("__pycache__"))
+    text = (ROOT / "pyproject.toml").read_text(encoding="utf-8")
+    text = re.sub(r"only_mutate = \[.*?\]", f"only_mutate = {json.dumps(modules)}", text, flags=re.S)
+    text = re.sub(
+        r"pytest_add_cli_args_test_selection = \[.*?\]",
+        f"pytest_add_cli_args_test_selection = {json.dumps(tests)}",
+        text,
+        flags=re.S,
+    )
+    (root / "pyproject.toml").write_text(text, encoding="utf-8")
+    return root
 
 
 def module_of(mutant: str) -> str:
@@ -75,7 +118,8 @@ def summarise(status: dict[str, str], equivalent: dict[str, str]) -> dict:
             "timeout": c["timeout"],
             "survived": c["survived"],
             "no_tests": c["no tests"],
-            "other": c["mutants"] - caught - c["survived"] - c["no tests"],
+            "not_run": c[NOT_RUN],
+            "other": c["mutants"] - caught - c["survived"] - c["no tests"] - c[NOT_RUN],
             "argued": c["argued"],
             "score": caught / denominator if denominator else 1.0,
         }
@@ -84,7 +128,9 @@ def summarise(status: dict[str, str], equivalent: dict[str, str]) -> dict:
         total.update({k: v for k, v in r.items() if k != "score"})
     caught = total["killed"] + total["timeout"]
     denominator = total["mutants"] - total["argued"]
-    unexplained = sorted(n for n, st in status.items() if st not in CAUGHT and n not in equivalent)
+    unexplained = sorted(
+        n for n, st in status.items() if st not in CAUGHT + (NOT_RUN,) and n not in equivalent
+    )
     stale = sorted(n for n in equivalent if status.get(n) in CAUGHT or n not in status)
     return {
         "modules": rows,
@@ -94,21 +140,28 @@ def summarise(status: dict[str, str], equivalent: dict[str, str]) -> dict:
     }
 
 
-def _mutmut_state() -> tuple[dict[str, str], callable]:
-    """``{mutant: status}`` of the last run, and a function giving a mutant's diff."""
-    os.chdir(ROOT)  # mutmut reads pyproject.toml and mutants/ from the working directory
+def _mutmut_state(root: Path) -> tuple[dict[str, str], dict[str, str]]:
+    """``{mutant: status}`` of a suite's last run, and the diff of every mutant not caught."""
+    if not (root / "mutants").is_dir():
+        return {}, {}
+    os.chdir(root)  # mutmut reads pyproject.toml and mutants/ from the working directory
+    import mutmut.configuration
     from mutmut.mutation.data import SourceFileMutationData
     from mutmut.mutation.diff_apply import get_diff_for_mutant
     from mutmut.stats import status_by_exit_code
     from mutmut.utils.file_utils import walk_mutatable_files
 
-    status = {}
+    mutmut.configuration.reset_config()  # one process may read several suites
+    status, diffs = {}, {}
     for path in walk_mutatable_files():
         m = SourceFileMutationData(path=path)
         m.load()
         for name, code in m.exit_code_by_key.items():
             status[name] = status_by_exit_code[code]
-    return status, get_diff_for_mutant
+            if status[name] not in CAUGHT + (NOT_RUN,):
+                diffs[name] = get_diff_for_mutant(name, path=path)
+    os.chdir(ROOT)
+    return status, diffs
 
 
 def _changed_lines(diff: str) -> str:
@@ -123,22 +176,23 @@ def write_report(summary: dict, diffs: dict[str, str], equivalent: dict[str, str
         "# Mutation testing of the core",
         "",
         f"`python -m benchmarks.mutation` (mutmut {meta['mutmut']}) on {meta['date']} (commit "
-        f"{meta['commit']}), {meta['run_s'] / 60:.0f} min of mutmut on 2 cores. Modules and tests: "
-        "pyproject.toml `[tool.mutmut]`. A mutant is caught when a test fails (or hangs: timeout); "
+        f"{meta['commit']}); mutmut's time by suite on 2 cores: "
+        + ", ".join(f"{k} {v / 60:.0f} min" for k, v in meta["run_s_by_suite"].items())
+        + " (a suite never run has no rows). Modules and tests: `SUITES` in benchmarks/mutation.py. A mutant is caught when a test fails (or hangs: timeout); "
         "*argued* survivors are equivalent mutants, each with its one-line reason below; the score "
         "is caught / (mutants − argued).",
         "",
-        "| module | mutants | killed | timeout | survived | no tests | argued | score |",
-        "|---|---|---|---|---|---|---|---|",
+        "| module | mutants | killed | timeout | survived | no tests | not run | argued | score |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for mod, r in summary["modules"].items():
         lines.append(
             f"| `{mod}` | {r['mutants']} | {r['killed']} | {r['timeout']} | {r['survived']} | "
-            f"{r['no_tests']} | {r['argued']} | {100 * r['score']:.1f} % |"
+            f"{r['no_tests']} | {r['not_run']} | {r['argued']} | {100 * r['score']:.1f} % |"
         )
     lines.append(
         f"| **all** | {t['mutants']} | {t['killed']} | {t['timeout']} | {t['survived']} | "
-        f"{t['no_tests']} | {t['argued']} | **{100 * t['score']:.1f} %** |"
+        f"{t['no_tests']} | {t['not_run']} | {t['argued']} | **{100 * t['score']:.1f} %** |"
     )
     lines += ["", f"## Survivors not accounted for ({len(summary['unexplained'])})", ""]
     lines += [f"- `{n}`: `{_changed_lines(diffs.get(n, ''))}`" for n in summary["unexplained"]]
@@ -155,22 +209,28 @@ def write_report(summary: dict, diffs: dict[str, str], equivalent: dict[str, str
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--report", action="store_true", help="report the last run, do not run")
+    ap.add_argument("--suite", choices=sorted(SUITES), default="core", help="the suite to run")
     ap.add_argument("--max-children", type=int, default=os.cpu_count() or 1)
     ap.add_argument("mutants", nargs="*", help="only these mutants (mutmut's names or globs)")
     args = ap.parse_args(argv)
 
 
-    t0 = time.perf_counter()
+    previous = RESULTS / "mutation.json"
+    run_s = dict.fromkeys(SUITES, 0.0)
+    if previous.is_file():  # each suite's last run time, not the report's
+        run_s |= json.loads(previous.read_text(encoding="utf-8")).get("run_s_by_suite", {})
     if not args.report:
+        t0 = time.perf_counter()
         cmd = [sys.executable, "-m", "mutmut", "run", "--max-children", str(args.max_children)]
-        subprocess.run([*cmd, *args.mutants], cwd=ROOT, check=True)
-    run_s = time.perf_counter() - t0
-    if args.report and (RESULTS / "mutation.json").is_file():  # the run's time, not the report's
-        run_s = json.loads((RESULTS / "mutation.json").read_text(encoding="utf-8"))["run_s"]
-    status, diff_of = _mutmut_state()
+        subprocess.run([*cmd, *args.mutants], cwd=prepare_suite(args.suite), check=True)
+        run_s[args.suite] = time.perf_counter() - t0
+    status, diffs = {}, {}
+    for suite in SUITES:
+        suite_status, suite_diffs = _mutmut_state(suite_root(suite))
+        status |= suite_status
+        diffs |= suite_diffs
     equivalent = read_equivalents()
     summary = summarise(status, equivalent)
-    diffs = {n: diff_of(n) for n in summary["unexplained"]}
     commit = subprocess.run(
         ["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True
     ).stdout.strip()
@@ -178,7 +238,7 @@ def main(argv: list[str] | None = None) -> int:
         "mutmut": importlib.metadata.version("mutmut"),
         "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
         "commit": commit,
-        "run_s": run_s,
+        "run_s_by_suite": run_s,
     }
     write_report(summary, diffs, equivalent, meta)
     t = summary["total"]

@@ -21,6 +21,7 @@ def test_score_counts_timeouts_as_caught_and_argued_survivors_out():
         "m.a.x_f__mutmut_4": "survived",
         "m.a.x_f__mutmut_5": "no tests",
         "m.b.x_g__mutmut_1": "killed",
+        "m.b.x_g__mutmut_2": "not checked",
     }
     equivalent = {"m.a.x_f__mutmut_3": "same result", "m.a.x_f__mutmut_1": "was argued, now killed"}
     s = summarise(status, equivalent)
@@ -29,8 +30,9 @@ def test_score_counts_timeouts_as_caught_and_argued_survivors_out():
         5, 1, 1, 2, 1, 1,
     )
     assert a["score"] == pytest.approx(2 / 4)  # caught 2 of the 4 not argued
-    assert s["modules"]["m.b"]["score"] == 1.0
-    assert s["total"]["score"] == pytest.approx(3 / 5)
+    assert s["modules"]["m.b"]["score"] == pytest.approx(1 / 2)  # a mutant not run counts against
+    assert s["modules"]["m.b"]["not_run"] == 1
+    assert s["total"]["score"] == pytest.approx(3 / 6)
     assert s["unexplained"] == ["m.a.x_f__mutmut_4", "m.a.x_f__mutmut_5"]
     assert s["stale"] == ["m.a.x_f__mutmut_1"]  # an argument for a mutant that is now killed
 
