@@ -1,8 +1,9 @@
 """Captures that break the motion the pipeline expects, through ``vilma-opt refine``.
 
-No floor in view, half a turn, rolling backwards, and a wheel that stops for a minute: each must
-end in a theta close to the truth (monotone where the wheel rolls forwards) or in one error line
-naming the capture, with nothing published. Small analytic captures (301 beams) keep them fast.
+No floor in view, half a turn, rolling backwards, and a wheel that stops for a minute: each case
+states the one outcome a user should get, a theta close to the truth (monotone where the wheel rolls
+forwards) or one error line naming the capture with nothing published, and asserts that outcome
+only. Small analytic captures (301 beams) keep them fast.
 """
 
 from __future__ import annotations
@@ -23,6 +24,10 @@ BEAMS = 301
 DEVICE = small_device(BEAMS)
 SETS = list(device_sets(DEVICE))
 SPEED = 2 * math.pi * 0.9  # rad/s
+NOISE_M = 0.002
+# "Close to the truth": a theta error of NOISE_M / 1 m moves a return at 1 m (the corridor's side
+# walls) by no more than one return's range noise, so a larger error would show in the cloud.
+THETA_TOL_RAD = NOISE_M / 1.0
 
 
 class BackwardsMotion(Motion):
@@ -33,7 +38,7 @@ class BackwardsMotion(Motion):
 
 
 def _write(tmp_path, name, motion, duration_s, *, seed=3):
-    ac = analytic_capture(motion, duration_s, device=DEVICE, noise_m=0.002, seed=seed)
+    ac = analytic_capture(motion, duration_s, device=DEVICE, noise_m=NOISE_M, seed=seed)
     path = tmp_path / f"{name}.npz"
     write_capture(path, ac.capture)
     return ac, path
@@ -48,14 +53,15 @@ def _theta_error(out, ac):
     return theta, theta.theta_rad - ac.truth_at(theta.t_s)
 
 
-def _assert_correct_or_refused(result, path, out, ac, *, tolerance_rad):
-    if result.exit_code == 0:
-        _, error = _theta_error(out, ac)
-        rms = float(np.sqrt(np.mean(error**2)))
-        assert rms < tolerance_rad, f"refine succeeded with theta RMS error {rms:.3g} rad"
-    else:
-        assert_one_line_error(result, path)
-        assert_nothing_published(out)
+def _assert_correct(result, out, ac):
+    """refine succeeded with one theta per profile, non-decreasing, within THETA_TOL_RAD (RMS) of
+    the truth. A refusal fails: these are captures a user can refine."""
+    assert result.exit_code == 0, result.output
+    theta, error = _theta_error(out, ac)
+    assert len(theta) == ac.capture.n_profiles
+    assert np.all(np.diff(theta.theta_rad) >= 0)
+    rms = float(np.sqrt(np.mean(error**2)))
+    assert rms < THETA_TOL_RAD, f"theta RMS error {rms:.3g} rad"
 
 
 def test_no_floor_in_view_is_one_error_line(tmp_path):
@@ -89,10 +95,11 @@ def test_half_a_turn_is_refused(tmp_path):
 
 
 def test_half_a_turn_with_min_turns_lowered_is_correct(tmp_path):
+    """Half a turn still shows the floor over a quarter turn of profiles: with the guard lowered
+    by the user, refine must return the theta, not refuse."""
     ac, path = _write(tmp_path, "half", Motion(knots=((0.0, SPEED), (1.0, SPEED))), 0.55)
     out = tmp_path / "out"
-    result = _refine(path, out, "--set", "refine.min_turns=0.25")
-    _assert_correct_or_refused(result, path, out, ac, tolerance_rad=0.01)
+    _assert_correct(_refine(path, out, "--set", "refine.min_turns=0.25"), out, ac)
 
 
 def test_rolling_backwards_reads_as_the_mirror_forward_roll(tmp_path):
@@ -162,7 +169,7 @@ def test_stop_of_a_minute(tmp_path):
 def _with_huge_ranges(tmp_path):
     """A rolling capture where 1 % of the beams return 1e9 m (a scanner's overflow value)."""
     ac = analytic_capture(
-        Motion(knots=((0.0, SPEED), (1.0, SPEED))), 2.0, device=DEVICE, noise_m=0.002, seed=3
+        Motion(knots=((0.0, SPEED), (1.0, SPEED))), 2.0, device=DEVICE, noise_m=NOISE_M, seed=3
     )
     cap = ac.capture
     ranges, valid = np.array(cap.range_m), np.array(cap.valid)
@@ -185,18 +192,23 @@ def _with_huge_ranges(tmp_path):
 
 
 def test_huge_ranges_refine_without_filter(tmp_path):
+    """Overflow returns are far beyond any floor the gate accepts, so they cannot move theta: refine
+    must succeed as close to the truth as on a clean capture, here without the cloud's outlier
+    filter (the slow test below runs it with the filter)."""
     ac, path = _with_huge_ranges(tmp_path)
     out = tmp_path / "out"
-    result = _refine(path, out, "--set", "filter.enabled=false")
-    _assert_correct_or_refused(result, path, out, ac, tolerance_rad=2e-3)
+    _assert_correct(_refine(path, out, "--set", "filter.enabled=false"), out, ac)
 
 
 @pytest.mark.slow
 def test_huge_ranges_refine_finishes(tmp_path):
+    """The same capture through a real process with the default filter: it finishes with exit 0
+    and a theta within THETA_TOL_RAD of the truth (the overflow returns change the cloud's size,
+    not the theta)."""
     import subprocess
     import sys
 
-    _, path = _with_huge_ranges(tmp_path)
+    ac, path = _with_huge_ranges(tmp_path)
     out = tmp_path / "out"
     try:
         proc = subprocess.run(
@@ -216,4 +228,6 @@ def test_huge_ranges_refine_finishes(tmp_path):
         )
     except subprocess.TimeoutExpired:
         pytest.fail("refine did not finish within 120 s")
-    assert proc.returncode in (0, 2), proc.stderr
+    assert proc.returncode == 0, proc.stderr
+    _, error = _theta_error(out, ac)
+    assert np.sqrt(np.mean(error**2)) < THETA_TOL_RAD
