@@ -11,7 +11,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from vilma_opt.config import OutputConfig
 from vilma_opt.errors import InputFileError
+from vilma_opt.model import Capture
 
 from .conftest import assert_no_file, assert_nothing_published, assert_one_line_error, invoke
 from .corpus import (
@@ -121,11 +123,9 @@ def test_ros2_metadata_truncated(samples, tmp_path):
 # ------------------------------------------------------------------------------- the CLI
 
 
-@pytest.mark.parametrize("fmt", FORMATS)
+@pytest.mark.parametrize("fmt", CAPTURE_FORMATS + CLOUD_FORMATS)  # what ``info`` reads
 @pytest.mark.parametrize("cut", ["header-100", "mid-data"])
 def test_truncated_file_info(samples, fmt, cut, tmp_path):
-    if fmt in ("tum", "theta"):
-        pytest.skip("info reads captures and clouds")
     _, path = _truncated(samples, fmt, cut, tmp_path)
     assert_one_line_error(invoke("info", path), path)
 
@@ -137,6 +137,21 @@ def test_truncated_file_convert_writes_nothing(samples, fmt, tmp_path):
     target.parent.mkdir()
     assert_one_line_error(invoke("convert", path, target), path)
     assert_no_file(target)
+
+
+def _assert_same_data(converted, held):
+    """``converted`` holds ``held``'s data. A capture in .npz keeps every float64 exactly; a
+    cloud in LAS keeps its points to half the default coordinate step (``output.las_scale_m``)
+    and its times to 1 us (a double of adjusted GPS time near 1e9 s rounds to ~1e-7 s)."""
+    assert type(converted) is type(held)
+    if isinstance(held, Capture):
+        assert same_value(converted, held)
+        return
+    step_m = OutputConfig().las_scale_m
+    np.testing.assert_allclose(converted.points_xyz, held.points_xyz, rtol=0, atol=step_m / 2)
+    np.testing.assert_allclose(converted.t_s, held.t_s, rtol=0, atol=1e-6)
+    for name in ("intensity", "profile_index", "beam_index"):
+        np.testing.assert_array_equal(getattr(converted, name), getattr(held, name), err_msg=name)
 
 
 @pytest.mark.parametrize("seed", range(3))
@@ -152,7 +167,9 @@ def test_flipped_file_convert(samples, fmt, seed, tmp_path):
     result = invoke("convert", path, target)
     if result.exit_code == 0:
         assert fmt not in CHECKSUMMED + ("npz",), what
-        assert read_format("npz" if sample.kind == "capture" else "las", target) is not None
+        held = read_format(fmt, path)
+        converted = read_format("npz" if sample.kind == "capture" else "las", target)
+        _assert_same_data(converted, held)
     else:
         assert_one_line_error(result, path)
         assert_no_file(target)
