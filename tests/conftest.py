@@ -3,14 +3,17 @@
 from __future__ import annotations
 
 import pytest
-from hypothesis import settings
-
-# Property tests are reproducible: the same examples on every run and in CI.
-settings.register_profile("vilma", derandomize=True, deadline=None)
-settings.load_profile("vilma")
 
 from vilma_opt.model import Capture, Cloud
 from vilma_opt.testing.random_data import make_cloud, make_grid_capture
+
+from . import hypothesis_profiles
+
+# A test skipped for a missing optional dependency fails where VILMA_REQUIRE_CLIENTS=1 (CI).
+from .optional import pytest_make_collect_report, pytest_runtest_makereport  # noqa: F401
+
+# Property tests are reproducible by default (VILMA_HYPOTHESIS_PROFILE=randomized in CI's slow job).
+hypothesis_profiles.load()
 
 
 @pytest.fixture

@@ -18,22 +18,26 @@ from numpy.testing import assert_allclose
 from benchmarks import peers
 from vilma_opt.errors import DataError
 
+from ..optional import missing
+
 NOISE_RAD = 0.005
 RATE_HZ = 95.0
 
-HAVE_TRENDFILTER = importlib.util.find_spec("trendfilter") is not None
 PEER_FUNCTIONS = [
     peers.isotonic_spline,
     peers.whittaker_monotone,
     peers.rts_constant_acceleration,
-    pytest.param(
-        peers.l1_trend_filter,
-        id="l1_trend_filter",
-        marks=pytest.mark.skipif(
-            not HAVE_TRENDFILTER, reason="needs the bench extra (trendfilter)"
-        ),
-    ),
+    peers.l1_trend_filter,
 ]
+
+
+@pytest.fixture(params=PEER_FUNCTIONS, ids=lambda f: f.__name__)
+def peer(request):
+    """Each peer. The l1 trend filter's package is in ``.[dev]``: absent, its tests skip, or fail
+    where VILMA_REQUIRE_CLIENTS=1 (CI)."""
+    if request.param is peers.l1_trend_filter and importlib.util.find_spec("trendfilter") is None:
+        missing("Python module trendfilter", "pip install -e '.[dev]'")
+    return request.param
 
 
 def _truth(t: np.ndarray) -> np.ndarray:
@@ -50,7 +54,6 @@ def _noisy(seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     return t, y
 
 
-@pytest.mark.parametrize("peer", PEER_FUNCTIONS)
 def test_peer_recovers_smooth_monotone_truth(peer):
     t, y = _noisy()
     out = peer(t, y)
@@ -60,7 +63,6 @@ def test_peer_recovers_smooth_monotone_truth(peer):
     assert np.sqrt(np.mean(err**2)) < bound * NOISE_RAD
 
 
-@pytest.mark.parametrize("peer", PEER_FUNCTIONS)
 def test_peer_output_never_decreases(peer):
     # A wheel at rest between two rolls, sampled with noise far above its motion: the raw
     # samples go backwards all the time, a peer's output never does.

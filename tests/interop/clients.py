@@ -2,7 +2,7 @@
 
 A client that is not installed skips its tests with the client's name, except where
 ``VILMA_REQUIRE_CLIENTS=1`` (CI, which installs them): there a missing client is a failure,
-never a silent skip.
+never a silent skip (:mod:`tests.optional`).
 """
 
 from __future__ import annotations
@@ -16,17 +16,14 @@ from pathlib import Path
 
 import pytest
 
+from ..optional import missing as _missing
+
 #: Debian packages of the command-line clients (``.ci/run`` installs them).
 DEBIAN_PACKAGES = {"CloudCompare": "cloudcompare", "pcl_voxel_grid": "pcl-tools"}
 #: pip packages of the Python clients' console scripts.
 PIP_SCRIPTS = {"evo_ape": "evo", "evo_rpe": "evo"}
 
 
-def _missing(what: str, how: str) -> None:
-    message = f"{what} is not installed ({how})"
-    if os.environ.get("VILMA_REQUIRE_CLIENTS") == "1":
-        pytest.fail(f"interop client missing: {message}", pytrace=False)
-    pytest.skip(message)
 
 
 def require_program(name: str) -> str:

@@ -27,6 +27,8 @@ from vilma_opt.io.bag import read_bag_capture, write_bag_capture
 from vilma_opt.model import Capture
 from vilma_opt.testing.bag_messages import ROS1, ROS2, SCAN, scan
 
+from ..hypothesis_profiles import examples
+
 DEVICE = DeviceConfig()
 OPTIONS = InputConfig()
 
@@ -149,7 +151,9 @@ def test_writer_default_mounting_stores_beam_angles_as_laser_angles(tmp_path):
     assert_array_equal(first.intensities, cap.intensity[0])
 
 
-@settings(max_examples=15, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(
+    max_examples=examples(15), deadline=None, suppress_health_check=[HealthCheck.too_slow]
+)
 @given(
     n_profiles=st.integers(1, 5),
     n_beams=st.integers(2, 30),

@@ -21,9 +21,12 @@ from vilma_opt.io.pcd import PCD_FLOAT32_TOLERANCE_M
 from vilma_opt.model import Capture, Cloud, ThetaSeries, Trajectory
 from vilma_opt.reconstruct import sensor_to_world
 
+from ..hypothesis_profiles import examples
 from .corpus import FORMATS, read_format
 
-FAST = settings(max_examples=25, suppress_health_check=[HealthCheck.too_slow], deadline=None)
+FAST = settings(
+    max_examples=examples(25), suppress_health_check=[HealthCheck.too_slow], deadline=None
+)
 
 
 def _wrap(a):
@@ -217,7 +220,9 @@ def _prefix(fmt: str) -> bytes:
     return _PREFIXES[fmt]
 
 
-@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(
+    max_examples=examples(60), deadline=None, suppress_health_check=[HealthCheck.too_slow]
+)
 @given(
     st.sampled_from([f for f in FORMATS if f not in ("db3", "mcap")]),
     st.integers(0, 600),
@@ -237,7 +242,7 @@ def test_garbage_bytes_raise_only_input_file_error(fmt, keep, noise):
         assert value is not None  # a valid object: the model checked itself
 
 
-@settings(max_examples=30, deadline=None)
+@settings(max_examples=examples(30), deadline=None)
 @given(st.sampled_from([".db3", ".mcap"]), st.binary(max_size=4000))
 def test_garbage_bare_ros2_storage_raises_only_input_file_error(suffix, noise):
     path = _tmp() / f"junk{suffix}"
@@ -253,7 +258,7 @@ def test_garbage_bare_ros2_storage_raises_only_input_file_error(suffix, noise):
 DEVICE = DeviceConfig()
 
 
-@settings(max_examples=200, deadline=None)
+@settings(max_examples=examples(200), deadline=None)
 @given(st.floats(0.0, math.pi / 2 - 1e-3), st.floats(0.05, 0.24), st.floats(0.2, 2.0))
 def test_tilt_from_distance_inverts_the_floor_distance(tilt, r_i, r0):
     """Eq. 6: a channel at distance R_i from the floor, tilted by ``tilt``, sees the floor at
@@ -263,7 +268,7 @@ def test_tilt_from_distance_inverts_the_floor_distance(tilt, r_i, r0):
     assert back == pytest.approx(tilt, abs=1e-6 + 1e-9 / max(math.sin(tilt), 1e-9))
 
 
-@settings(max_examples=200, deadline=None)
+@settings(max_examples=examples(200), deadline=None)
 @given(st.floats(-1e4, 1e4), st.floats(-3.0, 3.0), st.floats(0.4, 1.5))
 def test_eq8_puts_a_floor_point_at_z0_for_any_theta(theta, x, per_turn):
     """A sensor-frame point with R0 + (R0 - R1 + Z) cos(theta) = 0 is on the floor (Eq. 8)."""
@@ -280,7 +285,7 @@ def test_eq8_puts_a_floor_point_at_z0_for_any_theta(theta, x, per_turn):
     assert abs(world[1] - contact) <= abs(z) + device.sensor_offset_m + 1e-9
 
 
-@settings(max_examples=60, deadline=None)
+@settings(max_examples=examples(60), deadline=None)
 @given(
     st.integers(2, 20),
     st.integers(0, 19),
@@ -303,7 +308,7 @@ def test_capture_rejects_non_finite_times(n, k, bad, name):
         Capture(**values)
 
 
-@settings(max_examples=60, deadline=None)
+@settings(max_examples=examples(60), deadline=None)
 @given(st.lists(st.floats(-1e3, 1e3), min_size=2, max_size=30))
 def test_theta_series_accepts_only_strictly_increasing_times(times):
     t = np.array(times)
