@@ -268,21 +268,53 @@ def test_tilt_from_distance_inverts_the_floor_distance(tilt, r_i, r0):
     assert back == pytest.approx(tilt, abs=1e-6 + 1e-9 / max(math.sin(tilt), 1e-9))
 
 
+def _floor_hit(theta, beam, r0, r1, psi):
+    """Where a beam meets the floor z = 0, ray-cast from the wheel's pose (independent of Eq. 8).
+
+    The wheel (radius r0) rolls without slipping along +y on z = 0, so after turning theta its
+    centre is at (0, r0 theta, r0) (the cycloid, Eq. 5) and every point fixed to it is turned by
+    theta about x, the top moving forwards. The scanner sits r0 - r1 above the centre when
+    theta = 0 (its beams then reach the floor straight down at r0 + (r0 - r1)); a beam of angle
+    ``beam`` from its zenith, in a scan plane turned by ``psi`` about the zenith, leaves along
+    (sin(beam) cos(psi), sin(beam) sin(psi), cos(beam)) in the wheel's frame. Returns the
+    scanner-frame (X, Z) of the return and its world point, or None when the beam misses the
+    floor.
+    """
+    c, s = math.cos(theta), math.sin(theta)
+    turn = np.array([[1.0, 0.0, 0.0], [0.0, c, s], [0.0, -s, c]])  # (0, 0, 1) -> (0, s, c)
+    scanner = np.array([0.0, r0 * theta, r0]) + turn @ np.array([0.0, 0.0, r0 - r1])
+    ray = turn @ np.array(
+        [math.sin(beam) * math.cos(psi), math.sin(beam) * math.sin(psi), math.cos(beam)]
+    )
+    if ray[2] > -1e-2:  # parallel to the floor or pointing away from it
+        return None
+    distance = -scanner[2] / ray[2]
+    return (distance * math.sin(beam), distance * math.cos(beam)), scanner + distance * ray
+
+
 @settings(max_examples=examples(200), deadline=None)
-@given(st.floats(-1e4, 1e4), st.floats(-3.0, 3.0), st.floats(0.4, 1.5))
-def test_eq8_puts_a_floor_point_at_z0_for_any_theta(theta, x, per_turn):
-    """A sensor-frame point with R0 + (R0 - R1 + Z) cos(theta) = 0 is on the floor (Eq. 8)."""
-    device = DeviceConfig(distance_per_turn_m=per_turn, ptf_floor_distance_m=0.05)
-    c = math.cos(theta)
-    if abs(c) < 1e-3:
-        return  # the scan plane is parallel to the floor: no floor point in it
-    z = -device.rolling_radius_m / c - device.sensor_offset_m
+@given(
+    st.floats(-1e4, 1e4),
+    st.floats(-math.pi, math.pi),
+    st.floats(0.4, 1.5),
+    st.floats(0.02, 0.06),
+    st.sampled_from([0.0, 0.5, -2.0]),
+)
+def test_eq8_puts_a_beam_where_it_meets_the_floor(theta, beam, per_turn, r1, psi_deg):
+    """Eq. 8 maps a return to the point where its beam, ray-cast from the rolling wheel's pose
+    (written out in :func:`_floor_hit`, not from Eq. 8), meets the floor. Tolerance: both sides
+    round to a few ulps of the largest length in the sum (y = r0 theta up to ~2.4 km, the ray up
+    to ~40 m for a beam grazing the floor); 1e-14 of it is ~50 ulps (2e-16 measured)."""
+    device = DeviceConfig(
+        distance_per_turn_m=per_turn, ptf_floor_distance_m=r1, scan_plane_tilt_deg=psi_deg
+    )
+    hit = _floor_hit(theta, beam, per_turn / (2 * math.pi), r1, math.radians(psi_deg))
+    if hit is None:
+        return
+    (x, z), want = hit
     world = sensor_to_world(np.array([x]), np.array([z]), np.array([theta]), device)[0]
-    assert world[2] == pytest.approx(0.0, abs=1e-9 * (1 + abs(z)))
-    assert world[0] == x
-    # the floor point lies where the wheel touches it, give or take the sensor's reach
-    contact = device.rolling_radius_m * theta
-    assert abs(world[1] - contact) <= abs(z) + device.sensor_offset_m + 1e-9
+    scale_m = 1.0 + np.abs(want).max() + math.hypot(x, z)
+    assert_allclose(world, want, rtol=0, atol=1e-14 * scale_m)
 
 
 @settings(max_examples=examples(60), deadline=None)
