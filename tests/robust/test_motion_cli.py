@@ -115,7 +115,7 @@ def test_rolling_backwards_reads_as_the_mirror_forward_roll(tmp_path):
     theta = read_theta(out / "theta.csv")
     mirror = theta.theta_rad + ac.truth_at(theta.t_s)  # -theta_true
     assert np.all(np.diff(theta.theta_rad) >= 0)
-    assert np.sqrt(np.mean(mirror**2)) < 0.01
+    assert np.sqrt(np.mean(mirror**2)) < THETA_TOL_RAD
 
 
 def test_rolling_backwards_declared_is_correct(tmp_path):
@@ -128,7 +128,7 @@ def test_rolling_backwards_declared_is_correct(tmp_path):
     result = _refine(path, out, "--set", "input.rolling_direction='backward'")
     assert result.exit_code == 0, result.output
     _, error = _theta_error(out, ac)
-    assert np.sqrt(np.mean(error**2)) < 0.01
+    assert np.sqrt(np.mean(error**2)) < THETA_TOL_RAD
     report = json.loads((out / "report.json").read_text())
     assert report["refine"]["turns"] < -1.0
 
@@ -150,7 +150,7 @@ def _check_stop(tmp_path, stop_s):
     theta, error = _theta_error(out, ac)
     assert len(theta) == ac.capture.n_profiles
     assert np.all(np.diff(theta.theta_rad) >= 0)
-    assert np.sqrt(np.mean(error**2)) < 2e-3
+    assert np.sqrt(np.mean(error**2)) < THETA_TOL_RAD
     rest = (theta.t_s > 2.2) & (theta.t_s < 2.0 + stop_s - 0.2)
     assert np.ptp(theta.theta_rad[rest]) < 5e-3  # it stays put while the wheel rests
     report = json.loads((out / "report.json").read_text())

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 from numpy.testing import assert_allclose, assert_array_equal
 
@@ -309,8 +309,7 @@ def test_eq8_puts_a_beam_where_it_meets_the_floor(theta, beam, per_turn, r1, psi
         distance_per_turn_m=per_turn, ptf_floor_distance_m=r1, scan_plane_tilt_deg=psi_deg
     )
     hit = _floor_hit(theta, beam, per_turn / (2 * math.pi), r1, math.radians(psi_deg))
-    if hit is None:
-        return
+    assume(hit is not None)
     (x, z), want = hit
     world = sensor_to_world(np.array([x]), np.array([z]), np.array([theta]), device)[0]
     scale_m = 1.0 + np.abs(want).max() + math.hypot(x, z)
