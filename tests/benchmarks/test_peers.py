@@ -2,9 +2,10 @@
 
 Truth: a wheel turning at 0.8 turn/s with an off-centre mass (theta = phi + 0.3 sin phi), 95
 samples per second for 8 s, 5 mrad white noise and gaps where a VILMA capture sees no floor
-(the scan plane parallel to it: every quarter turn, a tenth of a turn is missing). Bound: the RMS error at every instant (the gaps
-included) is under half the input noise (2.5 mrad); for the l1 trend filter, whose model is
-piecewise linear (constant speed between kinks), under 0.8 of it (4 mrad).
+(the scan plane parallel to it: every quarter turn, a tenth of a turn is missing). Bound: the
+RMS error at every instant (the gaps included) is under half the input noise (2.5 mrad); for the
+l1 trend filter, whose model is piecewise linear (constant speed between kinks), under 0.8 of it
+(4 mrad).
 """
 
 from __future__ import annotations
