@@ -15,7 +15,8 @@ ROOT = Path(__file__).resolve().parents[1]
 FILES = {
     "conftest.py": "from tests.optional import pytest_make_collect_report, "
     "pytest_runtest_makereport  # noqa: F401\n",
-    "test_in_body.py": "import pytest\n\ndef test_a():\n    pytest.importorskip('vilma_no_such_module')\n",
+    "test_in_body.py": "import pytest\n\ndef test_a():\n"
+    "    pytest.importorskip('vilma_no_such_module')\n",
     "test_module_level.py": "import pytest\n\npytest.importorskip('vilma_no_such_module')\n\n"
     "def test_b():\n    pass\n",
     "test_missing.py": "from tests.optional import missing\n\ndef test_c():\n"

@@ -291,8 +291,9 @@ def test_open3d_only_by_default():
 def test_coarse_alignment_is_not_fooled_by_a_repeating_pillar_grid():
     """A simulated case that once failed (tests/data/carpark_repeating_grid.npz: a slope-heading
     cloud of the simulated car park and its simulated 8-station TLS survey, voxelised to 0.15 m,
-    in cm): FPFH + RANSAC alone held only aliases of the 7.81 m pillar grid and aligned the cloud two bays (15.6 m) off. The
-    exhaustive yaw search by occupancy correlation finds the true pose; ICP then settles it."""
+    in cm): FPFH + RANSAC alone held only aliases of the 7.81 m pillar grid and aligned the cloud
+    two bays (15.6 m) off. The exhaustive yaw search by occupancy correlation finds the true pose;
+    ICP then settles it."""
     from pathlib import Path
 
     data = np.load(Path(__file__).parents[1] / "data" / "carpark_repeating_grid.npz")
