@@ -467,8 +467,14 @@ def _uncertainty(
 ):
     """Standard deviation of each theta from the curvature at the solution, and data weights.
 
-    sigma_k = sqrt((H^-1)_kk), H the Gauss-Newton Hessian with the robust weights at the
-    optimum (a Laplace approximation, scaled by the fit's own residual level), plus what the
+    sigma_k = sqrt(chi2 (H^-1)_kk), H the Gauss-Newton Hessian with the robust weights at the
+    optimum (a Laplace approximation) and chi2 the fit's own residual level (the weighted sum of
+    squared scaled residuals over its degrees of freedom): the observations' stated scales s_m
+    carry a floor flatness and a range-noise floor that a flat floor and a good scanner undercut
+    severalfold, and a floor that is not flat exceeds, so the residuals set the noise scale in
+    both directions (raising it only left sigma several times the error on flat floors;
+    benchmarks/results/sigma.md measures the calibration) and by the floor residuals'
+    correlation (:func:`_correlation_factor`), plus what the
     linearisation leaves out where the floor's distance is flat in theta (a vertical): there an
     offset eps still changes r_m by r_m'' eps^2 / 2, so each observation adds the information
     (r_m'' sigma_m / 2)^2 of that change at the scale of theta's own sigma (the secant of the
@@ -488,7 +494,26 @@ def _uncertainty(
     chi2 = float(np.sum(wd * r * r) + np.sum(wj * e * e)) / dof
     var = banded_inverse_diagonal(bands, block=block, margin=margin)
     var = _with_second_order(problem, theta, W, wd, bands, var, rounds, block, margin)
-    return np.sqrt(np.maximum(var, 0.0) * max(chi2, 1.0)), wd
+    chi2 *= _correlation_factor(np.sqrt(wd) * r, problem.obs_blind)
+    return np.sqrt(np.maximum(var, 0.0) * chi2), wd
+
+
+def _correlation_factor(u: np.ndarray, blind: np.ndarray | None, *, lags: int = 2) -> float:
+    """How much more a local average of the floor residuals ``u`` (weighted, scaled, in time
+    order) scatters than independent residuals would: (1 + rho) / (1 - rho), the long-run
+    variance of an AR(1) series over its variance, with rho the largest autocorrelation at lags
+    1..``lags`` (two halves per profile: lag 2 is the same half's neighbour), clipped to
+    [0, 0.9]. White noise gives 1; a floor that is not flat (a bump seen over several profiles)
+    biases neighbouring observations alike, which the Laplace sigma, counting each as
+    independent, would otherwise take for information."""
+    if blind is not None:
+        u = u[~blind[: u.size]]
+    if u.size <= 10 or not np.any(u):
+        return 1.0
+    energy = float(np.sum(u * u))
+    rho = max(float(np.sum(u[k:] * u[:-k])) / energy for k in range(1, lags + 1))
+    rho = min(max(rho, 0.0), 0.9)
+    return (1.0 + rho) / (1.0 - rho)
 
 
 def _with_second_order(problem, theta, W, wd, bands, var, rounds: int, block: int, margin: int):
