@@ -236,7 +236,11 @@ def test_pipeline_handles_a_start_in_any_orientation():
 def test_a_stop_with_no_floor_in_view_is_bridged_and_reported_weak():
     """The wheel rests for 2 s with the scan plane horizontal (theta = 2.5 pi): no floor in view.
     The model bridges the stretch, the report lists it as without floor and weak, and the
-    stated uncertainty there covers the real error."""
+    stated uncertainty is calibrated: over the bridged rest it covers the real error (3 sigma,
+    no slack: the error there is tens of mrad, a slack of 1 mrad would decide nothing), and
+    where the floor is in view 90..99 % of the errors lie within 2 sigma (a Gaussian gives
+    95.4 %) with sigma at most 3x the RMS error (the bounds of issue 20: sigma x0.3 or x4 fails
+    them)."""
     w = 2 * math.pi
     base = Motion(knots=((0.0, w), (1.5, w), (2.0, 0.0), (4.0, 0.0), (4.4, w), (6.0, w)))
     stop = float(base.theta(np.array([3.0]))[0])
@@ -258,7 +262,11 @@ def test_a_stop_with_no_floor_in_view_is_bridged_and_reported_weak():
     sigma = result.theta.sigma_rad
     assert np.median(sigma[rest]) > 100 * np.median(sigma[away])
     err = _errors(result.theta, ac)
-    assert np.all(np.abs(err) < 3 * sigma + 1e-3)  # the stated uncertainty covers the error
+    assert np.all(np.abs(err[rest]) <= 3 * sigma[rest])
+    within = float(np.mean(np.abs(err[away]) <= 2 * sigma[away]))
+    assert 0.90 <= within <= 0.99, f"{100 * within:.1f} % of the errors within 2 sigma"
+    ratio = float(np.sqrt(np.mean(sigma[away] ** 2) / np.mean(err[away] ** 2)))
+    assert ratio <= 3.0, f"sigma {ratio:.2f}x the RMS error where the floor is in view"
     assert _rms(err[away]) <= 1.5e-3 and np.abs(err[rest]).max() < 0.05
 
 
