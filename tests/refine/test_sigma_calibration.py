@@ -45,6 +45,21 @@ def test_sigma_is_calibrated_on_a_dozen_random_captures():
     _check([run_case(seed) for seed in FAST_SEEDS])
 
 
+def test_sigma_counts_the_correlated_error_of_a_floor_with_relief():
+    """A floor that is not flat biases neighbouring floor observations alike; counted as
+    independent they overstate what the data know (refine.api._correlation_factor). Over four
+    of the benchmark's quick captures with floor relief (seeds 45, 63, 113, 117, the simulator's
+    car parks) the pooled 2-sigma coverage must lie in the same 90..99 % band: without the
+    factor their coverage was 66..89 % each, the pooled value near 80 %. (sigma / RMS error is
+    not bounded here: on these floors the error is itself the floor's, benchmarks/results/sigma.md
+    has the relief floors' own row.)"""
+    rows = [run_case(seed) for seed in (45, 63, 113, 117)]
+    assert all("tally" in r and not r["lost"] for r in rows)
+    cov = summary(rows)["classes"]["all"]["coverage_2"]
+    lo, hi = TARGET_COVERAGE_2
+    assert lo <= cov <= hi, f"{cov:.1f} % of the profiles within 2 sigma (want {lo:g}..{hi:g} %)"
+
+
 @pytest.mark.slow
 def test_sigma_is_calibrated_on_sixty_random_captures():
     """The same over the benchmark's first 60 cases that track (the others slipped a turn under
