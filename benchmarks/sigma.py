@@ -16,8 +16,9 @@ parity chooses):
   real scanner's imperfections (short returns 0..1 %, long 0..0.3 %, dropout bursts 0..0.05 per
   profile, rim returns 0..0.1, profile timing jitter 0..40 us, mixed pixels).
 
-Both: 3..5 s, 300..1000 beams (log-uniform), range noise 1..5 mm, mean speed 0.3..3 turns/s
-(log-uniform), a third starting upright (theta(0) = 0, the paper's assumption). Each is refined
+Both: 3..5 s (up to 8 s, time for two turns, for a slow wheel), 300..1000 beams (log-uniform),
+range noise 1..5 mm, mean speed 0.3..3 turns/s (log-uniform) reached at 5..20 rad/s^2, a third
+starting upright (theta(0) = 0, the paper's assumption). Each is refined
 as ``vilma-opt refine`` does (:func:`vilma_opt.run.refine_source`, the default config), and the
 sigma it states (theta_sigma.csv) is set against the truth (the floor-relative theta).
 
@@ -334,7 +335,7 @@ def render(rows: list[dict], seconds: float) -> str:
         f"Run {date.today().isoformat()} on {platform.node()} ({os.cpu_count()} cores), python "
         f"{platform.python_version()}, {seconds:.0f} s. Cases: `benchmarks.sigma.run_case(seed)` for seeds "
         f"{min(seeds)}..{max(seeds)} (even: analytic corridor, Gaussian noise only; odd: the simulator's "
-        "scenes with the real scanner's imperfections; see the module docstring): 3..5 s, 300..1000 beams, "
+        "scenes with the real scanner's imperfections; see the module docstring): 3..8 s, 300..1000 beams, "
         "1..5 mm noise, 0.3..3 turns/s, pushes, stops, imbalance or wobble; refined with the default config "
         "(`refine_source`), sigma as in theta_sigma.csv.",
         "",
