@@ -1,19 +1,20 @@
 """Mutation testing of the core: how much of what the core computes the tests actually guard.
 
-    python -m benchmarks.mutation                 # the core suite: run mutmut (resumes), report
-    python -m benchmarks.mutation --suite slope   # the slope-heading model's suite
-    python -m benchmarks.mutation --report        # report the last runs without running
+    python -m benchmarks.mutation                   # every suite: run mutmut (resumes), report
+    python -m benchmarks.mutation --suite estimate  # one suite
+    python -m benchmarks.mutation --report          # report the last runs without running
+    python -m benchmarks.mutation NAME...           # re-run these mutants (e.g. the survivors)
 
 mutmut (https://github.com/boxed/mutmut, configured in pyproject.toml ``[tool.mutmut]``) copies
 the package to ``mutants/``, makes every small change it knows to the core modules (an operator,
 a constant, a comparison, an argument dropped: one *mutant* each) and runs the tests that cover
 the changed function. A mutant that no test notices *survived*: a bug of that shape would pass CI.
 
-Two suites, because a survivor runs every selected test that covers it: ``core`` (the paper's
-estimate, Eq. 8, the refine, the paper's outlier rule; pyproject.toml ``[tool.mutmut]``, so a
-bare ``mutmut run`` runs it too) against their unit tests, and ``slope`` (``vilma_opt/slope``)
-against ``tests/slope``, whose tests take seconds each. The slope suite runs in a copy of the
-checkout (``.mutation/slope``) with its own ``[tool.mutmut]``.
+One suite per module group, each against the tests that target it (``SUITES``), because a
+survivor runs every selected test that covers its function: against the whole unit suite a
+refine survivor costs ~30 s of tests and the core ~10 CPU-hours. Each suite runs in a copy of
+the checkout (``.mutation/SUITE``) with its own ``[tool.mutmut]``; pyproject.toml's section is
+the shared settings (and, for a bare ``mutmut run``, every core module against every unit test).
 
 Every survivor must be accounted for: killed by a test, or argued equivalent in one line in
 ``benchmarks/mutation_equivalent/*.txt`` (``MUTANT: why no result can change``). The report
@@ -26,6 +27,7 @@ argument naming a mutant that no longer survives is listed as stale.
 from __future__ import annotations
 
 import argparse
+import fnmatch
 import importlib.metadata
 import json
 import os
@@ -42,27 +44,44 @@ EQUIVALENT_DIR = ROOT / "benchmarks" / "mutation_equivalent"
 RESULTS = ROOT / "benchmarks" / "results"
 CAUGHT = ("killed", "timeout")
 NOT_RUN = "not checked"  # mutmut's status of a mutant the run has not reached (yet)
-SUITES = {  # name: (modules mutated, tests selected); core is pyproject.toml's [tool.mutmut]
-    "core": None,
+SUITES = {  # name: (modules mutated, the tests that target them)
+    "estimate": (["vilma_opt/estimate.py"], ["tests/test_estimate.py"]),
+    "reconstruct": (
+        ["vilma_opt/reconstruct.py"],
+        ["tests/test_reconstruct.py", "tests/robust/test_properties.py", "tests/test_model.py"],
+    ),
+    "filtering": (["vilma_opt/filtering/outliers.py", "vilma_opt/filtering/moments.py"], ["tests/filtering"]),
+    "refine-observe": (["vilma_opt/refine/observe.py"], ["tests/refine"]),
+    "refine": (
+        [f"vilma_opt/refine/{m}.py" for m in ("api", "events", "problem", "solvers")],
+        ["tests/refine"],
+    ),
     "slope": (["vilma_opt/slope/*"], ["tests/slope"]),
 }
 
 
+def in_suite(mutant: str, suite: str) -> bool:
+    """Whether a mutant's name (or a glob of names) falls in one of the suite's modules."""
+    module = module_of(mutant)
+    for path in SUITES[suite][0]:
+        pattern = path.removesuffix(".py").replace("/", ".")
+        if fnmatch.fnmatch(module, pattern) or module.startswith(pattern.rstrip("*")):
+            return True
+    return False
+
+
 def suite_root(suite: str) -> Path:
-    """The checkout a suite runs in: the repository for core, a copy for the others (made, or
-    refreshed from the repository's vilma_opt/, tests/ and pyproject.toml, on each run)."""
-    if SUITES[suite] is None:
-        return ROOT
+    """The copy of the checkout a suite runs in (its mutmut state lives there)."""
     return ROOT / ".mutation" / suite
 
 
 def prepare_suite(suite: str) -> Path:
+    """Make or refresh the suite's copy: vilma_opt/, tests/, benchmarks/ and pyproject.toml, its
+    ``[tool.mutmut]`` narrowed to the suite's modules and tests (mutmut re-runs what changed)."""
     root = suite_root(suite)
-    if SUITES[suite] is None:
-        return root
     modules, tests = SUITES[suite]
     root.mkdir(parents=True, exist_ok=True)
-    for name in ("vilma_opt", "tests"):
+    for name in ("vilma_opt", "tests", "benchmarks"):
         shutil.copytree(ROOT / name, root / name, dirs_exist_ok=True,
                         ignore=shutil.ignore_patterns("__pycache__"))
     text = (ROOT / "pyproject.toml").read_text(encoding="utf-8")
@@ -209,7 +228,8 @@ def write_report(summary: dict, diffs: dict[str, str], equivalent: dict[str, str
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--report", action="store_true", help="report the last run, do not run")
-    ap.add_argument("--suite", choices=sorted(SUITES), default="core", help="the suite to run")
+    ap.add_argument("--suite", choices=sorted(SUITES), action="append",
+                    help="the suite(s) to run (default: all, in order)")
     ap.add_argument("--max-children", type=int, default=os.cpu_count() or 1)
     ap.add_argument("mutants", nargs="*", help="only these mutants (mutmut's names or globs)")
     args = ap.parse_args(argv)
@@ -219,11 +239,14 @@ def main(argv: list[str] | None = None) -> int:
     run_s = dict.fromkeys(SUITES, 0.0)
     if previous.is_file():  # each suite's last run time, not the report's
         run_s |= json.loads(previous.read_text(encoding="utf-8")).get("run_s_by_suite", {})
-    if not args.report:
+    for suite in [] if args.report else args.suite or list(SUITES):
         t0 = time.perf_counter()
         cmd = [sys.executable, "-m", "mutmut", "run", "--max-children", str(args.max_children)]
-        subprocess.run([*cmd, *args.mutants], cwd=prepare_suite(args.suite), check=True)
-        run_s[args.suite] = time.perf_counter() - t0
+        names = [n for n in args.mutants if in_suite(n, suite)]
+        if args.mutants and not names:
+            continue
+        subprocess.run([*cmd, *names], cwd=prepare_suite(suite), check=True)
+        run_s[suite] = run_s.get(suite, 0.0) + time.perf_counter() - t0
     status, diffs = {}, {}
     for suite in SUITES:
         suite_status, suite_diffs = _mutmut_state(suite_root(suite))

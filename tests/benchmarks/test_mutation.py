@@ -54,3 +54,18 @@ def test_the_shipped_arguments_parse():
     for name, reason in read_equivalents(EQUIVALENT_DIR).items():
         assert name.startswith("vilma_opt.") and "__mutmut_" in name, name
         assert len(reason) >= 10, (name, reason)
+
+
+def test_every_mutant_falls_in_exactly_one_suite():
+    """The suites split the core's modules: a survivor re-run by name goes to one suite."""
+    from benchmarks.mutation import SUITES, in_suite
+
+    for name in (
+        "vilma_opt.estimate.x_estimate_source__mutmut_1",
+        "vilma_opt.reconstruct.x_sensor_to_world__mutmut_3",
+        "vilma_opt.filtering.outliers.x_f__mutmut_1",
+        "vilma_opt.refine.observe.x_observe_floor__mutmut_2",
+        "vilma_opt.refine.api.xǁRefineResultǁx__mutmut_2",
+        "vilma_opt.slope.kinematics.x_pose__mutmut_9",
+    ):
+        assert sum(in_suite(name, s) for s in SUITES) == 1, name
