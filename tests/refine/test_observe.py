@@ -1,0 +1,194 @@
+"""Floor observations (vilma_opt/refine/observe.py): each safeguard of the floor selection, by a
+case that needs it.
+
+On a noise-free analytic capture (vilma_opt/testing/analytic.py) the module's residual is exact:
+under the true theta every observation's height residual R0 + A cos(theta_m) - B sin(theta_m) is
+zero to float64 rounding (about 1e-9 m here), so any floor point that is not floor, or any beam
+turn that is not accounted for, shows as a residual far above that. Hand-built candidates pin the
+robust statistics (median, quartiles, clipping) to exact outcomes.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from vilma_opt.config import RefineConfig
+from vilma_opt.model import Capture, ThetaSeries
+from vilma_opt.refine.api import observe_options
+from vilma_opt.refine.observe import (
+    FloorCandidates,
+    _half_z_order,
+    floor_candidates,
+    observe_floor,
+)
+from vilma_opt.testing.analytic import (
+    Corridor,
+    analytic_capture,
+    constant_speed,
+    small_device,
+)
+
+DEVICE = small_device(601)
+R0, OFFSET = DEVICE.rolling_radius_m, DEVICE.sensor_offset_m
+FIRST_PASS = observe_options(RefineConfig())  # the 0.10 m gate of the first pass
+EXACT_M = 1e-8  # float64 rounding of the ray-plane ranges and the means: ~1e-9 m measured
+
+
+@pytest.fixture(scope="module")
+def rolling():
+    """Half a second at 3 turns/s, noise-free: the scan plane turns 0.2 rad during a profile.
+    The side walls stand 2.85 m and more away, beyond the 1.5 m floor range: every candidate is
+    floor (a wall's foot can pass the flatness test)."""
+    corridor = Corridor(half_width_m=3.0)
+    return analytic_capture(constant_speed(3.0), 0.5, device=DEVICE, corridor=corridor)
+
+
+def _residual_m(obs, ac) -> np.ndarray:
+    """Each observation's height residual under the true theta at its instant."""
+    th = ac.truth_at(obs.t_s)
+    return R0 + obs.a_m * np.cos(th) - obs.b_m * np.sin(th)
+
+
+def _theta_error_rad(obs, ac) -> np.ndarray:
+    """theta solved from each observation alone (the root of its residual nearest the truth),
+    minus the truth."""
+    th = ac.truth_at(obs.t_s)
+    amp, phi = np.hypot(obs.a_m, obs.b_m), np.arctan2(obs.b_m, obs.a_m)
+    base = np.arccos(np.clip(-R0 / amp, -1, 1))  # A cos th - B sin th = amp cos(th + phi) = -R0
+    roots = np.stack([base - phi, -base - phi])
+    roots = roots + 2 * np.pi * np.round((th - roots) / (2 * np.pi))
+    return roots[np.argmin(np.abs(roots - th), axis=0), np.arange(th.size)] - th
+
+
+def _observe(capture: Capture, ac, options=FIRST_PASS):
+    return observe_floor(floor_candidates(capture, options), ac.truth(), DEVICE, options)
+
+
+def _floor_raised(ac, mask: np.ndarray, height_m: float) -> Capture:
+    """``ac``'s capture with its floor returns under ``mask`` moved up to a horizontal surface
+    ``height_m`` above the floor, along the same beams (an object lying on the floor)."""
+    cap = ac.capture
+    _, z = cap.points_sensor_xz()
+    cos_th = np.cos(ac.beam_theta_rad)
+    floor = cap.valid & (np.abs(R0 + (OFFSET + z) * cos_th) < 1e-6)
+    sensor_h = R0 + OFFSET * cos_th
+    hit = mask & floor & (sensor_h > height_m)
+    ranges = np.array(cap.range_m)
+    ranges[hit] *= ((sensor_h - height_m) / sensor_h)[hit]
+    valid = cap.valid & (ranges >= DEVICE.min_range_m)
+    return Capture(
+        profile_t_s=cap.profile_t_s,
+        angle_rad=cap.angle_rad,
+        range_m=np.where(valid, ranges, np.nan),
+        intensity=cap.intensity,
+        valid=valid,
+        point_dt_s=cap.point_dt_s,
+        source="raised floor",
+    )
+
+
+def test_the_turn_during_a_profile_is_corrected(rolling):
+    """At 3 turns/s the floor beams of one half span up to ~0.05 rad of turn; taken as one
+    instant, the residual is off by ~1 mm and theta by up to several mrad near the verticals
+    (benchmarks: measured 8.5 mrad with delta = 0). With each beam's own turn the residual is
+    exact: zero to rounding, and so is the theta each observation gives alone."""
+    obs = _observe(rolling.capture, rolling)
+    assert len(obs) >= 80  # 48 profiles, two halves each, bar the verticals
+    assert np.abs(_residual_m(obs, rolling)).max() < EXACT_M
+    assert np.abs(_theta_error_rad(obs, rolling)).max() < 1e-6  # arccos near the verticals
+
+
+def test_a_bonnet_just_above_the_gate_is_not_floor(rolling):
+    """A flat surface 0.15 m up (a car bonnet's edge, a step) fills the right half's floor
+    wherever it is below the sensor: flat, below the sensor, 5 cm beyond the 0.10 m gate. Only the
+    gate keeps it out; taken for floor it would bias those halves by up to 0.15 m."""
+    right = rolling.capture.angle_rad >= 0
+    raised = _floor_raised(rolling, right, 0.15)
+    obs = _observe(raised, rolling)
+    assert np.abs(_residual_m(obs, rolling)).max() < EXACT_M
+    # every profile that sees the floor still does, by its untouched left half
+    reference = _observe(rolling.capture, rolling)
+    assert np.array_equal(np.unique(obs.profile), np.unique(reference.profile))
+
+
+def test_sporadic_short_returns_are_clipped(rolling):
+    """One floor beam in ten comes back 3 cm short of the floor (dust, a mixed pixel): isolated
+    returns pass the flatness test (it looks at the neighbours) and the gate. Only the 3-sigma
+    clip about the median (sigma = the 2 mm range noise floor here) removes them; kept, they
+    bias each half by ~3 mm."""
+    rng = np.random.default_rng(1)
+    spikes = rng.random(rolling.capture.range_m.shape) < 0.1
+    obs = _observe(_floor_raised(rolling, spikes, 0.03), rolling)
+    assert len(obs) >= 80
+    assert np.abs(_residual_m(obs, rolling)).max() < EXACT_M
+
+
+def _one_half(heights_m, theta_rad: float) -> tuple[FloorCandidates, ThetaSeries]:
+    """Flat candidates of one profile half at one instant, at the given world heights under
+    ``theta_rad`` (held constant, so no turn within the half)."""
+    h = np.asarray(heights_m, float)
+    z = (h - R0) / math.cos(theta_rad) - OFFSET  # Eq. 8 with z_world = h
+    k = h.size
+    profile, right, t = np.zeros(k, np.int64), np.ones(k, bool), np.full(k, 0.5)
+    candidates = FloorCandidates(
+        profile=profile,
+        right=right,
+        t_s=t,
+        z_m=z,
+        x_m=np.zeros(k, np.float32),
+        t_prev_s=t,
+        t_next_s=t,
+        z_prev_m=z,
+        z_next_m=z,
+        ds_m=np.full(k, 0.05),
+        straight=np.ones(k, bool),
+        order=_half_z_order(profile, right, z),
+    )
+    return candidates, ThetaSeries(np.array([0.0, 1.0]), np.array([theta_rad, theta_rad]))
+
+
+MM = 1e-3
+
+
+@pytest.mark.parametrize("theta_rad", [0.8, 2.3])  # heights ascending and descending in Z
+@pytest.mark.parametrize(
+    "heights_mm",
+    [
+        [-6.5, -2, -1.5, -1, 0, 1, 1.5, 2, 6.5],  # odd: median 0, IQR 3 mm -> clip at 6.67 mm
+        [-5.9, -2, -1.5, -1, -0.5, 0.5, 1, 1.5, 2, 5.9],  # even: median 0, clip at 6.0 mm
+    ],
+)
+def test_median_and_clip_are_exact(heights_mm, theta_rad):
+    """The clip window is the median +- 3 robust sigmas (IQR / 1.349, at least the 2 mm range
+    noise). The extreme points lie just inside it: a median one point off (or the mean of the
+    wrong pair) moves the window by >= 0.5 mm and drops one of them, a 2.5-sigma clip drops both."""
+    candidates, theta = _one_half(np.array(heights_mm) * MM, theta_rad)
+    obs = observe_floor(candidates, theta, DEVICE, FIRST_PASS)
+    assert len(obs) == 1 and obs.n_points[0] == len(heights_mm)
+    assert abs(R0 + obs.a_m[0] * math.cos(theta_rad)) < 1e-12  # the mean height: 0
+    assert obs.b_m[0] == 0.0
+
+
+@pytest.mark.parametrize("theta_rad", [0.8, 2.3])
+def test_points_beyond_three_sigmas_are_clipped(theta_rad):
+    """Twelve floor points at 0 +- 1 mm and two at +7 mm and -7 mm: the robust sigma is the 2 mm
+    noise floor, so the clip at 6 mm drops both; at 4 sigmas they would stay."""
+    heights = np.r_[np.tile([-1.0, 0.0, 1.0, 0.0], 3), 7.0, -7.0] * MM
+    candidates, theta = _one_half(heights, theta_rad)
+    obs = observe_floor(candidates, theta, DEVICE, FIRST_PASS)
+    assert obs.n_points.tolist() == [12]
+
+
+def test_returns_at_the_sensors_height_are_not_floor():
+    """With the sensor at the bottom of its turn (theta = pi, 0.13 m up), a flat sill 0.09 m
+    high is within the 0.10 m gate but only 4 cm below the sensor: the floor is at least 5 cm
+    below it (``below``). Twelve floor points and ten of the sill: taken for floor the sill would
+    lift the half by 4 cm (the IQR spans both, so the clip keeps it)."""
+    heights = np.r_[np.zeros(12), np.full(10, 0.09)]
+    candidates, theta = _one_half(heights, math.pi)
+    obs = observe_floor(candidates, theta, DEVICE, FIRST_PASS)
+    assert obs.n_points.tolist() == [12]
+    assert abs(R0 - obs.a_m[0]) < 1e-12
