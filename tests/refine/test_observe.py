@@ -92,9 +92,9 @@ def _floor_raised(ac, mask: np.ndarray, height_m: float) -> Capture:
 
 def test_the_turn_during_a_profile_is_corrected(rolling):
     """At 3 turns/s the floor beams of one half span up to ~0.05 rad of turn; taken as one
-    instant, the residual is off by ~1 mm and theta by up to several mrad near the verticals
-    (benchmarks: measured 8.5 mrad with delta = 0). With each beam's own turn the residual is
-    exact: zero to rounding, and so is the theta each observation gives alone."""
+    instant, the residual is off by up to ~1 mm and theta by several mrad near the verticals.
+    With each beam's own turn the residual is exact: zero to rounding, and so is the theta each
+    observation gives alone."""
     obs = _observe(rolling.capture, rolling)
     assert len(obs) >= 80  # 48 profiles, two halves each, bar the verticals
     assert np.abs(_residual_m(obs, rolling)).max() < EXACT_M

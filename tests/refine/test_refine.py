@@ -3,6 +3,10 @@
 Captures come from vilma_opt/testing/analytic.py (exact ray-plane geometry, independent of the
 simulator), with 2 mm range noise. Targets (issue 5): on flat floors theta RMS <= 2 mrad and 95th
 percentile <= 5 mrad, at least 10x better than the paper's heuristic on the same capture.
+
+Those targets are loose for these captures; the bound that guards the accuracy is derived from
+the noise model (:func:`_noise_sigma_rad`): where the floor is seen, the error is no larger than
+what each profile's own floor points allow.
 """
 
 from __future__ import annotations
@@ -43,6 +47,58 @@ def _p95(e):
     return float(np.percentile(np.abs(e), 95))
 
 
+def _noise_sigma_rad(ac, *, range_noise_m: float = 0.002) -> np.ndarray:
+    """Per profile, the standard deviation of theta that its own floor points give, from the
+    noise model alone (inf where no half sees the floor).
+
+    A half's residual is its mean floor height h_m; a return's range noise sigma_r moves its
+    height by sigma_r cos(a) cos(theta) (the beam's vertical component), so the mean of N points
+    has var(h_m) = sum_j (sigma_r cos a_j cos theta_j)^2 / N^2, and d h_m / d theta =
+    mean_j -(R0 - R1 + Z_j) sin(theta_j) (~ R0 tan theta). The two halves combine by inverse
+    variance. Floor points: true height ~0, within the refine's 1.5 m floor range; halves with
+    fewer than 8 (min_floor_points) carry nothing. The truth, not the code under test, picks
+    them.
+    """
+    cap, dev = ac.capture, ac.device
+    _, z = cap.points_sensor_xz()
+    th, a = ac.beam_theta_rad, cap.angle_rad
+    u = dev.sensor_offset_m + z
+    floor = (
+        cap.valid
+        & (np.abs(dev.rolling_radius_m + u * np.cos(th)) < 0.01)
+        & (cap.range_m <= CFG.refine.max_floor_range_m)
+    )
+    info = np.zeros(cap.n_profiles)
+    for half in (a < 0, a >= 0):
+        m = floor & half
+        n = m.sum(axis=1)
+        slope = np.where(m, -u * np.sin(th), 0.0).sum(axis=1) / np.maximum(n, 1)
+        var = np.where(m, (range_noise_m * np.cos(a) * np.cos(th)) ** 2, 0.0).sum(axis=1)
+        var = var / np.maximum(n, 1) ** 2
+        seen = n >= CFG.refine.min_floor_points
+        info += np.where(seen, slope**2 / np.where(seen, var, 1.0), 0.0)
+    with np.errstate(divide="ignore"):
+        return 1.0 / np.sqrt(info)
+
+
+def _assert_within_noise_bound(e: np.ndarray, ac, keep: np.ndarray | None = None) -> None:
+    """RMS of error / noise sigma <= 1 over the profiles >= 0.2 rad from a vertical that see the
+    floor (at the verticals d h / d theta -> 0 and the prior carries theta: the sigma tests).
+
+    Why 1: each profile's own floor points alone give an error of RMS 1 in these units; the
+    refine adds the neighbours' data through the jerk prior, and the flat-floor model is exact on
+    analytic captures, so it can only do better. Over ~450 profiles the RMS itself scatters by
+    ~3 %. Today these captures reach 0.6-0.92, so a refinement twice as noisy fails."""
+    sigma = _noise_sigma_rad(ac)
+    phase = np.mod(ac.truth_at(ac.capture.profile_t_s), math.pi)
+    well = (np.minimum(phase, math.pi - phase) > 0.2) & np.isfinite(sigma)
+    if keep is not None:
+        well &= keep
+    assert well.sum() > 200
+    normalised = _rms(e[well] / sigma[well])
+    assert normalised <= 1.0, normalised
+
+
 @pytest.fixture(scope="module")
 def wobbly():
     """~1 turn/s with an off-centre mass modulating the speed every turn."""
@@ -64,6 +120,7 @@ def test_flat_floor_targets_and_10x_over_the_paper(case, request):
     assert res.solution.ok
     assert _rms(e) <= 2e-3 and _p95(e) <= 5e-3, (_rms(e), _p95(e))
     assert _rms(e0) >= 10 * _rms(e) and _p95(e0) >= 10 * _p95(e)
+    _assert_within_noise_bound(e, ac)
 
 
 def test_monotone_and_still_while_stopped(pushed):
@@ -119,8 +176,9 @@ def test_fast_solver_reaches_the_ipopt_optimum(pushed, jerk_loss):
     assert np.max(np.abs(fast.theta_rad - slow.theta_rad)) <= 1e-5
 
 
-def _corrupt_floor(ac, share: float, seed: int) -> Capture:
-    """A car bonnet or drain under ``share`` of the profiles: their floor returns come back short."""
+def _corrupt_floor(ac, share: float, seed: int) -> tuple[Capture, np.ndarray]:
+    """A car bonnet or drain under ``share`` of the profiles: their floor returns come back short.
+    Returns the capture and which profiles are corrupted."""
     cap = ac.capture
     rng = np.random.default_rng(seed)
     bad = rng.random(cap.n_profiles) < share
@@ -139,11 +197,11 @@ def _corrupt_floor(ac, share: float, seed: int) -> Capture:
         valid=cap.valid,
         point_dt_s=cap.point_dt_s,
         source="corrupted",
-    )
+    ), bad
 
 
 def test_robust_loss_holds_with_5_percent_corrupted_profiles(wobbly):
-    corrupted = _corrupt_floor(wobbly, 0.05, seed=11)
+    corrupted, bad = _corrupt_floor(wobbly, 0.05, seed=11)
 
     class Corrupted:
         capture, device = corrupted, wobbly.device
@@ -154,6 +212,7 @@ def test_robust_loss_holds_with_5_percent_corrupted_profiles(wobbly):
     _, plain = _refine(Corrupted, quad_cfg)
     e_robust, e_plain = _errors(robust.theta, wobbly), _errors(plain.theta, wobbly)
     assert _rms(e_robust) <= 2e-3 and _p95(e_robust) <= 5e-3
+    _assert_within_noise_bound(e_robust, wobbly, keep=~bad)  # as if nothing were corrupted
     assert _rms(e_robust) < 0.5 * _rms(e_plain)
     assert robust.report()["downweighted_observations"] >= 0.5 * 0.05 * 2 * corrupted.n_profiles
 
@@ -231,6 +290,7 @@ def test_pipeline_handles_a_start_in_any_orientation():
         e = _errors(run.theta, ac)
         assert run.start_upright is (theta0 == 0.0)
         assert _rms(e) <= 2e-3 and _p95(e) <= 5e-3, (theta0, _rms(e), _p95(e))
+        _assert_within_noise_bound(e, ac)
 
 
 def test_a_stop_with_no_floor_in_view_is_bridged_and_reported_weak():
