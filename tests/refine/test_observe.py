@@ -19,9 +19,13 @@ from vilma_opt.config import RefineConfig
 from vilma_opt.model import Capture, ThetaSeries
 from vilma_opt.refine.api import observe_options
 from vilma_opt.refine.observe import (
+    CandidateStore,
     FloorCandidates,
+    FloorObservations,
     _half_z_order,
+    beam_steps,
     floor_candidates,
+    observe_all,
     observe_floor,
 )
 from vilma_opt.testing.analytic import (
@@ -192,3 +196,51 @@ def test_returns_at_the_sensors_height_are_not_floor():
     obs = observe_floor(candidates, theta, DEVICE, FIRST_PASS)
     assert obs.n_points.tolist() == [12]
     assert abs(R0 - obs.a_m[0]) < 1e-12
+
+
+def _store(ac, spill_dir=None, chunk: int = 16) -> CandidateStore:
+    """``ac``'s floor candidates in parts of ``chunk`` profiles, as the streaming pipeline
+    collects them (:func:`vilma_opt.refine.api.collect_candidates`)."""
+    store = CandidateStore(spill_dir)
+    steps = beam_steps(ac.capture)
+    for a in range(0, ac.capture.n_profiles, chunk):
+        part = ac.capture.select_profiles(slice(a, a + chunk))
+        store.add(floor_candidates(part, FIRST_PASS, steps=steps, first_profile=a))
+    return store
+
+
+def _fields(store: CandidateStore) -> dict[str, np.ndarray]:
+    parts = list(store)
+    return {
+        k: np.concatenate([getattr(p, k) for p in parts])
+        for k in FloorCandidates.__dataclass_fields__
+        if k != "order"
+    }
+
+
+@pytest.mark.parametrize("spilled", [False, True])
+@pytest.mark.parametrize("lo, hi", [(20, 40), (16, 32), (0, 48)])
+def test_a_candidate_window_is_the_whole_restricted_to_it(rolling, tmp_path, spilled, lo, hi):
+    """``window(lo, hi)`` (a local re-solve) holds exactly the candidates of profiles lo..hi-1
+    (a part wholly outside is skipped, not the end of the search), and observes the floor exactly
+    as the whole store does on those profiles: same rows, bit for bit."""
+    store = _store(rolling, tmp_path if spilled else None)
+    assert len(store) == 3 and (spilled == any(tmp_path.iterdir()))
+    window = store.window(lo, hi)
+    whole, part = _fields(store), _fields(window)
+    inside = (whole["profile"] >= lo) & (whole["profile"] < hi)
+    for k, values in whole.items():
+        np.testing.assert_array_equal(part[k], values[inside], err_msg=k)
+    everything = observe_all(store, rolling.truth(), DEVICE, FIRST_PASS)
+    local = observe_all(window, rolling.truth(), DEVICE, FIRST_PASS)
+    expected = everything.select((everything.profile >= lo) & (everything.profile < hi))
+    assert len(local) == len(expected) > 0
+    for k in FloorObservations.__dataclass_fields__:
+        np.testing.assert_array_equal(getattr(local, k), getattr(expected, k), err_msg=k)
+
+
+def test_release_drops_the_spill_files(rolling, tmp_path):
+    store = _store(rolling, tmp_path)
+    assert len(list(tmp_path.iterdir())) == 3
+    store.release()
+    assert len(store) == 0 and not any(tmp_path.iterdir())

@@ -12,6 +12,7 @@ what each profile's own floor points allow.
 from __future__ import annotations
 
 import math
+import re
 
 import numpy as np
 import pytest
@@ -243,9 +244,19 @@ class _Backwards:
 
 
 def test_a_wheel_rolling_backwards_is_a_clear_error():
+    """The message names the stretch, why it is refused and the config key that lifts it."""
     ac = analytic_capture(_Backwards(), 4.0, device=DEVICE, noise_m=0.002, seed=5)
-    with pytest.raises(InputFileError, match="rolls backwards between"):
+    with pytest.raises(InputFileError, match="rolls backwards between") as info:
         _refine(ac)
+    expected = (
+        r"analytic corridor: the wheel rolls backwards between (\d+\.\d\d) s and (\d+\.\d\d) s "
+        r"\(the floor data disagree with a stopped wheel there, and no forward motion explains "
+        r"them\); set refine\.allow_backwards = true to solve it"
+    )
+    found = re.fullmatch(expected, str(info.value))
+    assert found, str(info.value)
+    a, b = float(found[1]), float(found[2])
+    assert 0 < a < b < 4.0
 
 
 def test_too_short_and_floorless_captures_fail(wobbly):
