@@ -240,7 +240,11 @@ def test_a_candidate_window_is_the_whole_restricted_to_it(rolling, tmp_path, spi
 
 
 def test_release_drops_the_spill_files(rolling, tmp_path):
+    """Once theta is solved the spill files go, also when one went already (a cleaned temp
+    directory is not an error)."""
     store = _store(rolling, tmp_path)
-    assert len(list(tmp_path.iterdir())) == 3
+    files = sorted(tmp_path.iterdir())
+    assert len(files) == 3
+    files[1].unlink()
     store.release()
     assert len(store) == 0 and not any(tmp_path.iterdir())

@@ -1,0 +1,84 @@
+"""The stated refinement problem (vilma_opt/refine/problem.py): its cost is the one written in
+the docstrings, and the gradient and curvature the solver steps with are that cost's.
+
+A small problem by hand: 12 instants, a few floor observations, the start anchor and two rest
+pairs. The prior terms are quadratic, so central differences of the cost give their gradient
+and curvature to rounding (1e-6 relative here).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from vilma_opt.numerics import Loss
+from vilma_opt.refine.problem import Problem
+
+TAU = np.linspace(0.0, 1.1, 12)
+REST_SIGMA = 2e-3
+ANCHOR = (0.05, 0.01, 5e-3)  # theta(0.05 s) = 0.01 rad within 5 mrad
+
+
+def _problem(**changes) -> Problem:
+    values = dict(
+        tau_s=TAU,
+        obs_t_s=np.array([0.12, 0.33, 0.61, 0.95]),
+        obs_a_m=np.array([-0.30, -0.31, -0.29, -0.33]),
+        obs_b_m=np.array([0.01, -0.02, 0.0, 0.015]),
+        obs_scale_m=np.array([0.002, 0.003, 0.002, 0.004]),
+        r0_m=0.2502,
+        sigma_jerk=50.0,
+        data_loss=Loss.QUADRATIC,
+        data_delta=3.0,
+        jerk_loss=Loss.QUADRATIC,
+        jerk_delta=3.0,
+        allow_backwards=False,
+        start_anchor=ANCHOR,
+        rest_pairs=np.array([3, 7]),  # theta_4 = theta_3 and theta_8 = theta_7
+        rest_sigma=REST_SIGMA,
+    )
+    return Problem(**(values | changes))
+
+
+def _theta() -> np.ndarray:
+    return 0.6 * TAU + 0.05 * np.sin(7 * TAU)
+
+
+def _prior_cost(theta: np.ndarray) -> float:
+    """The anchor and the rests, written out: 0.5 ((theta(t_a) - value) / sigma)^2 with theta(t_a)
+    linear between the two instants around t_a, plus 0.5 sum ((theta_k+1 - theta_k) / sigma)^2."""
+    t, value, sigma = ANCHOR
+    at = np.interp(t, TAU, theta)
+    rests = (theta[[4, 8]] - theta[[3, 7]]) / REST_SIGMA
+    return 0.5 * ((at - value) / sigma) ** 2 + 0.5 * float(np.sum(rests**2))
+
+
+def test_cost_counts_the_anchor_and_the_rests_as_written():
+    problem, theta = _problem(), _theta()
+    W, D3 = problem.interp_matrix(), problem.jerk_matrix()
+    data, _ = problem.cost_terms(theta, W, D3)
+    floor_only, _ = _problem(start_anchor=None, rest_pairs=None).cost_terms(theta, W, D3)
+    np.testing.assert_allclose(data - floor_only, _prior_cost(theta), rtol=1e-12)
+    np.testing.assert_allclose(
+        problem.rest_residuals(theta), (theta[[4, 8]] - theta[[3, 7]]) / REST_SIGMA, rtol=1e-12
+    )
+
+
+def test_prior_gradient_and_curvature_are_the_costs():
+    """What the Gauss-Newton steps add for the anchor and the rests (prior_gradient,
+    prior_bands in upper banded layout: row 3 the diagonal, row 2 the first superdiagonal) is
+    the gradient and Hessian of the prior cost above."""
+    problem, theta = _problem(), _theta()
+    h, eye = 1e-6, np.eye(TAU.size)
+
+    def f(*steps):
+        return _prior_cost(theta + h * sum(steps))
+
+    grad = np.array([(f(e) - f(-e)) / (2 * h) for e in eye])
+    np.testing.assert_allclose(problem.prior_gradient(theta), grad, rtol=1e-6, atol=1e-3)
+    hess = np.array(
+        [[(f(a, b) - f(a, -b) - f(-a, b) + f(-a, -b)) / (4 * h * h) for b in eye] for a in eye]
+    )
+    bands = problem.prior_bands()
+    np.testing.assert_allclose(bands[3], np.diag(hess), rtol=1e-5)
+    np.testing.assert_allclose(bands[2, 1:], np.diag(hess, 1), rtol=1e-5, atol=1e-3 * hess.max())
+    assert not bands[:2].any()  # nothing couples instants two or more apart
