@@ -82,3 +82,66 @@ def test_prior_gradient_and_curvature_are_the_costs():
     np.testing.assert_allclose(bands[3], np.diag(hess), rtol=1e-5)
     np.testing.assert_allclose(bands[2, 1:], np.diag(hess, 1), rtol=1e-5, atol=1e-3 * hess.max())
     assert not bands[:2].any()  # nothing couples instants two or more apart
+
+
+def _dense(bands: np.ndarray) -> np.ndarray:
+    """The symmetric matrix of upper banded storage: bands[3 - o, j] = H[j - o, j]."""
+    n = bands.shape[1]
+    H = np.zeros((n, n))
+    for o in range(4):
+        H += np.diag(bands[3 - o, o:], o)
+        if o:
+            H += np.diag(bands[3 - o, o:], -o)
+    return H
+
+
+def _with_blind() -> Problem:
+    """Two "no floor in view" rows after the floor rows: |cos theta| <= 0.2 and <= 0.95."""
+    p = _problem()
+    return _problem(
+        obs_t_s=np.r_[p.obs_t_s, 0.45, 0.8],
+        obs_a_m=np.r_[p.obs_a_m, 0.2, 0.95],
+        obs_b_m=np.r_[p.obs_b_m, 0.0, 0.0],
+        obs_scale_m=np.r_[p.obs_scale_m, 0.01, 0.01],
+        obs_blind=np.array([False] * 4 + [True, True]),
+    )
+
+
+def test_residuals_slopes_and_curvatures_are_consistent():
+    """Floor rows: r = (R0 + a cos th - b sin th) / s; blind rows: the hinge
+    max(0, |cos th| - a) / s, active at one of the two instants chosen here. data_slope is
+    dr/dth and data_curvature d2r/dth2 (zero on the hinge rows), by central differences."""
+    problem, theta = _with_blind(), _theta()
+    W, D3 = problem.interp_matrix(), problem.jerk_matrix()
+    th = W @ theta
+    r, e = problem.residuals(theta, W, D3)
+    a, b, s = problem.obs_a_m, problem.obs_b_m, problem.obs_scale_m
+    floor = (0.2502 + a * np.cos(th) - b * np.sin(th)) / s
+    hinge = np.maximum(np.abs(np.cos(th)) - a, 0.0) / s
+    np.testing.assert_allclose(r, np.where(problem.obs_blind, hinge, floor), rtol=1e-12)
+    assert (hinge[4:] > 0).tolist() == [True, False]  # one active, one slack
+    np.testing.assert_allclose(e, D3 @ theta / 50.0, rtol=1e-12)
+    # d/d th_m through theta: move theta uniformly, which moves every th_m by the same h
+    h = 1e-6
+    r_up = problem.residuals(theta + h, W, D3)[0]
+    r_dn = problem.residuals(theta - h, W, D3)[0]
+    np.testing.assert_allclose(problem.data_slope(theta, W), (r_up - r_dn) / (2 * h), rtol=1e-6)
+    curvature = (problem.data_slope(theta + h, W) - problem.data_slope(theta - h, W)) / (2 * h)
+    np.testing.assert_allclose(
+        problem.data_curvature(theta, W)[:4], curvature[:4], rtol=1e-5
+    )
+    assert not problem.data_curvature(theta, W)[4:].any()
+
+
+def test_normal_bands_are_the_gauss_newton_matrix():
+    """J' diag(wd) J + D3' diag(wj) D3 / sigma_jerk^2, J = diag(data_slope) W, with arbitrary
+    robust weights, in the banded layout the solver factors."""
+    problem, theta = _with_blind(), _theta()
+    W, D3 = problem.interp_matrix(), problem.jerk_matrix()
+    wd = np.linspace(0.2, 1.0, problem.obs_t_s.size)
+    wj = np.linspace(1.0, 0.4, TAU.size - 3)
+    J = problem.data_slope(theta, W)[:, None] * W.toarray()
+    D = D3.toarray() / 50.0
+    expected = J.T @ (wd[:, None] * J) + D.T @ (wj[:, None] * D)
+    H = _dense(problem.normal_bands(theta, W, wd, wj))
+    np.testing.assert_allclose(H, expected, rtol=1e-10, atol=1e-10 * np.abs(expected).max())
