@@ -11,6 +11,7 @@ from vilma_opt.config import load_config
 from vilma_opt.refine.events import speed_events
 from vilma_opt.run import refine_source
 from vilma_opt.simulate import simulate
+from vilma_opt.testing.analytic import Motion
 
 TOLERANCE_S = 0.3
 
@@ -84,3 +85,37 @@ def test_a_brake_is_marked_as_a_brake():
         events = speed_events(theta.t_s, theta.theta_rad)
         _matches(events.push_t_s, pushes)
         _matches(events.brake_t_s, [4.0])
+
+
+def _analytic_events(motion: Motion, duration_s: float):
+    """speed_events of an exact theta at 95 profiles/s (no capture, no refinement)."""
+    t = np.arange(round(duration_s * 95)) / 95
+    return speed_events(t, motion.theta(t))
+
+
+# From rest a push to 6 rad/s, friction, a second push, a brake to near rest at 6 s, rolling
+# out; an off-centre mass (wobble 0.25) speeds the wheel up and slows it every turn.
+_PUSHED_AND_BRAKED = Motion(
+    knots=((0.0, 0.0), (0.5, 0.0), (0.8, 6.0), (3.0, 4.5), (3.3, 7.0), (6.0, 5.5), (6.2, 0.6),
+           (9.0, 0.0)),
+    mass_wobble=0.25,
+)
+
+
+def test_pushes_and_brakes_of_an_exact_theta_begin_where_the_speed_jumps():
+    """Each push (0.5 s, 3.0 s) and the brake (6.0 s) is found at the sample where the speed
+    starts to change (the onset: the raw excess crosses the threshold within two samples of
+    the knot), and the mass's once-a-turn rhythm and the friction are none: the fitted
+    dynamics remove them."""
+    events = _analytic_events(_PUSHED_AND_BRAKED, 10.0)
+    np.testing.assert_allclose(events.push_t_s, [0.5, 3.0], atol=2.5 / 95)
+    np.testing.assert_allclose(events.brake_t_s, [6.0], atol=2.5 / 95)
+    assert events.threshold_rad_s2 >= 1.5
+
+
+def test_rolling_out_shows_no_event():
+    """Rolling at 1 turn/s and slowing by friction alone, with the off-centre mass: none."""
+    events = _analytic_events(
+        Motion(knots=((0.0, 6.5), (8.0, 3.0)), mass_wobble=0.25), 8.0
+    )
+    assert events.push_t_s.size == 0 and events.brake_t_s.size == 0

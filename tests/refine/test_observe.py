@@ -11,6 +11,7 @@ robust statistics (median, quartiles, clipping) to exact outcomes.
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -105,6 +106,46 @@ def test_the_turn_during_a_profile_is_corrected(rolling):
     assert np.abs(_theta_error_rad(obs, rolling)).max() < 1e-6  # arccos near the verticals
 
 
+def _floor_counts(ac) -> dict[tuple[int, bool], int]:
+    """Per (profile, right half): the straight candidates that are true floor with floor
+    neighbours (all of them pass every test), from the truth."""
+    c = floor_candidates(ac.capture, FIRST_PASS)
+    beam_dt = ac.capture.point_dt_s[0, 1] - ac.capture.point_dt_s[0, 0]
+    b = np.rint((c.t_s - ac.capture.profile_t_s[c.profile]) / beam_dt).astype(int)
+    _, z = ac.capture.points_sensor_xz()
+    th = ac.beam_theta_rad
+    floor = np.abs(R0 + (OFFSET + z) * np.cos(th) + _tilt_term(ac)) < 1e-6
+    step = beam_steps(ac.capture)[0]
+    ok = floor[c.profile, b] & floor[c.profile, b - step] & floor[c.profile, b + step]
+    ok &= c.straight  # near a horizontal scan plane a turning floor's Z is not (test_candidates)
+    keys, counts = np.unique(np.c_[c.profile[ok], c.right[ok]], axis=0, return_counts=True)
+    return {(int(p), bool(r)): int(n) for (p, r), n in zip(keys, counts) if n >= 8}
+
+
+def _tilt_term(ac) -> np.ndarray:
+    """-X sin(psi) sin(theta): the height a scan plane turned by psi adds (module docstring)."""
+    x, _ = ac.capture.points_sensor_xz()
+    sin_psi = math.sin(math.radians(ac.device.scan_plane_tilt_deg))
+    return -x * sin_psi * np.sin(ac.beam_theta_rad)
+
+
+@pytest.mark.parametrize("tilt_deg", [0.0, 5.0])
+def test_every_floor_return_is_used(tilt_deg):
+    """Noise-free straight floor with floor neighbours passes every test: each half uses
+    exactly those returns, also with the scan plane turned 5 deg off the axle (the floor then slopes along
+    the beams by sin(psi) sin(theta), which the flatness test allows), and its residual stays
+    exact with the turn's X sin(psi) terms in A and B."""
+    device = small_device(601, scan_plane_tilt_deg=tilt_deg)
+    ac = analytic_capture(
+        constant_speed(3.0), 0.5, device=device, corridor=Corridor(half_width_m=3.0)
+    )
+    obs = observe_floor(floor_candidates(ac.capture, FIRST_PASS), ac.truth(), device, FIRST_PASS)
+    expected = _floor_counts(ac)
+    assert len(expected) >= 80
+    assert sorted(obs.n_points.tolist()) == sorted(expected.values())
+    assert np.abs(_residual_m(obs, ac)).max() < EXACT_M
+
+
 def test_a_bonnet_just_above_the_gate_is_not_floor(rolling):
     """A flat surface 0.15 m up (a car bonnet's edge, a step) fills the right half's floor
     wherever it is below the sensor: flat, below the sensor, 5 cm beyond the 0.10 m gate. Only the
@@ -174,6 +215,39 @@ def test_median_and_clip_are_exact(heights_mm, theta_rad):
     assert len(obs) == 1 and obs.n_points[0] == len(heights_mm)
     assert abs(R0 + obs.a_m[0] * math.cos(theta_rad)) < 1e-12  # the mean height: 0
     assert obs.b_m[0] == 0.0
+    # the scatter of the heights about their mean, and the standard error of that mean
+    spread = float(np.std(np.array(heights_mm) * MM))
+    np.testing.assert_allclose(obs.spread_m[0], spread, rtol=1e-9)
+    np.testing.assert_allclose(obs.sigma_m[0], max(spread, 0.002) / math.sqrt(obs.n_points[0]))
+    assert obs.profile.tolist() == [0] and obs.t_s.tolist() == [0.5]
+
+
+def test_a_half_needs_min_floor_points():
+    """8 points (min_floor_points) make an observation, 7 do not; the noise floor of 2 mm
+    stands in for the scatter of identical heights in the standard error."""
+    for n, rows in ((8, 1), (7, 0)):
+        candidates, theta = _one_half(np.zeros(n), 0.8)
+        obs = observe_floor(candidates, theta, DEVICE, FIRST_PASS)
+        assert len(obs) == rows
+    obs = observe_floor(*_one_half(np.zeros(8), 0.8), DEVICE, FIRST_PASS)
+    np.testing.assert_allclose(obs.sigma_m, 0.002 / math.sqrt(8))
+    assert obs.n_points.dtype == np.int64
+
+
+def test_a_candidate_that_is_not_straight_is_not_floor():
+    """``straight`` (from the beams' own Z, theta-free) vetoes a candidate even where its
+    height under the guess is flat: a wall looks flat in height under a guess with the scan
+    plane parallel to the floor. Half the points marked not straight: only the others count."""
+    candidates, theta = _one_half(np.zeros(20), 0.8)
+    straight = np.arange(20) % 2 == 0
+    obs = observe_floor(replace(candidates, straight=straight), theta, DEVICE, FIRST_PASS)
+    assert obs.n_points.tolist() == [10]
+
+
+def test_an_empty_store_observes_nothing(rolling):
+    obs = observe_all(CandidateStore(), rolling.truth(), DEVICE, FIRST_PASS)
+    assert len(obs) == 0
+    assert all(getattr(obs, k).size == 0 for k in FloorObservations.__dataclass_fields__)
 
 
 @pytest.mark.parametrize("theta_rad", [0.8, 2.3])
@@ -226,6 +300,11 @@ def test_a_candidate_window_is_the_whole_restricted_to_it(rolling, tmp_path, spi
     as the whole store does on those profiles: same rows, bit for bit."""
     store = _store(rolling, tmp_path if spilled else None)
     assert len(store) == 3 and (spilled == any(tmp_path.iterdir()))
+    parts = list(store)
+    assert store.n_candidates == sum(len(p) for p in parts)
+    assert store.nbytes == sum(
+        getattr(p, k).nbytes for p in parts for k in FloorCandidates.__dataclass_fields__
+    )
     window = store.window(lo, hi)
     whole, part = _fields(store), _fields(window)
     inside = (whole["profile"] >= lo) & (whole["profile"] < hi)
