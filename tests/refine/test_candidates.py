@@ -128,3 +128,11 @@ def test_half_z_order_sorts_by_profile_half_then_z():
         _half_z_order(profile, right, z), np.lexsort((z, right, profile))
     )
     assert _half_z_order(np.zeros(0, int), np.zeros(0, bool), np.zeros(0)).size == 0
+
+
+def test_beam_steps_of_a_degenerate_head_fall_back_to_two():
+    """Angles that do not advance (a capture whose angles were not decoded: all equal) give the
+    smallest neighbour step, 2, and no thinning, not a division by zero."""
+    capture = _capture()
+    flat = replace(capture, angle_rad=np.zeros_like(capture.angle_rad))
+    assert beam_steps(flat) == (2, 1)

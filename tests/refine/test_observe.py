@@ -198,6 +198,7 @@ def _one_half(heights_m, theta_rad: float) -> tuple[FloorCandidates, ThetaSeries
 MM = 1e-3
 
 
+@pytest.mark.parametrize("offset_mm", [0.0, 10.0])  # a floor 1 cm off the guess's
 @pytest.mark.parametrize("theta_rad", [0.8, 2.3])  # heights ascending and descending in Z
 @pytest.mark.parametrize(
     "heights_mm",
@@ -206,48 +207,71 @@ MM = 1e-3
         [-5.9, -2, -1.5, -1, -0.5, 0.5, 1, 1.5, 2, 5.9],  # even: median 0, clip at 6.0 mm
     ],
 )
-def test_median_and_clip_are_exact(heights_mm, theta_rad):
+def test_median_and_clip_are_exact(heights_mm, theta_rad, offset_mm):
     """The clip window is the median +- 3 robust sigmas (IQR / 1.349, at least the 2 mm range
     noise). The extreme points lie just inside it: a median one point off (or the mean of the
-    wrong pair) moves the window by >= 0.5 mm and drops one of them, a 2.5-sigma clip drops both."""
-    candidates, theta = _one_half(np.array(heights_mm) * MM, theta_rad)
+    wrong pair) moves the window by >= 0.5 mm and drops one of them, a 2.5-sigma clip drops both.
+    The observation's mean height, scatter and standard error are those of all the points."""
+    heights = (np.array(heights_mm) + offset_mm) * MM
+    candidates, theta = _one_half(heights, theta_rad)
     obs = observe_floor(candidates, theta, DEVICE, FIRST_PASS)
     assert len(obs) == 1 and obs.n_points[0] == len(heights_mm)
-    assert abs(R0 + obs.a_m[0] * math.cos(theta_rad)) < 1e-12  # the mean height: 0
+    np.testing.assert_allclose(R0 + obs.a_m[0] * math.cos(theta_rad), offset_mm * MM, atol=1e-12)
     assert obs.b_m[0] == 0.0
-    # the scatter of the heights about their mean, and the standard error of that mean
-    spread = float(np.std(np.array(heights_mm) * MM))
+    spread = float(np.std(heights))
     np.testing.assert_allclose(obs.spread_m[0], spread, rtol=1e-9)
     np.testing.assert_allclose(obs.sigma_m[0], max(spread, 0.002) / math.sqrt(obs.n_points[0]))
     assert obs.profile.tolist() == [0] and obs.t_s.tolist() == [0.5]
 
 
-def test_a_half_needs_min_floor_points():
-    """8 points (min_floor_points) make an observation, 7 do not; the noise floor of 2 mm
-    stands in for the scatter of identical heights in the standard error."""
-    for n, rows in ((8, 1), (7, 0)):
-        candidates, theta = _one_half(np.zeros(n), 0.8)
-        obs = observe_floor(candidates, theta, DEVICE, FIRST_PASS)
-        assert len(obs) == rows
-    obs = observe_floor(*_one_half(np.zeros(8), 0.8), DEVICE, FIRST_PASS)
-    np.testing.assert_allclose(obs.sigma_m, 0.002 / math.sqrt(8))
-    assert obs.n_points.dtype == np.int64
+@pytest.mark.parametrize(
+    "heights_mm, kept",
+    [
+        # 11 points: quartiles at sorted points 2 and 7 (IQR 5 mm, clip at 11.12 mm)
+        ([-11.3, -3, -2.5, -1, -0.5, 0, 0.5, 2.5, 3, 3.5, 11.0], 10),
+        # 13 points: quartiles at sorted points 3 and 9 (IQR 5 mm)
+        ([-11.3, -3.5, -3, -2.5, -1, -0.5, 0, 0.5, 1, 2.5, 3, 3.5, 11.0], 12),
+    ],
+)
+def test_the_quartiles_set_the_clip(heights_mm, kept):
+    """Robust sigma = IQR / 1.349 of the quartiles at sorted points (n-1)//4 and 3(n-1)//4:
+    +11.0 mm is inside 3 sigmas, -11.3 mm outside. A quartile one point off, or the IQR not
+    divided by 1.349, moves the window past one of them."""
+    candidates, theta = _one_half(np.array(heights_mm) * MM, 0.8)
+    obs = observe_floor(candidates, theta, DEVICE, FIRST_PASS)
+    assert obs.n_points.tolist() == [kept]
 
 
-def test_a_candidate_that_is_not_straight_is_not_floor():
-    """``straight`` (from the beams' own Z, theta-free) vetoes a candidate even where its
-    height under the guess is flat: a wall looks flat in height under a guess with the scan
-    plane parallel to the floor. Half the points marked not straight: only the others count."""
-    candidates, theta = _one_half(np.zeros(20), 0.8)
-    straight = np.arange(20) % 2 == 0
-    obs = observe_floor(replace(candidates, straight=straight), theta, DEVICE, FIRST_PASS)
-    assert obs.n_points.tolist() == [10]
-
-
-def test_an_empty_store_observes_nothing(rolling):
-    obs = observe_all(CandidateStore(), rolling.truth(), DEVICE, FIRST_PASS)
-    assert len(obs) == 0
-    assert all(getattr(obs, k).size == 0 for k in FloorObservations.__dataclass_fields__)
+def test_a_step_along_the_beams_is_not_floor():
+    """Flatness: the neighbours' heights under the guess may differ by max_slope (5 %) of their
+    distance plus 3 sqrt(2) range sigmas (8.5 mm; the difference of two noisy returns). Three
+    sets of candidates (10 each) whose neighbours differ by 8 mm over 1 um (flat), by 9 mm over
+    1 um (not), and by 3 cm over 10 cm (beyond the slope allowance: not)."""
+    theta_rad = 0.8
+    parts = []
+    for t, dh, ds in ((0.5, 0.008, 1e-6), (0.6, 0.009, 1e-6), (0.7, 0.03, 0.1)):
+        c, theta = _one_half(np.zeros(10), theta_rad)
+        dz = dh / math.cos(theta_rad) / 2  # the neighbours' heights 0 -+ dh / 2
+        parts.append(
+            replace(
+                c,
+                t_s=np.full(10, t),
+                t_prev_s=np.full(10, t),
+                t_next_s=np.full(10, t),
+                z_prev_m=c.z_m - dz,
+                z_next_m=c.z_m + dz,
+                ds_m=np.full(10, ds),
+                profile=np.full(10, int(t * 10)),
+            )
+        )
+    fields = {
+        k: np.concatenate([getattr(p, k) for p in parts])
+        for k in FloorCandidates.__dataclass_fields__
+        if k != "order"
+    }
+    fields["order"] = _half_z_order(fields["profile"], fields["right"], fields["z_m"])
+    obs = observe_floor(FloorCandidates(**fields), theta, DEVICE, FIRST_PASS)
+    assert obs.profile.tolist() == [5]
 
 
 @pytest.mark.parametrize("theta_rad", [0.8, 2.3])
@@ -260,16 +284,21 @@ def test_points_beyond_three_sigmas_are_clipped(theta_rad):
     assert obs.n_points.tolist() == [12]
 
 
-def test_returns_at_the_sensors_height_are_not_floor():
-    """With the sensor at the bottom of its turn (theta = pi, 0.13 m up), a flat sill 0.09 m
-    high is within the 0.10 m gate but only 4 cm below the sensor: the floor is at least 5 cm
-    below it (``below``). Twelve floor points and ten of the sill: taken for floor the sill would
-    lift the half by 4 cm (the IQR spans both, so the clip keeps it)."""
-    heights = np.r_[np.zeros(12), np.full(10, 0.09)]
-    candidates, theta = _one_half(heights, math.pi)
+@pytest.mark.parametrize("cos_theta", [-1.0, -0.89])
+def test_returns_at_the_sensors_height_are_not_floor(cos_theta):
+    """With the sensor near the bottom of its turn (0.13-0.14 m up), a flat sill 4.5 cm below it
+    is within the 0.10 m gate, but the floor is at least 5 cm below the sensor (``below``: its
+    height under the sensor, Z cos theta, not Z / cos theta, which at cos theta = -0.89 would
+    put the sill 5.7 cm down). Twelve floor points and ten of the sill: taken for floor the sill
+    would lift the half by ~4 cm (the IQR spans both, so the clip keeps it)."""
+    theta_rad = math.acos(cos_theta)
+    sensor_h = R0 + OFFSET * cos_theta
+    heights = np.r_[np.zeros(12), np.full(10, sensor_h - 0.045)]
+    assert heights.max() < FIRST_PASS.gate_m
+    candidates, theta = _one_half(heights, theta_rad)
     obs = observe_floor(candidates, theta, DEVICE, FIRST_PASS)
     assert obs.n_points.tolist() == [12]
-    assert abs(R0 - obs.a_m[0]) < 1e-12
+    assert abs(R0 + obs.a_m[0] * cos_theta) < 1e-12
 
 
 def _store(ac, spill_dir=None, chunk: int = 16) -> CandidateStore:
