@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from vilma_opt.config import RefineConfig
+from vilma_opt.model import Capture
 from vilma_opt.refine.api import observe_options
 from vilma_opt.refine.observe import FloorCandidates, _half_z_order, beam_steps, floor_candidates
 from vilma_opt.testing.analytic import Corridor, analytic_capture, constant_speed, small_device
@@ -136,3 +137,30 @@ def test_beam_steps_of_a_degenerate_head_fall_back_to_two():
     capture = _capture()
     flat = replace(capture, angle_rad=np.zeros_like(capture.angle_rad))
     assert beam_steps(flat) == (2, 1)
+
+
+def _points_capture(x_m, z_m) -> Capture:
+    """One profile whose returns are at the given sensor-frame points."""
+    x, z = np.atleast_2d(x_m), np.atleast_2d(z_m)
+    shape = x.shape
+    return Capture(
+        profile_t_s=np.zeros(1),
+        angle_rad=np.arctan2(x, z),
+        range_m=np.hypot(x, z),
+        intensity=np.ones(shape, np.float32),
+        valid=np.ones(shape, bool),
+        point_dt_s=(np.arange(shape[1]) * 1e-5).astype(np.float32)[None, :],
+        source="points",
+    )
+
+
+def test_straight_allows_three_sigmas_of_two_returns():
+    """Neighbours straight above one another (no X between them) are straight while their Z
+    differ by less than 2 x 3 sqrt(2) range sigmas (17 mm: |dZ| < 0.5 |dZ| + 8.5 mm): the
+    candidate whose neighbours differ by 12 mm is, the one whose differ by 18 mm is not."""
+    z = [-0.300, -0.31, -0.290, -0.31, -0.288, -0.31, -0.272]  # beams 0..6, neighbours +-2
+    capture = _points_capture(np.full(7, 0.5), z)
+    c = floor_candidates(capture, FIRST_PASS, steps=(2, 1))
+    b = _beam_index(c, capture)
+    assert b.tolist() == [2, 3, 4]
+    assert c.straight.tolist() == [True, True, False]  # dZ = 12 mm, 0 mm, 18 mm
