@@ -8,7 +8,10 @@ and curvature to rounding (1e-6 relative here).
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
+import pytest
 
 from vilma_opt.numerics import Loss
 from vilma_opt.refine.problem import Problem
@@ -133,15 +136,61 @@ def test_residuals_slopes_and_curvatures_are_consistent():
     assert not problem.data_curvature(theta, W)[4:].any()
 
 
-def test_normal_bands_are_the_gauss_newton_matrix():
+@pytest.mark.parametrize("n", [3, 4, 12])
+def test_normal_bands_are_the_gauss_newton_matrix(n):
     """J' diag(wd) J + D3' diag(wj) D3 / sigma_jerk^2, J = diag(data_slope) W, with arbitrary
-    robust weights, in the banded layout the solver factors."""
+    robust weights, in the banded layout the solver factors; with 4 instants one jerk row, with
+    3 none."""
+    tau = TAU[:n]
     problem, theta = _with_blind(), _theta()
+    problem = replace(problem, tau_s=tau, start_anchor=None, rest_pairs=None)
+    theta = theta[:n]
     W, D3 = problem.interp_matrix(), problem.jerk_matrix()
+    assert D3.shape == (max(n - 3, 0), n)
     wd = np.linspace(0.2, 1.0, problem.obs_t_s.size)
-    wj = np.linspace(1.0, 0.4, TAU.size - 3)
+    wj = np.linspace(1.0, 0.4, max(n - 3, 0))
     J = problem.data_slope(theta, W)[:, None] * W.toarray()
     D = D3.toarray() / 50.0
     expected = J.T @ (wd[:, None] * J) + D.T @ (wj[:, None] * D)
     H = _dense(problem.normal_bands(theta, W, wd, wj))
     np.testing.assert_allclose(H, expected, rtol=1e-10, atol=1e-10 * np.abs(expected).max())
+
+
+def test_without_anchor_or_rests_the_prior_is_zero():
+    problem, theta = _problem(start_anchor=None, rest_pairs=None), _theta()
+    bands = problem.prior_bands()
+    assert bands.shape == (4, TAU.size) and not bands.any()
+    assert not problem.prior_gradient(theta).any()
+    anchored = _problem(rest_pairs=None)
+    t, value, sigma = ANCHOR
+    k = np.searchsorted(TAU, t) - 1
+    a = (t - TAU[k]) / (TAU[k + 1] - TAU[k])
+    at = (1 - a) * theta[k] + a * theta[k + 1]
+    expected = np.zeros(TAU.size)
+    expected[[k, k + 1]] = np.array([1 - a, a]) * (at - value) / sigma**2
+    np.testing.assert_allclose(anchored.prior_gradient(theta), expected, rtol=1e-12)
+
+
+def test_robust_costs_use_their_corners():
+    """With Huber losses the data and jerk costs are sum rho(u, delta) with each term's own
+    corner (10 and 0.2 here): quadratic inside, linear beyond."""
+    problem = _problem(
+        data_loss=Loss.HUBER,
+        data_delta=10.0,
+        jerk_loss=Loss.HUBER,
+        jerk_delta=0.2,
+        start_anchor=None,
+        rest_pairs=None,
+    )
+    theta = _theta()
+    W, D3 = problem.interp_matrix(), problem.jerk_matrix()
+    r, e = problem.residuals(theta, W, D3)
+
+    def huber(u, d):
+        a = np.abs(u)
+        return float(np.sum(np.where(a <= d, 0.5 * u * u, d * (a - 0.5 * d))))
+
+    for u, d in ((r, 10.0), (e, 0.2)):  # each loss on both sides of its corner
+        assert np.abs(u).min() < d < np.abs(u).max()
+    data, jerk = problem.cost_terms(theta, W, D3)
+    np.testing.assert_allclose([data, jerk], [huber(r, 10.0), huber(e, 0.2)], rtol=1e-12)
