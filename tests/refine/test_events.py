@@ -96,8 +96,16 @@ def _analytic_events(motion: Motion, duration_s: float):
 # From rest a push to 6 rad/s, friction, a second push, a brake to near rest at 6 s, rolling
 # out; an off-centre mass (wobble 0.25) speeds the wheel up and slows it every turn.
 _PUSHED_AND_BRAKED = Motion(
-    knots=((0.0, 0.0), (0.5, 0.0), (0.8, 6.0), (3.0, 4.5), (3.3, 7.0), (6.0, 5.5), (6.2, 0.6),
-           (9.0, 0.0)),
+    knots=(
+        (0.0, 0.0),
+        (0.5, 0.0),
+        (0.8, 6.0),
+        (3.0, 4.5),
+        (3.3, 7.0),
+        (6.0, 5.5),
+        (6.2, 0.6),
+        (9.0, 0.0),
+    ),
     mass_wobble=0.25,
 )
 
@@ -108,14 +116,23 @@ def test_pushes_and_brakes_of_an_exact_theta_begin_where_the_speed_jumps():
     the knot), and the mass's once-a-turn rhythm and the friction are none: the fitted
     dynamics remove them."""
     events = _analytic_events(_PUSHED_AND_BRAKED, 10.0)
-    np.testing.assert_allclose(events.push_t_s, [0.5, 3.0], atol=2.5 / 95)
-    np.testing.assert_allclose(events.brake_t_s, [6.0], atol=2.5 / 95)
+    # the sample at or just before each knot (0.5 s falls between samples 47 and 48)
+    np.testing.assert_array_equal(np.rint(events.push_t_s * 95), [47, 285])
+    np.testing.assert_array_equal(np.rint(events.brake_t_s * 95), [570])
     assert events.threshold_rad_s2 >= 1.5
+
+
+def test_a_capture_too_short_for_two_windows_has_no_events():
+    """Fewer than 8 instants, or less than two push windows (0.8 s) of them: no events and the
+    floor threshold, as empty arrays (report.json lists them)."""
+    t = np.arange(60) / 95  # 0.62 s
+    for n in (7, 60):
+        events = speed_events(t[:n], _PUSHED_AND_BRAKED.theta(t[:n] + 0.3))
+        assert events.push_t_s.shape == (0,) and events.brake_t_s.shape == (0,)
+        assert events.threshold_rad_s2 == 1.5
 
 
 def test_rolling_out_shows_no_event():
     """Rolling at 1 turn/s and slowing by friction alone, with the off-centre mass: none."""
-    events = _analytic_events(
-        Motion(knots=((0.0, 6.5), (8.0, 3.0)), mass_wobble=0.25), 8.0
-    )
+    events = _analytic_events(Motion(knots=((0.0, 6.5), (8.0, 3.0)), mass_wobble=0.25), 8.0)
     assert events.push_t_s.size == 0 and events.brake_t_s.size == 0
