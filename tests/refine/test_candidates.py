@@ -164,3 +164,21 @@ def test_straight_allows_three_sigmas_of_two_returns():
     b = _beam_index(c, capture)
     assert b.tolist() == [2, 3, 4]
     assert c.straight.tolist() == [True, True, False]  # dZ = 12 mm, 0 mm, 18 mm
+
+
+def test_observe_options_follow_the_config():
+    """Each refine.* floor setting reaches the floor extraction; the refined gate only once
+    theta is refined (outer passes 2+)."""
+    config = RefineConfig(
+        floor_gate_m=0.2,
+        floor_gate_refined_m=0.04,
+        max_floor_range_m=1.2,
+        min_floor_points=5,
+        range_noise_m=0.003,
+    )
+    first, refined = observe_options(config), observe_options(config, refined=True)
+    assert (first.gate_m, refined.gate_m) == (0.2, 0.04)
+    for options in (first, refined):
+        assert options.max_floor_range_m == 1.2
+        assert options.min_points == 5
+        assert options.range_noise_m == 0.003

@@ -194,3 +194,61 @@ def test_robust_costs_use_their_corners():
         assert np.abs(u).min() < d < np.abs(u).max()
     data, jerk = problem.cost_terms(theta, W, D3)
     np.testing.assert_allclose([data, jerk], [huber(r, 10.0), huber(e, 0.2)], rtol=1e-12)
+
+
+def test_build_problem_states_the_observations_blind_rows_and_rests():
+    """build_problem's data rows: each floor observation with the residual scale
+    sqrt(sigma^2 + flatness^2 + excess^2), excess = the scatter beyond 2 range sigmas (a bonnet
+    counts in full); after them the blind instants as |cos theta| <= cos_max hinge rows within
+    their sigma; the rest pairs as indices; the losses and scales from the config."""
+    from vilma_opt.config import RefineConfig
+    from vilma_opt.refine.api import Blind, Rests, build_problem
+    from vilma_opt.refine.observe import FloorObservations
+    from vilma_opt.testing.analytic import small_device
+
+    config = RefineConfig()
+    device = small_device(601)
+    obs = FloorObservations(
+        t_s=np.array([0.1, 0.4]),
+        a_m=np.array([-0.3, -0.31]),
+        b_m=np.array([0.01, -0.02]),
+        sigma_m=np.array([2e-4, 3e-4]),
+        n_points=np.array([30, 40]),
+        profile=np.array([1, 4]),
+        spread_m=np.array([0.003, 0.010]),  # below and above 2 x 2 mm
+    )
+    pairs = np.zeros(TAU.size - 1, bool)
+    pairs[[2, 5]] = True
+    problem = build_problem(
+        TAU,
+        obs,
+        device,
+        config,
+        start_anchor=ANCHOR,
+        rests=Rests(pairs, sigma_rad=3e-4),
+        blind=Blind(np.array([0.7, 0.9]), cos_max=0.15, sigma=0.02),
+    )
+    noise, flat = config.range_noise_m, config.floor_flatness_m
+    excess = np.maximum(obs.spread_m - 2 * noise, 0.0)
+    assert excess[0] == 0.0 and excess[1] > 0
+    np.testing.assert_array_equal(problem.obs_t_s, [0.1, 0.4, 0.7, 0.9])
+    np.testing.assert_array_equal(problem.obs_a_m, [-0.3, -0.31, 0.15, 0.15])
+    np.testing.assert_array_equal(problem.obs_b_m, [0.01, -0.02, 0.0, 0.0])
+    np.testing.assert_allclose(
+        problem.obs_scale_m,
+        np.r_[np.sqrt(obs.sigma_m**2 + flat**2 + excess**2), 0.02, 0.02],
+        rtol=1e-15,
+    )
+    assert problem.obs_blind.tolist() == [False, False, True, True]
+    assert problem.rest_pairs.tolist() == [2, 5] and problem.rest_sigma == 3e-4
+    assert problem.start_anchor == ANCHOR and problem.r0_m == device.rolling_radius_m
+    assert problem.sigma_jerk == config.jerk_scale_rad_s3
+    assert problem.data_loss.value == config.data_loss.value
+    assert problem.jerk_loss.value == config.jerk_loss.value
+    assert (problem.data_delta, problem.jerk_delta) == (
+        config.data_robust_delta,
+        config.jerk_huber_delta,
+    )
+    assert problem.allow_backwards is config.allow_backwards
+    plain = build_problem(TAU, obs, device, config, rests=Rests(np.zeros(TAU.size - 1, bool)))
+    assert plain.obs_blind is None and plain.rest_pairs is None and plain.start_anchor is None
