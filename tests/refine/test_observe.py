@@ -132,9 +132,9 @@ def _tilt_term(ac) -> np.ndarray:
 @pytest.mark.parametrize("tilt_deg", [0.0, 5.0])
 def test_every_floor_return_is_used(tilt_deg):
     """Noise-free straight floor with floor neighbours passes every test: each half uses
-    exactly those returns, also with the scan plane turned 5 deg off the axle (the floor then slopes along
-    the beams by sin(psi) sin(theta), which the flatness test allows), and its residual stays
-    exact with the turn's X sin(psi) terms in A and B."""
+    exactly those returns, also with the scan plane turned 5 deg off the axle (the floor then
+    slopes along the beams by sin(psi) sin(theta), which the flatness test allows), and its
+    residual stays exact with the turn's X sin(psi) terms in A and B."""
     device = small_device(601, scan_plane_tilt_deg=tilt_deg)
     ac = analytic_capture(
         constant_speed(3.0), 0.5, device=device, corridor=Corridor(half_width_m=3.0)

@@ -239,7 +239,9 @@ def test_build_problem_states_the_observations_blind_rows_and_rests():
         np.r_[np.sqrt(obs.sigma_m**2 + flat**2 + excess**2), 0.02, 0.02],
         rtol=1e-15,
     )
+    assert problem.obs_blind.dtype == bool  # a mask: residuals index with it
     assert problem.obs_blind.tolist() == [False, False, True, True]
+    np.testing.assert_array_equal(problem.tau_s, TAU)
     assert problem.rest_pairs.tolist() == [2, 5] and problem.rest_sigma == 3e-4
     assert problem.start_anchor == ANCHOR and problem.r0_m == device.rolling_radius_m
     assert problem.sigma_jerk == config.jerk_scale_rad_s3
@@ -250,5 +252,6 @@ def test_build_problem_states_the_observations_blind_rows_and_rests():
         config.jerk_huber_delta,
     )
     assert problem.allow_backwards is config.allow_backwards
-    plain = build_problem(TAU, obs, device, config, rests=Rests(np.zeros(TAU.size - 1, bool)))
-    assert plain.obs_blind is None and plain.rest_pairs is None and plain.start_anchor is None
+    for rests in (None, Rests(np.zeros(TAU.size - 1, bool))):
+        plain = build_problem(TAU, obs, device, config, rests=rests)
+        assert plain.obs_blind is None and plain.rest_pairs is None and plain.start_anchor is None
