@@ -274,6 +274,34 @@ def test_a_step_along_the_beams_is_not_floor():
     assert obs.profile.tolist() == [5]
 
 
+def test_a_half_needs_min_floor_points():
+    """8 points (min_floor_points) make an observation, 7 do not; the noise floor of 2 mm
+    stands in for the scatter of identical heights in the standard error."""
+    for n, rows in ((8, 1), (7, 0)):
+        candidates, theta = _one_half(np.zeros(n), 0.8)
+        obs = observe_floor(candidates, theta, DEVICE, FIRST_PASS)
+        assert len(obs) == rows
+    obs = observe_floor(*_one_half(np.zeros(8), 0.8), DEVICE, FIRST_PASS)
+    np.testing.assert_allclose(obs.sigma_m, 0.002 / math.sqrt(8))
+    assert obs.n_points.dtype == np.int64
+
+
+def test_a_candidate_that_is_not_straight_is_not_floor():
+    """``straight`` (from the beams' own Z, theta-free) vetoes a candidate even where its
+    height under the guess is flat: a wall looks flat in height under a guess with the scan
+    plane parallel to the floor. Half the points marked not straight: only the others count."""
+    candidates, theta = _one_half(np.zeros(20), 0.8)
+    straight = np.arange(20) % 2 == 0
+    obs = observe_floor(replace(candidates, straight=straight), theta, DEVICE, FIRST_PASS)
+    assert obs.n_points.tolist() == [10]
+
+
+def test_an_empty_store_observes_nothing(rolling):
+    obs = observe_all(CandidateStore(), rolling.truth(), DEVICE, FIRST_PASS)
+    assert len(obs) == 0
+    assert all(getattr(obs, k).size == 0 for k in FloorObservations.__dataclass_fields__)
+
+
 @pytest.mark.parametrize("theta_rad", [0.8, 2.3])
 def test_points_beyond_three_sigmas_are_clipped(theta_rad):
     """Twelve floor points at 0 +- 1 mm and two at +7 mm and -7 mm: the robust sigma is the 2 mm
