@@ -19,6 +19,7 @@ from vilma_opt.errors import InputFileError
 from vilma_opt.estimate import (
     Phase,
     channel_distances,
+    estimate_from_channels,
     enforce_monotonic,
     estimate_theta,
     patch_unstable,
@@ -359,3 +360,287 @@ def test_channel_percentile_is_an_order_statistic():
         assert d_min[k] == vals[0]
         assert d_pct[k] == vals[int(np.floor(0.10 * (vals.size - 1)))]
     assert np.isinf(d_min[3]) and np.isinf(d_pct[3])
+
+
+# --- The paper's constants and each safeguard, on channel distances built by hand -------------
+#
+# estimate_from_channels takes the per-profile d_m of each channel, so these cases set every
+# value: Eq. 6 is inverted exactly (d_m = R0 / cos(tilt) - (R0 - R_i)), and each case adds the one
+# thing its safeguard is for. Exact outcomes, no tolerance beyond float rounding.
+
+RATE_HZ = 95.0
+FAR_M = 5.0  # the ceiling or a far wall: what a channel sees when the floor is out of its reach
+
+
+def _channels(theta_rad: np.ndarray, device: DeviceConfig, *, wall_m: float | None = None):
+    """(d_up, d_down) of a flat floor at each theta, Eq. 6 inverted with the device's R1, R2.
+
+    The up channel sees the floor at a tilt phi from zenith-down, the down channel at a tilt from
+    zenith-up; beyond 80 deg a channel sees only FAR_M. ``wall_m``: a side wall that the down
+    channel sees at that range whenever the floor is farther (the scan plane holds the axle, so
+    with the scanner flat the down channel's beams point sideways, at the walls).
+    """
+    r0 = device.rolling_radius_m
+    out = []
+    channels = ((device.ptf_floor_distance_m, math.pi), (device.upright_down_channel_distance_m, 0))
+    for r_i, centre in channels:
+        phi = np.abs(np.angle(np.exp(1j * (np.asarray(theta_rad) - centre))))
+        d = np.full(phi.shape, FAR_M)
+        near = phi < math.radians(80)
+        d[near] = np.minimum(r0 / np.cos(phi[near]) - (r0 - r_i), FAR_M)
+        out.append(d)
+    d_up, d_down = out
+    if wall_m is not None:
+        d_down = np.minimum(d_down, wall_m)
+    return d_up, d_down
+
+
+def _rolling(turns_per_s: float, duration_s: float, theta0_rad: float = 0.0):
+    t = np.arange(round(duration_s * RATE_HZ)) / RATE_HZ
+    return t, theta0_rad + 2 * math.pi * turns_per_s * t
+
+
+def test_paper_constants_are_the_defaults():
+    """Sec. 3.2's numbers are the defaults: the 22.5 deg up channel, 12.25 deg down channels, 1.0 m
+    no-floor distance, the pi/16 threshold and stable sets of over 10 points; R1 = 0.13 m and
+    R2 = 0.42 m as published (a device's own R2 is set in its config)."""
+    cfg, dev = EstimateConfig(), DeviceConfig()
+    assert cfg.max_theta_accel_rad == math.pi / 16
+    assert cfg.stable_set_over_points == 10
+    assert cfg.no_floor_distance_m == 1.0
+    assert cfg.initial_phase is InitialPhase.ZERO
+    assert (dev.up_channel_width_deg, dev.down_channel_width_deg) == (22.5, 12.25)
+    assert dev.field_of_view_deg == 300.0
+    assert (dev.ptf_floor_distance_m, dev.upright_down_channel_distance_m) == (0.13, 0.42)
+
+
+def test_channels_end_exactly_at_the_papers_boundaries():
+    """A near return counts in a channel only inside it: the up channel is |a| <= 22.5/2 deg, the
+    down channel |a| >= 150 - 12.25 deg (the 12.25 deg beside each side of the dead angle).
+
+    Profile k holds one short return (0.5 m, the rest at 5 m) at the k-th probe angle: exactly on
+    each boundary (inside: the channels are closed), and a microradian outside it.
+    """
+    dev = DeviceConfig()
+    up_edge = math.radians(dev.up_channel_width_deg) / 2
+    down_edge = math.radians(dev.field_of_view_deg / 2 - dev.down_channel_width_deg)
+    eps = 1e-6
+    probes = [  # (angle, in the up channel, in the down channel)
+        (0.0, True, False),
+        (up_edge, True, False),
+        (-up_edge, True, False),
+        (up_edge + eps, False, False),
+        (-up_edge - eps, False, False),
+        (math.radians(20.0), False, False),  # inside a 22.5 deg half-width: the mutated channel
+        (down_edge, False, True),
+        (-down_edge, False, True),
+        (down_edge - eps, False, False),
+        (-down_edge + eps, False, False),
+        (math.radians(140.0), False, True),  # outside a down channel starting 6.1 deg in
+        (math.radians(150.0), False, True),
+    ]
+    base = np.linspace(-math.radians(150), math.radians(150), 61)
+    base = base[(np.abs(base) > up_edge + 0.01) & (np.abs(base) < down_edge - 0.01)]
+    angles = np.concatenate([[p[0] for p in probes], base])
+    n, b = len(probes), angles.size
+    r = np.full((n, b), 5.0)
+    r[np.arange(n), np.arange(n)] = 0.5
+    cap = Capture(
+        profile_t_s=np.arange(n) / RATE_HZ,
+        angle_rad=np.broadcast_to(angles, (n, b)),
+        range_m=r,
+        intensity=np.zeros((n, b), np.float32),
+        valid=np.ones((n, b), bool),
+        point_dt_s=np.zeros((n, b), np.float32),
+    )
+    d_up, d_down = channel_distances(cap, dev)
+    want_up = np.where([p[1] for p in probes], 0.5, 5.0)
+    want_down = np.where([p[2] for p in probes], 0.5, 5.0)
+    np.testing.assert_array_equal(d_up, want_up)
+    np.testing.assert_array_equal(d_down, want_down)
+
+
+def test_no_floor_is_both_channels_beyond_one_metre():
+    """The paper's phase change: both channels' d_m above 1.0 m. A floor range of 0.999 m in either
+    channel is a floor observation, and so is exactly 1.0 m; 1.001 m in both is not."""
+    dev = DeviceConfig()
+    t, theta = _rolling(1.0, 2.0)
+    d_up, d_down = _channels(theta, dev)
+    gap = np.flatnonzero(np.minimum(d_up, d_down) > 1.0)
+    k_up, k_down, k_none, k_edge = gap[2], gap[5], gap[8], gap[11]
+    d_up[k_edge], d_down[k_edge] = 1.001, 1.0
+    d_up[k_up], d_down[k_up] = 0.999, 1.001
+    d_up[k_down], d_down[k_down] = 1.001, 0.999
+    d_up[k_none], d_down[k_none] = 1.001, 1.001
+    est = estimate_from_channels(d_up, d_down, t, dev)
+    assert not est.no_floor[k_up] and not est.no_floor[k_down] and est.no_floor[k_none]
+    assert not est.no_floor[k_edge]
+    np.testing.assert_array_equal(est.no_floor, np.minimum(d_up, d_down) > 1.0)
+
+
+def test_glitch_above_pi_over_16_is_patched():
+    """The paper's threshold, pi/16 rad per profile^2: a one-profile jump of 0.3 rad (|theta''|
+    about 0.3, under pi/4) is a discrepancy and is interpolated over; nothing else changes."""
+    dev = DeviceConfig()
+    t, theta = _rolling(0.5, 3.0)
+    d_up, d_down = _channels(theta, dev)
+    k = int(np.argmin(np.abs(theta - math.pi / 4)))  # upright, rising, well inside the run
+    tilt = theta[k] + 0.3
+    d_down[k] = dev.rolling_radius_m / math.cos(tilt) - (
+        dev.rolling_radius_m - dev.upright_down_channel_distance_m
+    )
+    est = estimate_from_channels(d_up, d_down, t, dev)
+    assert est.raw_theta_rad[k] == pytest.approx(theta[k] + 0.3)
+    assert est.patched[k] and est.patched[k - 1]
+    assert abs(est.accel_rad[k]) > math.pi / 16
+    # interpolated from the last stable profile (k - 2) to the first of the next stable set, the
+    # running maximum's plateau that starts at the glitch (k + 1): no longer the glitch itself
+    ends = [k - 2, k + 1]
+    line = np.interp(t[k - 1 : k + 1], t[ends], est.monotonic_theta_rad[ends])
+    np.testing.assert_allclose(est.theta.theta_rad[k - 1 : k + 1], line, atol=1e-12)
+    assert est.theta.theta_rad[k] < theta[k] + 0.2
+    clean = estimate_from_channels(*_channels(theta, dev), t, dev)
+    elsewhere = np.ones(t.size, bool)
+    elsewhere[k - 2 : k + 3] = False
+    np.testing.assert_array_equal(est.patched[elsewhere], clean.patched[elsewhere])
+    assert not clean.patched[k - 2 : k + 3].any()
+
+
+def test_zero_start_upside_down_uses_the_runs_vertical():
+    """theta(0) = 0 broken (the wheel starts upside down, before the PTF vertical): the first run
+    still changes branch at its d_m minimum, so Eq. 7 reads the truth on both sides of pi."""
+    dev = DeviceConfig()
+    t, theta = _rolling(0.5, 1.0, theta0_rad=2.6)
+    d_up, d_down = _channels(theta, dev)
+    est = estimate_from_channels(d_up, d_down, t, dev)
+    first = est.segments[0]
+    assert first.phase is Phase.UPSIDE_DOWN and not est.start_upright
+    assert first.start < first.split < first.stop
+    seen = np.arange(first.start, first.stop)
+    seen = seen[~est.no_floor[seen]]
+    assert theta[seen].min() < math.pi - 0.3 and theta[seen].max() > math.pi + 0.3
+    np.testing.assert_allclose(est.raw_theta_rad[seen], theta[seen], atol=1e-9)
+
+
+def test_zero_start_upright_puts_the_first_run_past_the_vertical():
+    """The paper's theta in [0, inf): with ZERO the whole first upright run is on the rising side,
+    even where its d_m falls first (here the wheel starts 0.3 rad short of upright)."""
+    dev = DeviceConfig()
+    t, theta = _rolling(0.5, 1.0, theta0_rad=-0.3)
+    d_up, d_down = _channels(theta, dev)
+    est = estimate_from_channels(d_up, d_down, t, dev)
+    first = est.segments[0]
+    assert first.phase is Phase.UPRIGHT and first.split == first.start == 0
+    seen = np.arange(first.start, first.stop)
+    seen = seen[~est.no_floor[seen]]
+    np.testing.assert_allclose(est.raw_theta_rad[seen], np.abs(theta[seen]), atol=1e-9)
+    detect = estimate_from_channels(
+        d_up, d_down, t, dev, EstimateConfig(initial_phase=InitialPhase.DETECT)
+    )
+    np.testing.assert_allclose(detect.raw_theta_rad[seen], theta[seen], atol=1e-9)
+
+
+def test_a_flicker_of_the_closer_channel_is_no_phase_change():
+    """Across a gap bridged by a side wall (0.75 m, within 1 m of the down channel) the phase
+    changes only where the closer channel changes; a change lasting 2 profiles (noise where both
+    channels read alike) is flicker, shorter than the 3 profiles a phase change needs, and keeps
+    the phase. One flicker per turn: the turn count stays exact."""
+    dev = DeviceConfig()
+    t, theta = _rolling(1.0, 2.5)
+    d_up, d_down = _channels(theta, dev, wall_m=0.75)
+    assert np.all(np.minimum(d_up, d_down) <= 1.0)  # the wall bridges every gap: one floor run
+    up = d_up < d_down
+    changes = np.flatnonzero(np.diff(up.astype(int))) + 1
+    for c in changes[::2]:  # before each change into upside down, two profiles flip early
+        d_up[c - 6 : c - 4] = d_down[c - 6 : c - 4] - 0.001
+    clean = estimate_from_channels(*_channels(theta, dev, wall_m=0.75), t, dev)
+    est = estimate_from_channels(d_up, d_down, t, dev)
+    phases = est.diagnostics()["run_phases"]
+    assert phases == clean.diagnostics()["run_phases"] == "UDUDUD", phases
+    np.testing.assert_allclose(np.diff([s.vertical_rad for s in est.segments]), math.pi)
+    assert est.theta.theta_rad[-1] == pytest.approx(theta[-1], abs=0.05)
+
+
+def test_a_short_first_piece_joins_the_next():
+    """A capture that starts on a 2-profile flicker of the closer channel: the flicker is not a run
+    of its own (it would add pi), it belongs to the run that follows."""
+    dev = DeviceConfig()
+    t, theta = _rolling(1.0, 1.5)
+    d_up, d_down = _channels(theta, dev, wall_m=0.75)
+    d_up[:2] = d_down[:2] - 0.001
+    est = estimate_from_channels(d_up, d_down, t, dev)
+    assert est.segments[0].start == 0 and est.segments[0].phase is Phase.UPRIGHT
+    assert est.diagnostics()["run_phases"] == "UDUD"
+    assert est.theta.theta_rad[-1] == pytest.approx(theta[-1], abs=0.05)
+
+
+def test_a_phase_change_of_three_profiles_counts():
+    """A capture that ends 3 profiles after the closer channel changed (the gap bridged by the
+    wall): 3 profiles are a phase change, not flicker, so Eq. 7 reads them upside down (exact);
+    2 profiles would be flicker and keep the upright run."""
+    dev = DeviceConfig()
+    t, theta = _rolling(1.0, 1.0)
+    d_up, d_down = _channels(theta, dev, wall_m=0.75)
+    change = int(np.flatnonzero(d_up < d_down)[0])
+    for n, phases in ((3, "UD"), (2, "U")):
+        cut = slice(0, change + n)
+        est = estimate_from_channels(d_up[cut], d_down[cut], t[cut], dev)
+        assert est.diagnostics()["run_phases"] == phases, n
+    last = estimate_from_channels(
+        d_up[: change + 3], d_down[: change + 3], t[: change + 3], dev
+    ).raw_theta_rad[-3:]
+    np.testing.assert_allclose(last, theta[change : change + 3], atol=1e-9)
+
+
+def test_ends_are_extrapolated_with_their_own_sets_slope():
+    """Before the first stable set (no anchor: DETECT) theta runs back with that set's slope over
+    its first 11 points (over_points + 1, a stable set's shortest length), after the last one
+    forward with the slope over its last 11 points. The series accelerates, so the two slopes
+    differ (1.5 and 3.4 rad/s) and each end must take its own."""
+    t = np.arange(70) / RATE_HZ
+    theta = 1.0 * t + 3.0 * t**2  # 6 rad/s^2: 6.6e-4 rad per profile^2, far under pi/16
+    accel = np.zeros(t.size)
+    accel[:8] = accel[60:] = 1.0  # unstable ends: [8, 60) is the only stable set
+    out, patched = patch_unstable(
+        t, theta, accel, threshold=math.pi / 16, over_points=10, start_anchor_rad=None
+    )
+    head = (theta[18] - theta[8]) / (t[18] - t[8])
+    tail = (theta[59] - theta[49]) / (t[59] - t[49])
+    assert tail - head > 1.5
+    np.testing.assert_allclose(out[:8], theta[8] + head * (t[:8] - t[8]), atol=1e-12)
+    np.testing.assert_allclose(out[60:], theta[59] + tail * (t[60:] - t[59]), atol=1e-12)
+    np.testing.assert_array_equal(out[8:60], theta[8:60])
+    np.testing.assert_array_equal(patched, (t < t[8]) | (t > t[59]))
+
+
+def test_zero_anchor_ramps_from_zero_and_slopes_are_never_negative():
+    """With the ZERO anchor the head is a ramp from theta(0) = 0 to the first stable set; a stable
+    set that decreases (possible only in input that skipped step one) extrapolates flat."""
+    t = np.arange(40) / RATE_HZ
+    theta = np.concatenate([np.full(5, 9.0), 1.0 - 0.5 * t[5:]])
+    accel = np.zeros(t.size)
+    accel[:5] = accel[30:] = 1.0
+    out, _ = patch_unstable(t, theta, accel, threshold=0.1, over_points=10, start_anchor_rad=0.0)
+    np.testing.assert_allclose(out[:6], np.interp(t[:6], t[[0, 5]], [0.0, theta[5]]), atol=1e-12)
+    np.testing.assert_array_equal(out[30:], theta[29])
+
+
+def test_a_rest_at_the_vertical_is_before_it_until_the_wheel_moves_on():
+    """A wheel that stops upside down exactly at the PTF vertical reads the same d_m (its minimum)
+    for the whole rest: the ties' last profile is where it leaves, so the rest stays on the
+    falling side and the rising side starts with the rest's last profile (the paper's minimum
+    closest to the rising neighbour)."""
+    dev = DeviceConfig()
+    t = np.arange(160) / RATE_HZ
+    rest = (t >= 0.9) & (t < 1.1)
+    speed = np.where(rest, 0.0, math.pi)  # half a turn per second, a 0.2 s stop at theta = pi
+    theta = np.concatenate([[0.0], np.cumsum(speed[:-1] * np.diff(t))])
+    theta = theta - theta[rest][0] + math.pi
+    d_up, d_down = _channels(theta, dev)
+    est = estimate_from_channels(
+        d_up, d_down, t, dev, EstimateConfig(initial_phase=InitialPhase.DETECT)
+    )
+    seg = [s for s in est.segments if s.phase is Phase.UPSIDE_DOWN][0]
+    ties = np.flatnonzero(d_up == d_up[seg.start : seg.stop].min())
+    assert ties.size > 10 and np.all(rest[ties[:-1]])
+    assert seg.split == ties[-1]
