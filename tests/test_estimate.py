@@ -644,3 +644,60 @@ def test_a_rest_at_the_vertical_is_before_it_until_the_wheel_moves_on():
     ties = np.flatnonzero(d_up == d_up[seg.start : seg.stop].min())
     assert ties.size > 10 and np.all(rest[ties[:-1]])
     assert seg.split == ties[-1]
+
+
+def test_streamed_estimate_equals_the_in_memory_one():
+    """estimate_source reads chunk by chunk (here 37 profiles, through the device's mount offset
+    and range limits, with a non-default config) and keeps only per-profile values: the result is
+    identical to estimate_theta's, and progress reaches every profile."""
+    from vilma_opt.config import ChannelStatistic
+    from vilma_opt.estimate import estimate_source
+
+    dev = small_device(beams=301, zenith_offset_deg=3.0, min_range_m=0.135)
+    ac = analytic_capture(constant_speed(1.0), 1.5, device=dev, noise_m=0.001)
+    cfg = EstimateConfig(
+        channel_statistic=ChannelStatistic.PERCENTILE, initial_phase=InitialPhase.DETECT
+    )
+    whole = estimate_theta(ac.capture, dev, cfg)
+    calls: list[tuple[int, int]] = []
+    streamed = estimate_source(
+        ac.capture, dev, cfg, chunk_profiles=37, progress=lambda *a: calls.append(a)
+    )
+    for name in ("d_up_m", "d_down_m", "raw_theta_rad", "patched"):
+        np.testing.assert_array_equal(getattr(streamed, name), getattr(whole, name), name)
+    np.testing.assert_array_equal(streamed.theta.t_s, whole.theta.t_s)
+    np.testing.assert_array_equal(streamed.theta.theta_rad, whole.theta.theta_rad)
+    assert streamed.initial_phase is InitialPhase.DETECT
+    n = ac.capture.n_profiles
+    assert calls[-1] == (n, n) and [c[0] for c in calls] == sorted({c[0] for c in calls})
+    # the mount offset and range limits matter here: without them the channels differ
+    raw, _ = channel_distances(ac.capture, dev, percentile=cfg.channel_percentile)
+    assert not np.array_equal(raw, whole.d_up_m)
+
+
+@pytest.mark.parametrize("read", ["estimate_theta", "estimate_source"])
+def test_input_errors_name_the_file_and_the_problem(read):
+    """Fewer than 3 profiles, a floor never seen, theta never stable: each error names the capture
+    and what is missing; exactly 3 profiles pass the length check (and fail on stability)."""
+    from vilma_opt import estimate
+
+    def capture(n, r_m):
+        b = 101
+        return Capture(
+            profile_t_s=np.arange(n) / RATE_HZ,
+            angle_rad=np.broadcast_to(np.linspace(-2.6, 2.6, b), (n, b)),
+            range_m=np.full((n, b), r_m),
+            intensity=np.zeros((n, b), np.float32),
+            valid=np.ones((n, b), bool),
+            point_dt_s=np.zeros((n, b), np.float32),
+            source="lifted.npz",
+        )
+
+    run = getattr(estimate, read)
+    dev = DeviceConfig()
+    with pytest.raises(InputFileError, match=r"^lifted\.npz: 2 profiles; theta needs at least 3$"):
+        run(capture(2, 0.5), dev)
+    with pytest.raises(InputFileError, match=r"^lifted\.npz: theta is never stable: no run of over 10"):
+        run(capture(3, 0.5), dev)
+    with pytest.raises(InputFileError, match=r"^lifted\.npz: the floor is never seen: .* 1\.0 m "):
+        run(capture(30, 5.0), dev)
