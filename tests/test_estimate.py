@@ -3,7 +3,9 @@
 The analytic captures (vilma_opt/testing/analytic.py) trace every beam exactly, so each error
 below is the method's own: Eq. 6 is exact on the up channel's zenith beam, the down channel's Eq. 6 is an
 approximation whose size we compute, and range noise enters through arccos's steepness at the
-vertical. Bounds were measured (seeds 0-2) and are stated with their margin where asserted.
+vertical. Accuracy bounds are derived from the noise model and the geometry
+(:func:`_raw_error_bound`, :func:`_treated_error_bounds`); the measured errors, and the guard
+against their growing, are in benchmarks/estimate_baseline.py.
 """
 
 from __future__ import annotations
@@ -69,6 +71,86 @@ def _down_channel_bias_rad(device: DeviceConfig) -> float:
     ) / device.upright_down_channel_distance_m
     psi = np.linspace(0, math.radians(75), 2000)
     return float(np.max(np.arccos(1 / (1 + (1 / np.cos(psi) - 1) / c)) - psi))
+
+
+def _eq6_bias_rad(device: DeviceConfig, geometric_r2_m: float) -> float:
+    """The down channel's Eq. 6 bias with the device's R2 when the geometry's upright minimum is
+    ``geometric_r2_m`` (the largest |Eq. 6 - psi| over tilts up to 80 deg; see above)."""
+    r0, r1 = device.rolling_radius_m, device.ptf_floor_distance_m
+    c = (2 * r0 - r1) / geometric_r2_m
+    psi = np.linspace(0, math.radians(80), 4000)
+    d_m = (r0 / np.cos(psi) + r0 - r1) / c
+    tilt = tilt_from_distance(d_m, r0, device.upright_down_channel_distance_m)
+    return float(np.max(np.abs(tilt - psi)))
+
+
+def _raw_error_bound(ac, est, noise_m: float, geometric_r2_m: float) -> np.ndarray:
+    """(P,) bound on |Eq. 7 - truth| per profile, from the geometry and the noise model alone.
+
+    * range noise: every return within 6 sigma of its true range (Gaussian: 2e-9 per return,
+      ~1e-4 over a capture's channel beams), so d_m, a minimum over the channel, is within
+      e = 6 sigma (+ 10 um for the beam spacing) of the true nearest range, and Eq. 6's error is
+      at most ``|arccos(R0 / (d +- e + R0 - R_i)) - arccos(R0 / (d + R0 - R_i))|`` at the
+      measured d_m (arccos is monotonic);
+    * the down channel's Eq. 6 bias (:func:`_eq6_bias_rad`, 0 in the up channel: the zenith beam
+      is exact);
+    * timing: theta is the zenith beam's instant, the channel's nearest return is up to half the
+      sweep away (150/360 of a profile period for the down channel's outer beam, 11.25/360 for
+      the up channel), so omega times that offset;
+    * the branch: where the true d_m is within 2 e of its minimum the measured minimum (the split)
+      can fall on either side, and a profile on the wrong side reads ``v -+ tilt`` instead of
+      ``v +- tilt``: 2 tilt more.
+    """
+    dev = ac.device
+    r0 = dev.rolling_radius_m
+    truth = ac.truth_at(est.theta.t_s)
+    omega = np.abs(np.gradient(truth, est.theta.t_s))
+    omega = np.maximum.reduce([np.roll(omega, k) for k in (-1, 0, 1)])
+    upright = est.phase == Phase.UPRIGHT
+    sweep_s = np.where(upright, dev.field_of_view_deg / 2, dev.up_channel_width_deg / 2) / (
+        360 * dev.profile_rate_hz
+    )
+    e = 6 * noise_m + 1e-5
+    d = np.where(upright, est.d_down_m, est.d_up_m)
+    r_i = np.where(upright, dev.upright_down_channel_distance_m, dev.ptf_floor_distance_m)
+    tilt = tilt_from_distance(d, r0, r_i)
+    noise = np.maximum(
+        np.abs(tilt_from_distance(d + e, r0, r_i) - tilt),
+        np.abs(tilt_from_distance(d - e, r0, r_i) - tilt),
+    )
+    bound = np.where(upright, _eq6_bias_rad(dev, geometric_r2_m), 0.0) + noise + omega * sweep_s
+    true_tilt = np.abs(np.angle(np.exp(1j * (truth - np.where(upright, 0.0, math.pi)))))
+    branch_zone = math.acos(r0 / (r0 + 2 * e)) + bound
+    return bound + np.where(true_tilt <= branch_zone, 2 * true_tilt, 0.0)
+
+
+def _treated_error_bounds(est, truth: np.ndarray, raw_bound: np.ndarray):
+    """(lower, upper) bounds on final - truth per profile, propagated from ``raw_bound`` through
+    the noise treatment's structure: the running maximum (``mono_i = max_{k<=i} raw_k``, so
+    ``-b_i <= mono_i - truth_i <= max_{k<=i}(truth_k + b_k) - truth_i``), linear patches between
+    unpatched profiles (their ends' bounds interpolated, plus the truth's distance from its
+    chord) and the ZERO anchor theta(0) = 0. NaN where the tail is extrapolated."""
+    from vilma_opt.numerics import true_runs
+
+    n, t = truth.size, est.theta.t_s
+    seen = ~est.no_floor
+    upper_mono = np.maximum.accumulate(np.where(seen, truth + raw_bound, -np.inf)) - truth
+    lower, upper = np.full(n, np.nan), np.full(n, np.nan)
+    kept = ~est.patched & seen
+    lower[kept], upper[kept] = -raw_bound[kept], upper_mono[kept]
+    for a, z in true_runs(est.patched):
+        if z == n:
+            continue  # the tail: extrapolated with a slope, no bound from the noise alone
+        left = a - 1 if a > 0 else 0
+        lo_l, up_l = (lower[left], upper[left]) if a > 0 else (-truth[0], -truth[0])
+        inner = np.arange(max(a, 1), z)
+        w = (t[inner] - t[left]) / (t[z] - t[left])
+        chord = (1 - w) * truth[left] + w * truth[z] - truth[inner]
+        lower[inner] = (1 - w) * lo_l + w * lower[z] + chord
+        upper[inner] = (1 - w) * up_l + w * upper[z] + chord
+        if a == 0:
+            lower[0] = upper[0] = -truth[0]
+    return lower, upper
 
 
 def test_eq6_exact_on_the_zenith_beam():
@@ -151,48 +233,74 @@ def test_no_floor_profiles_are_where_the_scanner_lies_flat():
 )
 @pytest.mark.parametrize("seed", [0, 1])
 def test_baseline_error_with_pushes_stop_and_noise(corridor, name, seed):
-    """Pushes, an off-centre mass, a stop, 1 mm noise, 2001 beams: the baseline's measured error.
-
-    Measured (seeds 0-2, both scenes alike: theta is floor-relative, the slope only tilts the
-    world): RMS 0.029-0.031 rad, p95 0.053-0.059 rad, max 0.125-0.134 rad. Asserted with 30 %
-    margin. The floor of the error: the down-channel bias (0.041 rad) and, near each vertical,
-    arccos's slope turning ~0.3 mm of range into ~0.05 rad.
-    """
+    """Pushes, an off-centre mass, a stop, 1 mm noise, 2001 beams: every profile's Eq. 7 reading
+    is within the bound derived from the noise model and the geometry (:func:`_raw_error_bound`),
+    and the treated series within that bound carried through the running maximum and the patches
+    (:func:`_treated_error_bounds`). Measured on these captures: the raw error reaches 60 % of
+    its bound; RMS and maxima are tracked in benchmarks/estimate_baseline.py. No half turn is
+    lost or gained (that is an error of pi; every bound here stays under pi/2)."""
     dev = small_device(beams=2001)
     ac = analytic_capture(
         pushed_motion(), 7.5, device=dev, corridor=corridor, noise_m=0.001, seed=seed
     )
     est = estimate_theta(ac.capture, dev)
-    rms, p95, worst = _stats(_errors(ac, est))
-    assert rms < 0.040, name
-    assert p95 < 0.077, name
-    assert worst < 0.175, name
+    truth = ac.truth_at(est.theta.t_s)
+    bound = _raw_error_bound(ac, est, 0.001, dev.upright_down_channel_distance_m)
+    seen = ~est.no_floor
+    raw_err = np.abs(est.raw_theta_rad - truth)
+    assert np.all(raw_err[seen] <= bound[seen]), name
+    lower, upper = _treated_error_bounds(est, truth, bound)
+    err = _errors(ac, est)
+    known = np.isfinite(lower)
+    assert known.mean() > 0.95, name
+    assert np.all(err[known] >= lower[known] - 1e-12), name
+    assert np.all(err[known] <= upper[known] + 1e-12), name
+    assert np.abs(err).max() < math.pi / 2, name
     assert np.all(np.diff(est.theta.theta_rad) >= 0)
 
 
 def test_papers_rounded_r2_costs_accuracy():
-    """R2 = 0.42 m against this geometry's 0.4277 m: Eq. 6 then never reads upright below ~14 deg."""
+    """R2 = 0.42 m against this geometry's 0.4277 m: Eq. 6 then never reads upright below
+    arccos(R0 / (R0 + 0.0077 m)) = 14 deg, and the down channel's bias grows from 0.041 to
+    0.25 rad (computed, :func:`_eq6_bias_rad`). Every profile stays within the bound derived with
+    that bias, and the cost is really there: the worst upright error exceeds half of it."""
     dev_paper = DeviceConfig(beams_per_profile=1201)
+    geometric_r2 = small_device(beams=1201).upright_down_channel_distance_m
+    r0 = dev_paper.rolling_radius_m
+    floor_tilt = math.acos(r0 / (r0 + geometric_r2 - dev_paper.upright_down_channel_distance_m))
+    assert math.radians(13) < floor_tilt < math.radians(15)
+    bias = _eq6_bias_rad(dev_paper, geometric_r2)
+    assert 0.2 < bias < 0.3
     ac = analytic_capture(constant_speed(1.0), 3.0, device=dev_paper)
     est = estimate_theta(ac.capture, dev_paper)
     seen = (est.phase == Phase.UPRIGHT) & ~est.no_floor
-    assert est.tilt_rad[seen].min() > math.radians(13)
-    rms, _, worst = _stats(_errors(ac, est))
-    assert 0.03 < rms < 0.07 and worst > 0.15  # measured 0.045 and 0.225 rad
+    assert est.tilt_rad[seen].min() >= floor_tilt - 1e-4  # small_device rounds R2 to 1 um
+    truth = ac.truth_at(est.theta.t_s)
+    bound = _raw_error_bound(ac, est, 0.0, geometric_r2)
+    raw_err = np.abs(est.raw_theta_rad - truth)
+    assert np.all(raw_err[~est.no_floor] <= bound[~est.no_floor])
+    assert raw_err[seen].max() > 0.5 * bias
 
 
 @pytest.mark.parametrize("theta0", [1.0, 2.5, 4.0, 5.5, -0.4])
 def test_detected_start_works_in_any_orientation(theta0):
-    """DETECT starts in [-pi, pi) from the first run; measured RMS 0.024-0.027 rad for every start."""
+    """DETECT starts in [-pi, pi) from the first run, and from any start every profile's Eq. 7
+    reading is within the derived bound (:func:`_raw_error_bound`) of the truth, up to whole
+    turns (DETECT does not know how many turns came before the capture)."""
     dev = small_device(beams=1201)
     motion = Motion(knots=((0.0, 5.0), (4.0, 4.0)), mass_wobble=0.2, theta0_rad=theta0)
     ac = analytic_capture(motion, 4.0, device=dev, noise_m=0.001)
     est = estimate_theta(ac.capture, dev, EstimateConfig(initial_phase=InitialPhase.DETECT))
     assert -math.pi <= est.theta.theta_rad[0] < math.pi
+    truth = ac.truth_at(est.theta.t_s)
+    seen = ~est.no_floor
+    raw_err = est.raw_theta_rad - truth
+    raw_err -= 2 * math.pi * np.round(np.median(raw_err[seen]) / (2 * math.pi))
+    bound = _raw_error_bound(ac, est, 0.001, dev.upright_down_channel_distance_m)
+    assert np.all(np.abs(raw_err[seen]) <= bound[seen])
     err = _errors(ac, est)
-    turns = np.round(np.median(err) / (2 * math.pi))
-    rms, p95, _ = _stats(err - 2 * math.pi * turns)
-    assert rms < 0.035 and p95 < 0.08
+    err -= 2 * math.pi * np.round(np.median(err) / (2 * math.pi))
+    assert np.abs(err).max() < math.pi / 2  # no half turn lost or gained
 
 
 def test_zero_start_is_the_papers_assumption():
@@ -275,61 +383,64 @@ def test_floor_never_seen_is_an_input_error():
         estimate_theta(cap, DeviceConfig())
 
 
-def test_simulated_hallway_short():
-    """The simulator's hallway (2 mm noise, dropouts, mixed pixels; no short or rim returns),
-    5 s at 601 beams.
+def _simulated_errors(scene: str, seconds: float, beams: int) -> dict[str, np.ndarray]:
+    """theta error against the simulator's floor-relative truth, R2 matched and the paper's."""
+    sim, device = simulate_scene(scene, seconds, beams)
+    out = {}
+    for label, dev in (("matched", with_geometric_r2(device)), ("paper", device)):
+        est = estimate_theta(sim.capture, dev)
+        out[label] = est.theta.theta_rad - sim.theta_floor_truth.interpolate(est.theta.t_s)
+    return out
 
-    Measured: RMS 0.046 rad, p95 0.101, max 0.183 with R2 matched to the geometry (0.111, 0.27,
-    0.28 with the paper's R2 = 0.42 m); asserted with about 40 % margin.
-    """
-    sim, device = simulate_scene("hallway", 5.0, 601)
-    est = estimate_theta(sim.capture, with_geometric_r2(device))
-    err = est.theta.theta_rad - sim.theta_floor_truth.interpolate(est.theta.t_s)
-    rms, p95, worst = _stats(err)
-    assert rms < 0.065 and p95 < 0.14 and worst < 0.26
+
+def _assert_simulated_baseline(errors: dict[str, np.ndarray], label: str) -> None:
+    """The simulator's returns (2 mm noise, dropouts, mixed pixels) are outside the analytic noise
+    model, so no per-profile bound is derived here; what has a reason: no half turn is lost or
+    gained (that would be an error of pi: every profile stays under pi/2), and R2 matched to the
+    geometry beats the paper's rounded R2, whose down-channel bias is 0.25 rad instead of 0.041
+    (:func:`_eq6_bias_rad`). The measured RMS, p95 and max (and the guard against them growing)
+    are in benchmarks/estimate_baseline.py."""
+    for name, err in errors.items():
+        assert np.abs(err).max() < math.pi / 2, (label, name)
+    rms = {name: _stats(err)[0] for name, err in errors.items()}
+    assert rms["matched"] < rms["paper"], (label, rms)
+
+
+def test_simulated_hallway_short():
+    """The simulator's hallway, 5 s at 601 beams (see :func:`_assert_simulated_baseline`)."""
+    _assert_simulated_baseline(_simulated_errors("hallway", 5.0, 601), "hallway")
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize(
-    ("scene", "bounds_matched", "bounds_paper"),
-    [
-        # measured (12 s, 2001 beams, seed 0): matched R2 0.040/0.095/0.19, paper R2 0.079/0.22/0.24
-        ("hallway", (0.055, 0.13, 0.27), (0.11, 0.30, 0.34)),
-        # measured: matched 0.043/0.097/0.21, paper 0.082/0.25/0.30 (vs the floor-relative truth)
-        ("carpark", (0.06, 0.135, 0.29), (0.115, 0.33, 0.40)),
-    ],
-)
-def test_simulated_scenes_baseline_error(scene, bounds_matched, bounds_paper):
-    """RMS, p95 and max theta error against the simulator's floor-relative truth, 30-40 % margin."""
-    sim, device = simulate_scene(scene, 12.0, 2001)
-    for dev, bounds in ((with_geometric_r2(device), bounds_matched), (device, bounds_paper)):
-        est = estimate_theta(sim.capture, dev)
-        err = est.theta.theta_rad - sim.theta_floor_truth.interpolate(est.theta.t_s)
-        rms, p95, worst = _stats(err)
-        assert rms < bounds[0] and p95 < bounds[1] and worst < bounds[2], (scene, rms, p95, worst)
+@pytest.mark.parametrize("scene", ["hallway", "carpark"])
+def test_simulated_scenes_baseline_error(scene):
+    """12 s at 2001 beams in both scenes (see :func:`_assert_simulated_baseline`)."""
+    _assert_simulated_baseline(_simulated_errors(scene, 12.0, 2001), scene)
 
 
 def test_short_returns_break_the_channel_minima_and_percentiles_hold():
     """0.2 % of returns short (30-100 % of their range, the independent simulator's rate;
-    nothing else added): the paper's minimum takes one for the floor whenever a channel holds
-    one, and its estimate fails for whole stretches (issue 14: 439 mrad RMS); the 5th percentile
-    of each channel (the default of channel_statistic = percentile) outvotes them and stays
-    within the clean run's bounds (0.065 rad RMS above). Measured, 8 s hallway at 1201 beams:
-    minimum 0.34 rad RMS, 5th percentile 0.055 rad (the 2nd percentile, the 2nd-smallest of the
-    up channel's 90 beams, still 0.175 rad; clean data: 0.039 and 0.055)."""
+    nothing else added) against the same capture without them: the paper's minimum takes one
+    for the floor whenever a channel holds one (with 1201 beams, most profiles' channels hold
+    none, but each one that does reads a tilt of up to 90 deg: issue 14, 439 mrad RMS), so its
+    error grows several-fold; the 5th percentile of each channel (the default of
+    channel_statistic = percentile) outvotes them, about 2 short returns in a channel's 180
+    beams move it by about 2 order statistics (a fraction of a millimetre on a floor), and its
+    error stays within 10 % of its clean value. Measured: benchmarks/estimate_baseline.py."""
     from vilma_opt.config import ChannelStatistic, EstimateConfig
 
-    sim, device = simulate_scene(
-        "hallway", 8.0, 1201, sets=("simulate.sensor.short_return_probability=0.002",)
-    )
-    device = with_geometric_r2(device)
+    short = ("simulate.sensor.short_return_probability=0.002",)
     errors = {}
-    for stat in ChannelStatistic:
-        est = estimate_theta(sim.capture, device, EstimateConfig(channel_statistic=stat))
-        err = est.theta.theta_rad - sim.theta_floor_truth.interpolate(est.theta.t_s)
-        errors[stat] = _stats(err)[0]
-    assert errors[ChannelStatistic.MINIMUM] > 0.3, errors
-    assert errors[ChannelStatistic.PERCENTILE] < 0.065, errors
+    for label, sets in (("clean", ()), ("short", short)):
+        sim, device = simulate_scene("hallway", 6.0, 1201, sets=sets)
+        device = with_geometric_r2(device)
+        for stat in ChannelStatistic:
+            est = estimate_theta(sim.capture, device, EstimateConfig(channel_statistic=stat))
+            err = est.theta.theta_rad - sim.theta_floor_truth.interpolate(est.theta.t_s)
+            errors[label, stat] = _stats(err)[0]
+    minimum, pct = ChannelStatistic.MINIMUM, ChannelStatistic.PERCENTILE
+    assert errors["short", minimum] > 3 * errors["clean", minimum], errors
+    assert errors["short", pct] < 1.1 * errors["clean", pct], errors
 
 
 def test_channel_percentile_is_an_order_statistic():
@@ -697,7 +808,29 @@ def test_input_errors_name_the_file_and_the_problem(read):
     dev = DeviceConfig()
     with pytest.raises(InputFileError, match=r"^lifted\.npz: 2 profiles; theta needs at least 3$"):
         run(capture(2, 0.5), dev)
-    with pytest.raises(InputFileError, match=r"^lifted\.npz: theta is never stable: no run of over 10"):
+    never_stable = r"^lifted\.npz: theta is never stable: no run of over 10 profiles"
+    with pytest.raises(InputFileError, match=never_stable):
         run(capture(3, 0.5), dev)
     with pytest.raises(InputFileError, match=r"^lifted\.npz: the floor is never seen: .* 1\.0 m "):
         run(capture(30, 5.0), dev)
+
+
+@pytest.mark.parametrize("wall_m", [None, 0.75])
+def test_a_capture_starting_on_a_flicker_or_a_short_phase(wall_m):
+    """A capture whose first n profiles read the up channel closer: n = 2 is flicker and joins
+    the run that follows (no run of its own, which would add pi), n = 3 is a phase of its own.
+    Without the wall the first floor run holds only those two pieces; with it, the whole
+    capture is one floor run."""
+    dev = DeviceConfig()
+    t, theta = _rolling(1.0, 1.5)
+    for n, first in ((2, Phase.UPRIGHT), (3, Phase.UPSIDE_DOWN)):
+        d_up, d_down = _channels(theta, dev, wall_m=wall_m)
+        d_up[:n] = d_down[:n] - 0.001
+        est = estimate_from_channels(d_up, d_down, t, dev)
+        seg = est.segments
+        assert seg[0].start == 0 and seg[0].phase is first, n
+        assert seg[1].phase is not first
+        if n == 3:
+            assert seg[0].stop == seg[1].start == 3
+        phases = est.diagnostics()["run_phases"]
+        assert phases == ("UDUD" if n == 2 else "DUDUD"), (n, phases)
