@@ -834,3 +834,26 @@ def test_a_capture_starting_on_a_flicker_or_a_short_phase(wall_m):
             assert seg[0].stop == seg[1].start == 3
         phases = est.diagnostics()["run_phases"]
         assert phases == ("UDUD" if n == 2 else "DUDUD"), (n, phases)
+
+
+def test_vertical_split_rules():
+    """The first profile past the vertical of a run's d_m series (the module docstring's step 3):
+    just after the minimum when the next profile is nearer the minimum than the previous one;
+    the run's end when d_m is still falling (minimum at or next to the end, nothing after it
+    out of the noise: a rest short of the vertical); a 1.0 m reading is a floor reading like any
+    other. The noise level is 1.4826 median|second difference| / sqrt(6), and out of the noise
+    is more than 6 of it above the minimum."""
+    from vilma_opt.estimate import _noise_sigma, _vertical_split
+
+    assert _vertical_split(np.array([0.6, 0.5, 0.4, 0.45]), 0, 4, 1.0) == 3  # passed at 2
+    assert _vertical_split(np.array([0.6, 0.5, 0.4, 0.35]), 0, 4, 1.0) == 4  # still falling
+    assert _vertical_split(np.array([0.6, 0.5, 1.0]), 0, 3, 1.0) == 1  # rising again at 1.0 m
+    a = 1e-4
+    k = np.arange(40)
+    d = np.concatenate([np.linspace(0.5, 0.3, 20), np.full(20, 0.3)]) + a * (-1.0) ** k
+    sigma = _noise_sigma(d)
+    assert sigma == pytest.approx(1.4826 * 4 * a / math.sqrt(6))
+    for rise, split in ((6.5, 39), (5.5, 41)):  # 6.5 sigma out of the noise: passed at 39
+        series = np.append(d, d.min() + rise * sigma)
+        assert _noise_sigma(series) == pytest.approx(sigma)
+        assert _vertical_split(series, 0, series.size, 1.0) == split, rise
