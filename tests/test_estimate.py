@@ -848,6 +848,9 @@ def test_vertical_split_rules():
     assert _vertical_split(np.array([0.6, 0.5, 0.4, 0.45]), 0, 4, 1.0) == 3  # passed at 2
     assert _vertical_split(np.array([0.6, 0.5, 0.4, 0.35]), 0, 4, 1.0) == 4  # still falling
     assert _vertical_split(np.array([0.6, 0.5, 1.0]), 0, 3, 1.0) == 1  # rising again at 1.0 m
+    assert _vertical_split(np.array([0.5, 0.4, 0.45]), 0, 3, 1.0) == 2  # the nearer neighbour
+    assert _vertical_split(np.array([0.5, 0.4, 0.5]), 0, 3, 1.0) == 2  # even: not seen past
+    assert _vertical_split(np.array([0.4, 0.4, 0.5]), 0, 3, 1.0) == 0  # at rest at it, then up
     a = 1e-4
     k = np.arange(40)
     d = np.concatenate([np.linspace(0.5, 0.3, 20), np.full(20, 0.3)]) + a * (-1.0) ** k
@@ -857,3 +860,7 @@ def test_vertical_split_rules():
         series = np.append(d, d.min() + rise * sigma)
         assert _noise_sigma(series) == pytest.approx(sigma)
         assert _vertical_split(series, 0, series.size, 1.0) == split, rise
+    # a run that starts at rest at its minimum (noise only before the minimum), then rises fast:
+    # all of it is past the vertical
+    rest_then_up = np.concatenate([np.full(20, 0.3), np.linspace(0.31, 0.5, 20)]) + a * (-1.0) ** k
+    assert _vertical_split(rest_then_up, 0, rest_then_up.size, 1.0) == 0
