@@ -215,17 +215,34 @@ def test_runs_alternate_and_cumulate_turns():
 
 
 def test_no_floor_profiles_are_where_the_scanner_lies_flat():
-    """Both channels beyond 1.0 m happens only around theta = pi/2 and 3 pi/2 (+- about 20 deg)."""
+    """Both channels beyond 1.0 m exactly where the geometry says: the up channel's zenith beam
+    reaches the floor at R0 / cos(phi) - (R0 - R1), over 1 m beyond phi = 77.1 deg from the nadir;
+    the down channel's nearest (outermost) beam at (R0 + (R0 - R1) cos theta) / (c cos theta),
+    c = |cos| of its angle, over 1 m beyond theta = 70.4 deg (the walls are farther). So no floor
+    for theta in (70.4, 102.9) deg and its mirror (257.1, 289.6) deg: 18 % of a steady roll, give
+    or take the channels' timing (omega times half a sweep) at each end."""
     dev = small_device(beams=601)
     ac = analytic_capture(constant_speed(1.0), 3.0, device=dev)
     est = estimate_theta(ac.capture, dev)
-    truth = ac.truth_at(est.theta.t_s)
-    assert est.no_floor.mean() == pytest.approx(0.18, abs=0.04)
-    from_flat = np.abs(np.angle(np.exp(1j * 2 * (truth[est.no_floor] - math.pi / 2)))) / 2
-    assert from_flat.max() < math.radians(21)
+    truth = np.mod(ac.truth_at(est.theta.t_s), 2 * math.pi)
+    r0, off, limit = dev.rolling_radius_m, dev.sensor_offset_m, 1.0
+    edge = math.radians(dev.field_of_view_deg / 2 * (1 - 1 / dev.beams_per_profile))
+    c = abs(math.cos(edge))
+    up_from_nadir = math.acos(r0 / (limit + off))
+    down_from_up = math.acos(r0 / (c * limit - off))
+    gap = (down_from_up, math.pi - up_from_nadir)
+    assert math.degrees(gap[0]) == pytest.approx(70.4, abs=0.1)
+    assert math.degrees(gap[1]) == pytest.approx(102.9, abs=0.1)
+    slack = 2 * math.pi * (dev.field_of_view_deg / 2 / 360) / dev.profile_rate_hz + 1e-6
+    mirror = np.minimum(truth, 2 * math.pi - truth)  # (257.1, 289.6) deg onto (70.4, 102.9)
+    inside = (mirror > gap[0] + slack) & (mirror < gap[1] - slack)
+    near = (mirror > gap[0] - slack) & (mirror < gap[1] + slack)
+    assert np.all(est.no_floor[inside]) and not np.any(est.no_floor[~near])
+    assert len(est.diagnostics()["no_floor_intervals_s"]) == 6  # two per turn, three turns
+    # each gap's ends fall between profiles, and the slack is under a profile: +- 2 per gap
+    share = (gap[1] - gap[0]) / math.pi
+    assert est.no_floor.mean() == pytest.approx(share, abs=6 * 2 / est.n_profiles)
     assert np.all(est.patched[est.no_floor])
-    intervals = est.diagnostics()["no_floor_intervals_s"]
-    assert len(intervals) == pytest.approx(2 * 3, abs=1)
 
 
 @pytest.mark.parametrize(
