@@ -881,3 +881,40 @@ def test_vertical_split_rules():
     # all of it is past the vertical
     rest_then_up = np.concatenate([np.full(20, 0.3), np.linspace(0.31, 0.5, 20)]) + a * (-1.0) ** k
     assert _vertical_split(rest_then_up, 0, rest_then_up.size, 1.0) == 0
+
+
+def test_patch_rules_at_their_edges():
+    """Step two's edges, each on a series built by hand: a set is stable only *under* the
+    threshold (an acceleration equal to it is a discrepancy); a one-profile discrepancy between
+    two stable sets is interpolated too; at rest two stable sets tie on their mean and the
+    nearer one is taken, so a rest is not patched away; the error without any stable set names
+    the capture (``<memory>`` by default)."""
+    t = np.arange(60) / RATE_HZ
+    theta = np.full(60, 1.0)
+    theta[[20, 40]] = 1.5
+    accel = np.zeros(60)
+    accel[20] = 0.2  # exactly the threshold
+    accel[40] = 0.3
+    out, patched = patch_unstable(
+        t, theta, accel, threshold=0.2, over_points=10, start_anchor_rad=None
+    )
+    np.testing.assert_array_equal(np.flatnonzero(patched), [20, 40])
+    np.testing.assert_array_equal(out, np.full(60, 1.0))  # both glitches interpolated over
+    with pytest.raises(InputFileError, match=r"^<memory>: theta is never stable"):
+        patch_unstable(t, theta, np.ones(60), threshold=0.2, over_points=10, start_anchor_rad=0.0)
+
+
+def test_patch_takes_any_float_input_as_float64():
+    """float32 times and angles (a reader's dtype) give the float64 inputs' result, in float64."""
+    t = np.arange(60) / RATE_HZ
+    theta = 2.0 * t + 0.1 * t**2
+    theta[30] += 0.25
+    accel = np.zeros(60)
+    accel[29:31] = 1.0
+    accel[45:] = 1.0
+    args = dict(threshold=0.2, over_points=10, start_anchor_rad=None)
+    t32, theta32 = t.astype(np.float32), theta.astype(np.float32)
+    want, _ = patch_unstable(t32.astype(float), theta32.astype(float), accel, **args)
+    got, _ = patch_unstable(t32, theta32, accel, **args)
+    assert got.dtype == np.float64
+    np.testing.assert_array_equal(got, want)
