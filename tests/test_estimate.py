@@ -918,3 +918,23 @@ def test_patch_takes_any_float_input_as_float64():
     got, _ = patch_unstable(t32, theta32, accel, **args)
     assert got.dtype == np.float64
     np.testing.assert_array_equal(got, want)
+
+
+def test_the_anchor_fills_only_an_unstable_head():
+    """With the ZERO anchor, a head of one unstable profile (no floor there: NaN) becomes
+    theta(0) = 0; a series stable from its first profile keeps its own value there (the anchor
+    is the paper's assumption for what the data does not give, not a correction of data)."""
+    t = np.arange(30) / RATE_HZ
+    theta = 0.3 + 2.0 * t
+    accel = np.zeros(30)
+    out, patched = patch_unstable(
+        t, theta, accel, threshold=0.2, over_points=10, start_anchor_rad=0.0
+    )
+    np.testing.assert_array_equal(out, theta)
+    assert not patched.any()
+    theta[0], accel[0] = np.nan, np.nan
+    out, patched = patch_unstable(
+        t, theta, accel, threshold=0.2, over_points=10, start_anchor_rad=0.0
+    )
+    assert out[0] == 0.0 and patched[0]
+    np.testing.assert_array_equal(out[1:], theta[1:])
