@@ -739,6 +739,13 @@ def test_ends_are_extrapolated_with_their_own_sets_slope():
     np.testing.assert_allclose(out[60:], theta[59] + tail * (t[60:] - t[59]), atol=1e-12)
     np.testing.assert_array_equal(out[8:60], theta[8:60])
     np.testing.assert_array_equal(patched, (t < t[8]) | (t > t[59]))
+    # a tail of one profile (no floor there) is extrapolated too
+    theta[-1], accel[60:-1] = np.nan, 0.0
+    out, _ = patch_unstable(
+        t, theta, accel, threshold=math.pi / 16, over_points=10, start_anchor_rad=None
+    )
+    tail = (theta[68] - theta[58]) / (t[68] - t[58])
+    assert out[-1] == pytest.approx(theta[68] + tail * (t[69] - t[68]), abs=1e-12)
 
 
 def test_zero_anchor_ramps_from_zero_and_slopes_are_never_negative():
@@ -918,6 +925,13 @@ def test_patch_takes_any_float_input_as_float64():
     got, _ = patch_unstable(t32, theta32, accel, **args)
     assert got.dtype == np.float64
     np.testing.assert_array_equal(got, want)
+    mono = enforce_monotonic(theta32)
+    assert mono.dtype == np.float64
+    np.testing.assert_array_equal(mono, enforce_monotonic(theta32.astype(float)))
+    d32 = np.linspace(0.13, 0.9, 50, dtype=np.float32)
+    tilt = tilt_from_distance(d32, 0.2502, 0.13)
+    assert tilt.dtype == np.float64
+    np.testing.assert_array_equal(tilt, tilt_from_distance(d32.astype(float), 0.2502, 0.13))
 
 
 def test_the_anchor_fills_only_an_unstable_head():
@@ -938,3 +952,16 @@ def test_the_anchor_fills_only_an_unstable_head():
     )
     assert out[0] == 0.0 and patched[0]
     np.testing.assert_array_equal(out[1:], theta[1:])
+
+
+def test_eq6_at_and_below_its_domain_reads_upright_quietly():
+    """d <= R0 (noise, or R2 > R0 in the down channel: d = d_m + R0 - R2 reaches 0) reads as a
+    tilt of 0, with no floating-point warning; d_m = inf (no valid beam) reads 90 deg."""
+    import warnings
+
+    r0, r2 = DeviceConfig().rolling_radius_m, 0.42
+    d_m = np.array([r2 - r0, r2 - r0 - 0.01, r2, np.inf])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        tilt = tilt_from_distance(d_m, r0, r2)
+    np.testing.assert_array_equal(tilt, [0.0, 0.0, 0.0, math.pi / 2])
