@@ -965,3 +965,44 @@ def test_eq6_at_and_below_its_domain_reads_upright_quietly():
         warnings.simplefilter("error")
         tilt = tilt_from_distance(d_m, r0, r2)
     np.testing.assert_array_equal(tilt, [0.0, 0.0, 0.0, math.pi / 2])
+
+
+def test_diagnostics_summarise_the_estimate():
+    """The JSON summary (report.json's "estimate") under its documented keys, each value the
+    estimate's own: profiles patched and without floor, the no-floor intervals' first and last
+    instants, the profiles the running maximum raised, the runs and their phases, the start and
+    end theta and the turns between them."""
+    from vilma_opt.numerics import true_runs
+
+    dev = DeviceConfig()
+    t, theta = _rolling(1.0, 2.0, theta0_rad=0.5)
+    d_up, d_down = _channels(theta, dev)
+    k = int(np.argmin(np.abs(theta - (2 * math.pi + 0.8))))  # a 0.3 rad glitch upright, rising
+    d_down[k] = dev.rolling_radius_m / math.cos(0.8 + 0.3) - (
+        dev.rolling_radius_m - dev.upright_down_channel_distance_m
+    )
+    est = estimate_from_channels(
+        d_up, d_down, t, dev, EstimateConfig(initial_phase=InitialPhase.DETECT)
+    )
+    final = est.theta.theta_rad
+    gaps = true_runs(np.minimum(d_up, d_down) > 1.0)
+    clamped = int(np.count_nonzero(est.monotonic_theta_rad > est.raw_theta_rad))
+    assert clamped >= 4  # the glitch's plateau: 0.3 rad at 0.066 rad per profile
+    assert est.diagnostics() == {
+        "profiles": t.size,
+        "patched_profiles": int(est.patched.sum()),
+        "patched_fraction": float(est.patched.sum() / t.size),
+        "no_floor_profiles": sum(b - a for a, b in gaps),
+        "no_floor_intervals_s": [[float(t[a]), float(t[b - 1])] for a, b in gaps],
+        "monotonic_clamped_profiles": clamped,
+        "runs": 5,
+        "run_phases": "UDUDU",
+        "initial_phase": "detect",
+        "start_upright": True,
+        "theta_start_rad": float(final[0]),
+        "theta_end_rad": float(final[-1]),
+        "turns": float((final[-1] - final[0]) / (2 * math.pi)),
+    }
+    assert final[0] != final[1] and final[-1] != final[-2]
+    truth_turns = (theta[-1] - theta[0]) / (2 * math.pi)
+    assert est.diagnostics()["turns"] == pytest.approx(truth_turns, abs=0.01)
