@@ -3,14 +3,22 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
 
 from vilma_opt.config import ReconstructMode
 from vilma_opt.estimate import estimate_theta
-from vilma_opt.model import ThetaSeries
-from vilma_opt.reconstruct import reconstruct, sensor_to_world, trajectory_from_theta
+from vilma_opt.model import Capture, ThetaSeries, usable_beams
+from vilma_opt.reconstruct import (
+    Eq8Placement,
+    place,
+    place_beams,
+    reconstruct,
+    sensor_to_world,
+    trajectory_from_theta,
+)
 from vilma_opt.testing.analytic import (
     Corridor,
     analytic_capture,
@@ -133,3 +141,102 @@ def test_trajectory_is_the_cycloid_and_rotates_the_zenith():
         [np.zeros_like(th), -2 * qx * qw, 1 - 2 * qx**2], 1
     )
     np.testing.assert_allclose(world, posed, atol=1e-12)
+
+
+def _tiny_capture() -> Capture:
+    """Five profiles of four beams with hand-picked ranges, angles and times; two beams invalid
+    (one of them a whole profile's worth in profile 2) so rows and columns must be tracked."""
+    rng = np.random.default_rng(7)
+    valid = np.ones((5, 4), bool)
+    valid[1, 2] = False
+    valid[2, :] = False
+    return Capture(
+        profile_t_s=np.array([0.0, 0.01, 0.02, 0.03, 0.04]),
+        angle_rad=np.tile(np.array([-2.0, -0.5, 0.25, 1.5]), (5, 1)),
+        range_m=rng.uniform(1.0, 5.0, (5, 4)),
+        intensity=rng.uniform(0, 1, (5, 4)).astype(np.float32),
+        valid=valid,
+        point_dt_s=np.tile(np.array([0.0, 1e-3, 2e-3, 3e-3], np.float32), (5, 1)),
+    )
+
+
+def _recording_place(calls: list):
+    """A PlaceFn that records its arguments and returns (x, z, row) as the 'world' point."""
+
+    def place(x, z, t, rows):
+        calls.append((x, z, t, rows))
+        return np.stack([x, z, rows.astype(np.float64)], axis=1)
+
+    return place
+
+
+@pytest.mark.parametrize("chunk_profiles", [None, 3, 1])  # one chunk; two (3 + 2); five
+def test_place_beams_feeds_every_valid_beam_with_its_time_and_row(chunk_profiles):
+    """The one loop behind every placement: each valid beam once, in capture order, with sensor
+    X = r sin a, Z = r cos a (exact same float ops), its own time t = profile time + dt, and its
+    row of the capture (not of the chunk); progress is told each chunk's end. Exact equality:
+    nothing here is approximated."""
+    cap = _tiny_capture()
+    calls, ticks = [], []
+    cloud = place_beams(
+        cap,
+        _recording_place(calls),
+        chunk_profiles=chunk_profiles,
+        progress=lambda done, total: ticks.append((done, total)),
+    )
+    rows, cols = np.nonzero(cap.valid)
+    r, a = cap.range_m[rows, cols], cap.angle_rad[rows, cols]
+    assert len(cloud) == cap.n_valid == 15
+    expected = np.stack([r * np.sin(a), r * np.cos(a), rows], axis=1)
+    np.testing.assert_array_equal(cloud.points_xyz, expected)
+    np.testing.assert_array_equal(cloud.t_s, cap.point_t_s()[rows, cols])
+    np.testing.assert_array_equal(cloud.intensity, cap.intensity[rows, cols])
+    np.testing.assert_array_equal(cloud.profile_index, rows)  # first_profile defaults to 0
+    np.testing.assert_array_equal(cloud.beam_index, cols)
+    ends = {None: [5], 3: [3, 5], 1: [1, 2, 3, 4, 5]}[chunk_profiles]
+    assert ticks == [(e, 5) for e in ends]
+    assert len(calls) == len(ends)
+    shifted = place_beams(
+        cap, _recording_place([]), first_profile=100, chunk_profiles=chunk_profiles
+    )
+    np.testing.assert_array_equal(shifted.profile_index, rows + 100)  # a chunk of a longer capture
+    np.testing.assert_array_equal(shifted.points_xyz[:, 2], rows)  # the place fn sees chunk rows
+
+
+@pytest.mark.parametrize("chunk_profiles", [None, 2])
+def test_a_capture_without_valid_beams_gives_an_empty_cloud(chunk_profiles):
+    cap = _tiny_capture()
+    empty = replace(cap, valid=np.zeros_like(cap.valid))
+    cloud = place_beams(empty, _recording_place([]), chunk_profiles=chunk_profiles)
+    assert len(cloud) == 0 and cloud.points_xyz.shape == (0, 3)
+
+
+def test_reconstruct_reports_progress_per_chunk_and_places_by_its_mode():
+    """reconstruct passes its chunking and progress through (Eq. 8 per chunk: the points equal
+    the whole capture's), and Eq8Placement's trajectory is Eq. 5's."""
+    dev = small_device(beams=201)
+    ac = analytic_capture(constant_speed(1.0), 0.5, device=dev)
+    cap, truth = ac.capture, ac.truth()
+    n = cap.n_profiles
+    ticks = []
+    cloud = reconstruct(
+        cap,
+        truth,
+        dev,
+        ReconstructMode.PER_POINT,
+        chunk_profiles=20,
+        progress=lambda done, total: ticks.append((done, total)),
+    )
+    assert ticks == [(min(e, n), n) for e in range(20, n + 20, 20)]
+    placement = Eq8Placement(truth, dev, ReconstructMode.PER_POINT)
+    whole = place(usable_beams(cap, dev), placement)
+    np.testing.assert_array_equal(cloud.points_xyz, whole.points_xyz)
+    expected = trajectory_from_theta(truth, dev)
+    got = placement.trajectory()
+    np.testing.assert_array_equal(got.positions_xyz, expected.positions_xyz)
+    np.testing.assert_array_equal(got.quat_xyzw, expected.quat_xyzw)
+    paper = reconstruct(cap, truth, dev)  # the default mode is the paper's, one theta per profile
+    np.testing.assert_array_equal(
+        paper.points_xyz, reconstruct(cap, truth, dev, ReconstructMode.PAPER).points_xyz
+    )
+    assert not np.array_equal(paper.points_xyz, cloud.points_xyz)
