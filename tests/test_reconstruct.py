@@ -240,3 +240,29 @@ def test_reconstruct_reports_progress_per_chunk_and_places_by_its_mode():
         paper.points_xyz, reconstruct(cap, truth, dev, ReconstructMode.PAPER).points_xyz
     )
     assert not np.array_equal(paper.points_xyz, cloud.points_xyz)
+
+
+def test_quaternion_product_is_hamiltons():
+    """``_quat_product`` composes rotations: R(q r) = R(q) R(r) (x, y, z, w order).
+
+    The mount's own quaternions have zero components (a turn about x after a turn about z then
+    y), which hide sign errors in half of the product's terms, so: the basis units exactly
+    (i j = k, j k = i, k i = j, j i = -k, i i = -1) and random unit quaternions against scipy's
+    rotation matrices within 1e-15 (a few float64 roundings of unit-size numbers).
+    """
+    from scipy.spatial.transform import Rotation
+
+    from vilma_opt.reconstruct import _quat_product
+
+    one, i, j, k = np.eye(4)[[3, 0, 1, 2]]
+    left = np.stack([i, j, k, j, i, one])
+    right = np.stack([j, k, i, i, i, k])
+    expected = np.stack([k, i, j, -k, -one, k])
+    np.testing.assert_array_equal(_quat_product(left, right), expected)
+    np.testing.assert_array_equal(_quat_product(left, k), np.stack([-j, i, -one, i, -j, k]))
+    rng = np.random.default_rng(3)
+    q, r = (Rotation.random(50, random_state=rng).as_quat() for _ in range(2))
+    qr = _quat_product(q, r)
+    got, want = Rotation.from_quat(qr), Rotation.from_quat(q) * Rotation.from_quat(r)
+    np.testing.assert_allclose(got.as_matrix(), want.as_matrix(), atol=1e-15)
+    np.testing.assert_allclose(np.linalg.norm(qr, axis=1), 1.0, atol=1e-15)

@@ -126,6 +126,21 @@ def test_open3d_rule_differs_from_the_papers():
     assert abs(o3d_res.keep.mean() - paper.keep.mean()) > 0.05
 
 
+def test_open3d_result_is_a_mask_and_says_it_has_no_threshold():
+    """Open3D's rule gives a boolean keep mask (one that selects points, not a 0/1 float array),
+    no mu_p, sigma_p or threshold of ours (NaN, not None: the report writes it as a number) and
+    names its method; the far point of this cluster is the one rejected."""
+    pts = np.concatenate([np.random.default_rng(5).normal(0, 0.1, (200, 3)), [[5.0, 5.0, 5.0]]])
+    res = statistical_outlier_filter(
+        Cloud.from_points(pts), method=OutlierMethod.OPEN3D, neighbors=10, std_multiplier=1.0
+    )
+    assert res.keep.dtype == np.bool_ and res.keep.shape == (201,)
+    assert not res.keep[200] and res.keep[:200].mean() > 0.8
+    assert res.mean_distance_m is None and res.std_distance_m is None
+    assert isinstance(res.threshold_m, float) and math.isnan(res.threshold_m)
+    assert res.method is OutlierMethod.OPEN3D
+
+
 def test_grid_neighbours_are_a_subset_and_mostly_agree(rolling):
     """The scan grid's candidates are a subset, so its mu_p is never below the exact one.
 
