@@ -266,3 +266,54 @@ def test_quaternion_product_is_hamiltons():
     got, want = Rotation.from_quat(qr), Rotation.from_quat(q) * Rotation.from_quat(r)
     np.testing.assert_allclose(got.as_matrix(), want.as_matrix(), atol=1e-15)
     np.testing.assert_allclose(np.linalg.norm(qr, axis=1), 1.0, atol=1e-15)
+
+
+@pytest.mark.parametrize(
+    ("delta_deg", "psi_deg"),
+    [(0.3, 0.0), (0.0, 0.3), (0.3, -0.4), (-2.0, 10.0)],  # 10 deg: the config's limit
+)
+def test_a_mounted_scanner_is_placed_by_the_docstrings_eq8_and_its_pose(delta_deg, psi_deg):
+    """The mount (module docstring): a return at wheel angle a' = a + delta and range r has
+    X = r sin a', Z = r cos a', Y' = X sin psi, and Eq. 8 becomes x = X cos psi,
+    y = R0 th + (R0 - R1) sin th + sin th Z + cos th Y', z = R0 + (R0 - R1) cos th + cos th Z -
+    sin th Y'. Written out here term by term, it must equal sensor_to_world within 1e-12 m
+    (float64 roundings of metre-size terms), and the trajectory's pose applied to the file's
+    own point r (sin a, 0, cos a) must land on the same point, with either part of the mount
+    alone or both."""
+    from scipy.spatial.transform import Rotation
+
+    dev = small_device(zenith_offset_deg=delta_deg, scan_plane_tilt_deg=psi_deg)
+    rng = np.random.default_rng(11)
+    th = rng.uniform(-4.0, 20.0, 40)
+    r, a = rng.uniform(0.3, 8.0, 40), rng.uniform(-2.6, 2.6, 40)
+    delta, psi = math.radians(delta_deg), math.radians(psi_deg)
+    x_s, z_s = r * np.sin(a + delta), r * np.cos(a + delta)
+    y_w = x_s * math.sin(psi)
+    r0, off = dev.rolling_radius_m, dev.sensor_offset_m
+    expected = np.stack(
+        [
+            x_s * math.cos(psi),
+            r0 * th + off * np.sin(th) + np.sin(th) * z_s + np.cos(th) * y_w,
+            r0 + off * np.cos(th) + np.cos(th) * z_s - np.sin(th) * y_w,
+        ],
+        axis=1,
+    )
+    np.testing.assert_allclose(sensor_to_world(x_s, z_s, th, dev), expected, rtol=0, atol=1e-12)
+    traj = trajectory_from_theta(ThetaSeries(t_s=np.arange(40.0), theta_rad=th), dev)
+    local = np.stack([r * np.sin(a), np.zeros_like(r), r * np.cos(a)], axis=1)
+    posed = traj.positions_xyz + Rotation.from_quat(traj.quat_xyzw).apply(local)
+    np.testing.assert_allclose(posed, expected, rtol=0, atol=1e-12)
+
+
+def test_eq8_computes_in_float64_whatever_the_input_dtype():
+    """float32 inputs (e.g. theta read from a float32 column) are converted, not computed in
+    float32: the points equal those of the same values as float64 exactly (at theta ~ 100 rad a
+    float32 R0 * theta would be off by ~1e-6 m)."""
+    dev = small_device()
+    rng = np.random.default_rng(2)
+    th = rng.uniform(90.0, 110.0, 30).astype(np.float32)
+    x, z = (rng.uniform(-3, 3, 30).astype(np.float32) for _ in range(2))
+    got = sensor_to_world(x, z, th, dev)
+    assert got.dtype == np.float64
+    want = sensor_to_world(x.astype(np.float64), z.astype(np.float64), th.astype(np.float64), dev)
+    np.testing.assert_array_equal(got, want)
