@@ -305,11 +305,12 @@ def test_a_mounted_scanner_is_placed_by_the_docstrings_eq8_and_its_pose(delta_de
     np.testing.assert_allclose(posed, expected, rtol=0, atol=1e-12)
 
 
-def test_eq8_computes_in_float64_whatever_the_input_dtype():
+@pytest.mark.parametrize("psi_deg", [0.0, 0.3])
+def test_eq8_computes_in_float64_whatever_the_input_dtype(psi_deg):
     """float32 inputs (e.g. theta read from a float32 column) are converted, not computed in
     float32: the points equal those of the same values as float64 exactly (at theta ~ 100 rad a
-    float32 R0 * theta would be off by ~1e-6 m)."""
-    dev = small_device()
+    float32 R0 * theta would be off by ~1e-6 m; cos(psi) * X by ~1e-7 m)."""
+    dev = small_device(scan_plane_tilt_deg=psi_deg)
     rng = np.random.default_rng(2)
     th = rng.uniform(90.0, 110.0, 30).astype(np.float32)
     x, z = (rng.uniform(-3, 3, 30).astype(np.float32) for _ in range(2))
