@@ -318,3 +318,33 @@ def test_eq8_computes_in_float64_whatever_the_input_dtype(psi_deg):
     assert got.dtype == np.float64
     want = sensor_to_world(x.astype(np.float64), z.astype(np.float64), th.astype(np.float64), dev)
     np.testing.assert_array_equal(got, want)
+
+
+def test_place_numbers_a_chunks_profiles_from_first_profile():
+    """A chunk of a longer capture (the streamed pipeline) carries its profiles' indices in the
+    whole capture: profile_index = row + first_profile, the points those of the chunk alone."""
+    dev = small_device(beams=101)
+    ac = analytic_capture(constant_speed(1.0), 0.3, device=dev)
+    chunk = usable_beams(ac.capture.select_profiles(slice(10, 20)), dev)
+    placement = Eq8Placement(ac.truth(), dev, ReconstructMode.PER_POINT)
+    alone, shifted = place(chunk, placement), place(chunk, placement, first_profile=10)
+    rows = np.nonzero(chunk.valid)[0]
+    np.testing.assert_array_equal(alone.profile_index, rows)
+    np.testing.assert_array_equal(shifted.profile_index, rows + 10)
+    np.testing.assert_array_equal(shifted.points_xyz, alone.points_xyz)
+
+
+def test_eq8_broadcasts_its_inputs():
+    """One theta for a whole profile, or one beam at many thetas: X, Z and theta broadcast
+    against each other like numpy arrays (exactly the values of the fully expanded call)."""
+    dev = small_device()
+    x, z, th = np.array([0.5, -1.0, 2.0]), np.array([-0.2, 0.4, 1.5]), np.array([0.1, 2.0, 7.0])
+    full = sensor_to_world(x, z, th, dev)
+    inputs = (x, z, th)
+    for j in range(3):  # input j keeps its shape (3,); the others are its first value
+        args = [v if k == j else v[0] for k, v in enumerate(inputs)]
+        expanded = [v if k == j else np.full(3, v[0]) for k, v in enumerate(inputs)]
+        got = sensor_to_world(*args, dev)
+        assert got.shape == (3, 3)
+        np.testing.assert_array_equal(got, sensor_to_world(*expanded, dev))
+    np.testing.assert_array_equal(sensor_to_world(x[0], z[0], th[0], dev), full[0])

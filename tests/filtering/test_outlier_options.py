@@ -116,6 +116,21 @@ def test_the_kdtree_search_reports_progress_to_the_end(blobs, tiled):
     assert all(a <= b for (a, _), (b, _) in zip(ticks, ticks[1:]))  # never backwards
 
 
+def _two_lines(n: int = 120) -> Cloud:
+    """Two profiles of n beams 1 cm apart on parallel lines 10 m apart: near a profile's end its
+    own beams within the window are all the near candidates there are, so the window's size
+    (40 or 41 beams) shows in mu_p."""
+    x = np.tile(np.arange(n) * 0.01, 2)
+    y = np.repeat([0.0, 10.0], n)
+    return Cloud(
+        points_xyz=np.stack([x, y, np.zeros_like(x)], axis=1),
+        t_s=np.arange(2 * n) * 1e-4,
+        intensity=np.zeros(2 * n, np.float32),
+        profile_index=np.repeat([0, 1], n),
+        beam_index=np.tile(np.arange(n), 2).astype(np.int32),
+    )
+
+
 def test_grid_options_reach_the_grid_search(scan):
     """PAPER_GRID with its windows (defaults 40 beams, 16 profiles, 6 cross beams, as in
     FilterConfig) searches exactly as knn_distance_stats_grid with the same numbers; other windows
@@ -131,6 +146,11 @@ def test_grid_options_reach_the_grid_search(scan):
     np.testing.assert_array_equal(default.std_distance_m, sigma)
     assert default.method is OutlierMethod.PAPER_GRID
     assert ticks[-1] == (len(scan), len(scan))
+    lines = _two_lines()
+    np.testing.assert_array_equal(
+        statistical_outlier_filter(lines, method=OutlierMethod.PAPER_GRID).mean_distance_m,
+        knn_distance_stats_grid(lines, 50, beam_window=40, profile_window=16, cross_beams=6)[0],
+    )
     cfg = FilterConfig()
     assert (cfg.grid_beam_window, cfg.grid_profile_window, cfg.grid_cross_beams) == (40, 16, 6)
     windows = dict(beam_window=10, profile_window=3, cross_beams=2)
