@@ -56,17 +56,18 @@ def _same_decisions(a: OutlierResult, b: OutlierResult) -> None:
 
 def test_tile_m_or_tile_points_runs_the_tiled_filter_with_every_option(blobs):
     """Either tiling option alone asks for the tiled filter (a TiledOutlierResult whose stats
-    carry the k, m_sd, tile size and margin asked for); neither gives the in-memory result.
-    k = 20 and m_sd = 0.5 are not the defaults, so a dropped option shows in the stats and in
-    the numbers."""
-    options = dict(neighbors=20, std_multiplier=0.5)
+    carry the k, m_sd, engine, tile size and margin asked for); neither gives the in-memory
+    result. k = 20, m_sd = 0.5 and scipy are not the defaults, so a dropped option shows in the
+    stats (and k and m_sd in the numbers)."""
+    options = dict(neighbors=20, std_multiplier=0.5, engine="scipy")
     plain = statistical_outlier_filter(blobs, **options)
     assert type(plain) is OutlierResult
     by_size = statistical_outlier_filter(blobs, tile_m=1.0, **options)
     by_count = statistical_outlier_filter(blobs, tile_points=600, **options)
     for res in (by_size, by_count):
         assert isinstance(res, TiledOutlierResult) and res.stats is not None
-        assert (res.stats.neighbors, res.stats.std_multiplier) == (20, 0.5)
+        stats = res.stats
+        assert (stats.neighbors, stats.std_multiplier, stats.engine) == (20, 0.5, "scipy")
         assert res.stats.points_in == len(blobs) == res.keep.size
         assert res.keep.dtype == np.bool_
         assert res.method is OutlierMethod.PAPER_KDTREE
@@ -74,7 +75,7 @@ def test_tile_m_or_tile_points_runs_the_tiled_filter_with_every_option(blobs):
     assert by_size.stats.tile_m == 1.0
     assert by_count.stats.tiles > 1  # 600 points a tile: the cloud is cut
     direct = tiled_statistical_outlier_filter(blobs, tile_m=1.0, margin_m=0.75, **options)
-    assert (direct.stats.tile_m, direct.stats.margin_m) == (1.0, 0.75)
+    assert (direct.stats.tile_m, direct.stats.margin_m, direct.stats.engine) == (1.0, 0.75, "scipy")
     _same_decisions(direct, plain)
     assert direct.stats.points_kept == plain.keep.sum()
 
