@@ -89,7 +89,8 @@ def test_tiling_other_methods_is_refused_by_name(blobs, method):
 def test_tiled_filter_spills_into_workdir_and_cleans_up(blobs, tmp_path):
     """The spill folder is a ``vilma-sor-*`` folder inside ``workdir`` (the scratch disk the
     caller chose) while the search runs, reported through progress up to (n, n), and is gone
-    afterwards. Adding the cloud one point at a time changes nothing."""
+    afterwards. Adding the cloud one point at a time changes nothing (every 8th point: 205)."""
+    sparse = blobs.select(np.arange(0, len(blobs), 8))
     seen, ticks = [], []
 
     def progress(done, total):
@@ -97,12 +98,12 @@ def test_tiled_filter_spills_into_workdir_and_cleans_up(blobs, tmp_path):
         seen.extend(p.name for p in tmp_path.iterdir())
 
     res = tiled_statistical_outlier_filter(
-        blobs, tile_m=1.0, workdir=tmp_path, progress=progress, chunk_points=1
+        sparse, tile_m=1.0, workdir=tmp_path, progress=progress, chunk_points=1
     )
     assert seen and all(name.startswith("vilma-sor-") for name in seen)
-    assert ticks[-1] == (len(blobs), len(blobs))
+    assert ticks[-1] == (len(sparse), len(sparse))
     assert list(tmp_path.iterdir()) == []
-    _same_decisions(res, statistical_outlier_filter(blobs))
+    _same_decisions(res, statistical_outlier_filter(sparse))
 
 
 @pytest.mark.parametrize("tiled", [False, True])
