@@ -98,3 +98,41 @@ def test_a_non_finite_distance_is_refused_by_name(bad):
     with pytest.raises(DataError, match="^outlier removal: a neighbour distance is not finite$"):
         m.add(np.array([1.0, bad]))
     assert m.n == 0  # nothing half-added
+
+
+def _exact_var(values: np.ndarray) -> Fraction:
+    """The exact population variance as a fraction."""
+    xs = [Fraction(v) for v in values.tolist()]
+    mean = sum(xs) / len(xs)
+    return sum((v - mean) ** 2 for v in xs) / len(xs)
+
+
+def _is_rounded_root(s: float, var: Fraction) -> bool:
+    """s is the float64 nearest sqrt(var): var lies between the squares of the midpoints."""
+    lo, hi = Fraction(np.nextafter(s, 0)), Fraction(np.nextafter(s, np.inf))
+    return ((lo + Fraction(s)) / 2) ** 2 < var < ((Fraction(s) + hi) / 2) ** 2
+
+
+def test_the_std_stays_exact_when_the_mean_dwarfs_the_spread():
+    """Values 1000 +- 1 mm: mean^2 / variance ~ 1e12, where s2 / n - mean^2 loses 12 digits in
+    float64 (numpy's two-pass std keeps ~1e-13 here; a sum of squares off by one rounding per
+    value would be off by ~1e-4). The exact sums give the correctly rounded root."""
+    x = 1000.0 + np.random.default_rng(4).normal(0.0, 1e-3, 300)
+    var = _exact_var(x)
+    s = _moments(x).std()
+    assert _is_rounded_root(s, var)
+    assert s == pytest.approx(x.std(), rel=1e-9)
+
+
+def test_float32_and_integer_values_are_taken_as_their_float64_values():
+    """Distances may come as float32 (the grid search) or integers: the moments are those of the
+    same numbers in float64, exactly (the square splitting is float64 arithmetic)."""
+    x32 = (1000.0 + np.random.default_rng(6).normal(0.0, 0.01, 200)).astype(np.float32)
+    a, b = ExactMoments(), ExactMoments()
+    a.add(x32)  # as given, not through _moments (which converts first)
+    b.add(x32.astype(np.float64))
+    assert (a.mean(), a.std()) == (b.mean(), b.std())
+    assert _is_rounded_root(a.std(), _exact_var(x32.astype(np.float64)))
+    ints = ExactMoments()
+    ints.add(np.array([3, 7, 7, 11]))
+    assert (ints.mean(), ints.std()) == (7.0, 8.0**0.5)
