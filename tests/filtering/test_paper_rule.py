@@ -86,8 +86,8 @@ def test_defaults_are_the_papers_k_50_and_m_sd_0_15(tiled):
     mu_p is the exact 50-neighbour mean correctly rounded (a sum of dyadic distances is exact, one
     division rounds); sigma_p within 1e-12 (a square root); the threshold mu + 0.15 sigma within
     4e-16 (exact moments, then one multiply-add). The tail and the run's first 7 and last 7
-    points are rejected (46 of 64 kept); k = 49 keeps 48, m_sd = 1.15 keeps 60, and any other k
-    moves every mu_p by more than 1e-3.
+    points are rejected (46 of 64 kept); k = 49 keeps 48, m_sd = 1.15 keeps 60, and k = 49 or 51
+    moves every mu_p by more than 3e-3.
     """
     cloud = _run_and_tail()
     x = cloud.points_xyz[:, 0]
