@@ -166,3 +166,14 @@ def test_grid_options_reach_the_grid_search(scan):
     for name in windows:  # each window alone at its default changes some mu_p
         one = knn_distance_stats_grid(scan, 20, **{**windows, name: defaults[name]})[0]
         assert not np.array_equal(one, narrow.mean_distance_m), name
+
+
+@pytest.mark.parametrize("chunk_points", [0, -5, 7])
+def test_any_chunk_size_gives_the_whole_clouds_decisions(blobs, chunk_points):
+    """The tiled filter adds the cloud in chunks: a chunk size of 0 or below is one point at a
+    time (it once added nothing and returned uninitialised decisions), and any size decides
+    every point exactly as one chunk does."""
+    whole = tiled_statistical_outlier_filter(blobs, tile_m=1.0, chunk_points=len(blobs))
+    res = tiled_statistical_outlier_filter(blobs, tile_m=1.0, chunk_points=chunk_points)
+    np.testing.assert_array_equal(res.keep, whole.keep)
+    np.testing.assert_array_equal(res.mean_distance_m, whole.mean_distance_m)

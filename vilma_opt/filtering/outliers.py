@@ -181,8 +181,9 @@ def tiled_statistical_outlier_filter(
             margin_m=margin_m,
             track_index=True,
         )
-        for a in range(0, n, max(1, int(chunk_points))):
-            f.add(cloud.select(slice(a, a + chunk_points)))
+        step = max(1, int(chunk_points))  # the same step for the loop and the slice
+        for a in range(0, n, step):
+            f.add(cloud.select(slice(a, a + step)))
         keep = np.empty(n, bool)
         mean = np.empty(n)
         std = np.empty(n)
