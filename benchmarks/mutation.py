@@ -238,7 +238,8 @@ def main(argv: list[str] | None = None) -> int:
     previous = RESULTS / "mutation.json"
     run_s = dict.fromkeys(SUITES, 0.0)
     if previous.is_file():  # each suite's last run time, not the report's
-        run_s |= json.loads(previous.read_text(encoding="utf-8")).get("run_s_by_suite", {})
+        earlier = json.loads(previous.read_text(encoding="utf-8")).get("run_s_by_suite", {})
+        run_s |= {k: v for k, v in earlier.items() if k in SUITES}
     for suite in [] if args.report else args.suite or list(SUITES):
         t0 = time.perf_counter()
         cmd = [sys.executable, "-m", "mutmut", "run", "--max-children", str(args.max_children)]
