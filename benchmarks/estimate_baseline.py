@@ -44,6 +44,7 @@ def cases(full: bool):
     from vilma_opt.config import ChannelStatistic, DeviceConfig, EstimateConfig, InitialPhase
     from vilma_opt.estimate import estimate_theta
     from vilma_opt.testing.analytic import (
+        SLOPED_CAR_PARK,
         Corridor,
         Motion,
         analytic_capture,
@@ -53,14 +54,6 @@ def cases(full: bool):
     )
     from vilma_opt.testing.simulated import simulate_scene, with_geometric_r2
 
-    car_park = Corridor(
-        half_width_m=3.0,
-        ceiling_m=2.7,
-        start_wall_y_m=-6.0,
-        end_wall_y_m=20.0,
-        slope_rad=0.03,
-        sensor_x_m=-0.8,
-    )
 
     def analytic(motion, duration, dev, cfg=None, whole_turns=False, **kw):
         def run():
@@ -83,7 +76,7 @@ def cases(full: bool):
         return run
 
     dev = small_device(beams=2001)
-    for name, corridor in (("hallway", Corridor()), ("sloped car park", car_park)):
+    for name, corridor in (("hallway", Corridor()), ("sloped car park", SLOPED_CAR_PARK)):
         for seed in (0, 1, 2):
             yield (
                 f"analytic pushes, {name}, seed {seed}",

@@ -30,6 +30,7 @@ from vilma_opt.estimate import (
 )
 from vilma_opt.model import Capture
 from vilma_opt.testing.analytic import (
+    SLOPED_CAR_PARK,
     Corridor,
     Motion,
     analytic_capture,
@@ -40,14 +41,7 @@ from vilma_opt.testing.analytic import (
 from vilma_opt.testing.simulated import simulate_scene, with_geometric_r2
 
 HALLWAY = Corridor()
-CAR_PARK = Corridor(
-    half_width_m=3.0,
-    ceiling_m=2.7,
-    start_wall_y_m=-6.0,
-    end_wall_y_m=20.0,
-    slope_rad=0.03,
-    sensor_x_m=-0.8,
-)
+CAR_PARK = SLOPED_CAR_PARK
 
 
 def _errors(ac, est) -> np.ndarray:

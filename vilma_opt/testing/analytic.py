@@ -132,6 +132,18 @@ class Corridor:
         return np.stack([points[..., 0], c * y - s * z, s * y + c * z], axis=-1)
 
 
+# A wider, higher corridor with a 3 % floor slope and the wheel 0.8 m off the centre line: the
+# tests' and benchmarks' "sloped car park" (vilma_opt.testing: shared synthetic data).
+SLOPED_CAR_PARK = Corridor(
+    half_width_m=3.0,
+    ceiling_m=2.7,
+    start_wall_y_m=-6.0,
+    end_wall_y_m=20.0,
+    slope_rad=0.03,
+    sensor_x_m=-0.8,
+)
+
+
 @dataclass(frozen=True)
 class AnalyticCapture:
     capture: Capture
