@@ -1000,3 +1000,149 @@ def test_diagnostics_summarise_the_estimate():
     assert final[0] != final[1] and final[-1] != final[-2]
     truth_turns = (theta[-1] - theta[0]) / (2 * math.pi)
     assert est.diagnostics()["turns"] == pytest.approx(truth_turns, abs=0.01)
+
+
+# ----------------------------------------------- the plumbing around Eq. 6/7 (mutation survivors)
+
+
+def _turning_channels(n: int = 40):
+    """Channel distances of a wheel turning at 1 turn/s, 95 profiles/s, computed from Eq. 6
+    inverted (the floor distance in each channel for a known theta), and their instants."""
+    dev = DeviceConfig()
+    t = np.arange(n) / 95.0
+    theta = 2 * math.pi * t
+    r0 = dev.rolling_radius_m
+    # d such that tilt_from_distance(d, r0, r_i) = the tilt from the nearest vertical
+    up_tilt = np.abs(np.angle(np.exp(1j * (theta - math.pi))))
+    down_tilt = np.abs(np.angle(np.exp(1j * theta)))
+    d_up = r0 / np.cos(up_tilt) - (r0 - dev.ptf_floor_distance_m)
+    d_down = r0 / np.cos(down_tilt) - (r0 - dev.upright_down_channel_distance_m)
+    d_up[np.cos(up_tilt) < 0.3] = np.inf
+    d_down[np.cos(down_tilt) < 0.3] = np.inf
+    return dev, t, d_up, d_down
+
+
+def test_progress_reports_every_step_in_order():
+    """estimate_theta reports (1, 4) after the channels, (2, 4) after Eq. 7 and (4, 4) at the end."""
+    ac = analytic_capture(constant_speed(1.0), 1.5, device=small_device(beams=601), seed=0)
+    ticks = []
+    estimate_theta(ac.capture, small_device(beams=601), progress=lambda d, n: ticks.append((d, n)))
+    assert ticks == [(1, 4), (2, 4), (4, 4)]
+
+
+def test_estimate_from_channels_refuses_two_profiles_naming_the_source():
+    dev, t, d_up, d_down = _turning_channels()
+    with pytest.raises(InputFileError, match="2 profiles; theta needs at least 3") as exc:
+        estimate_from_channels(d_up[:2], d_down[:2], t[:2], dev, source="cap.npz")
+    assert "cap.npz" in str(exc.value)
+    with pytest.raises(InputFileError) as exc:
+        estimate_from_channels(d_up[:2], d_down[:2], t[:2], dev)
+    assert "<memory>" in str(exc.value)  # the default names the in-memory source
+
+
+def test_estimate_from_channels_types_and_start():
+    """float64 instants whatever comes in, int8 phases, NaN tilt where no channel sees the floor;
+    the start is upright only when profile 0 sees the floor and its down channel is strictly the
+    nearer."""
+    dev, t, d_up, d_down = _turning_channels()
+    est = estimate_from_channels(d_up, d_down, t.astype(np.float32), dev)
+    assert est.theta.t_s.dtype == np.float64 and est.phase.dtype == np.int8
+    assert est.tilt_rad.dtype == np.float64
+    assert np.all(np.isnan(est.tilt_rad[est.no_floor])) and est.no_floor.any()
+    assert est.start_upright
+    tie = d_down.copy()
+    tie[0] = d_up[0] = 0.5  # an exact tie at profile 0 is not upright
+    assert not estimate_from_channels(d_up, tie, t, dev).start_upright
+    far_up, far_down = d_up.copy(), d_down.copy()
+    far_up[0], far_down[0] = np.inf, 5.0  # profile 0 sees no floor (5 m > 1 m)
+    assert not estimate_from_channels(far_up, far_down, t, dev).start_upright
+    swapped_up, swapped_down = d_up.copy(), d_down.copy()
+    swapped_up[1], swapped_down[1] = 0.2, 0.6  # profile 1 alone would read upside down
+    assert estimate_from_channels(swapped_up, swapped_down, t, dev).start_upright
+
+
+def test_theta_accel_of_three_and_more_samples():
+    """The second difference per profile^2; with three samples the middle one, copied to both
+    ends; an integer input gives the same float result."""
+    assert np.array_equal(theta_accel(np.arange(3), np.array([0.0, 1.0, 3.0])), [1.0, 1.0, 1.0])
+    assert np.all(np.isnan(theta_accel(np.arange(2), np.array([0.0, 1.0]))))
+    th = np.array([0.0, 1.0, 3.0, 7.0, 8.0, 8.5])  # second differences 1, 2, -3, -0.5
+    acc = theta_accel(np.arange(6), th)
+    assert np.array_equal(acc, [1.0, 1.0, 2.0, -3.0, -0.5, -0.5])
+    assert np.array_equal(theta_accel(np.arange(6), np.array([0, 1, 3, 7, 8, 9])), [1, 1, 2, -3, 0, 0])
+    assert theta_accel(np.arange(6), np.array([0, 1, 3, 7, 8, 9])).dtype == np.float64
+
+
+def test_channel_percentile_indexing():
+    """The percentile of each row's values inside the channel, lower interpolation: 100 is the
+    largest, 0 the smallest, a single value is itself, a row with none is inf, and a channel no
+    row has a value in gives inf for every row."""
+    from vilma_opt.estimate import _channel_statistic
+
+    r = np.array([[5.0, 1.0, 4.0, 2.0, 3.0, 9.0], [7.0, 6.0, 8.0, 8.0, 8.0, 8.0], [1.0] * 6])
+    inside = np.array([[1, 1, 1, 1, 1, 0], [1, 0, 0, 0, 0, 0], [0] * 6], bool)
+    assert np.array_equal(_channel_statistic(r, inside, 100.0), [5.0, 7.0, np.inf])
+    assert np.array_equal(_channel_statistic(r, inside, 0.0), [1.0, 7.0, np.inf])
+    assert np.array_equal(_channel_statistic(r, inside, 50.0), [3.0, 7.0, np.inf])
+    assert np.array_equal(_channel_statistic(r, inside, None), [1.0, 7.0, np.inf])
+    none = np.zeros_like(inside)
+    assert np.array_equal(_channel_statistic(r, none, 50.0), [np.inf] * 3)
+
+
+def test_paper_candidates_are_the_estimates_they_name():
+    """Four candidates for the paper's minimum (the paper's and the robust channels', each with
+    the zero and the detected start); the paper's own estimate is reused as is; a variant that
+    cannot be estimated (its channels never see the floor) is left out; with the percentile
+    statistic there is no separate robust variant."""
+    from vilma_opt.config import ChannelStatistic
+    from vilma_opt.estimate import paper_candidates
+
+    dev, t, d_up, d_down = _turning_channels(120)
+    cfg = EstimateConfig()
+    paper = estimate_from_channels(d_up, d_down, t, dev, cfg)
+    robust = np.stack([d_up + 0.001, d_down + 0.001], axis=1)
+    out = paper_candidates(d_up, d_down, robust, t, dev, cfg, paper)
+    assert sorted(out) == sorted(
+        f"{v}, start {p}" for v in ("paper", "paper, robust channels") for p in ("zero", "detect")
+    )
+    assert out["paper, start zero"] is paper.theta
+    robust_cfg = cfg.model_copy(
+        update={"channel_statistic": ChannelStatistic.PERCENTILE, "initial_phase": InitialPhase.DETECT}
+    )
+    expect = estimate_from_channels(robust[:, 0], robust[:, 1], t, dev, robust_cfg)
+    np.testing.assert_array_equal(out["paper, robust channels, start detect"].theta_rad, expect.theta.theta_rad)
+    detect = estimate_from_channels(
+        d_up, d_down, t, dev, cfg.model_copy(update={"initial_phase": InitialPhase.DETECT})
+    )
+    np.testing.assert_array_equal(out["paper, start detect"].theta_rad, detect.theta.theta_rad)
+    again = paper_candidates(d_up, d_down, robust, t, dev, cfg, None)  # the paper's made here
+    np.testing.assert_array_equal(again["paper, start zero"].theta_rad, paper.theta.theta_rad)
+    blind = paper_candidates(d_up, d_down, np.full_like(robust, np.inf), t, dev, cfg, paper)
+    assert sorted(blind) == ["paper, start detect", "paper, start zero"]
+    pct = cfg.model_copy(update={"channel_statistic": ChannelStatistic.PERCENTILE})
+    assert sorted(paper_candidates(d_up, d_down, robust, t, dev, pct, None)) == [
+        "paper, start detect",
+        "paper, start zero",
+    ]
+
+
+def test_noise_sigma_needs_five_samples():
+    """The robust noise level from second differences: 1.4826 x median |d''| / sqrt(6) from five
+    samples on; fewer give 0 (no tolerance)."""
+    from vilma_opt.estimate import _noise_sigma
+
+    assert _noise_sigma(np.array([0.0, 1.0, 0.0, 1.0])) == 0.0
+    assert _noise_sigma(np.array([0.0, 1.0, 0.0, 1.0, 0.0])) == pytest.approx(1.4826 * 2 / math.sqrt(6))
+
+
+def test_channel_distances_are_chunk_invariant():
+    """Read in chunks of 7 profiles, a 1.5 s capture (143 profiles) gives every profile's
+    channel distances exactly as in one chunk."""
+    dev = small_device(beams=601)
+    ac = analytic_capture(constant_speed(1.0), 1.5, device=dev, seed=0)
+    whole = channel_distances(ac.capture, dev)
+    for pct in (None, 20.0):
+        whole = channel_distances(ac.capture, dev, percentile=pct)
+        chunked = channel_distances(ac.capture, dev, chunk_profiles=7, percentile=pct)
+        for a, b in zip(whole, chunked):
+            np.testing.assert_array_equal(a, b)
