@@ -1005,12 +1005,13 @@ def test_diagnostics_summarise_the_estimate():
 # ----------------------------------------------- the plumbing around Eq. 6/7 (mutation survivors)
 
 
-def _turning_channels(n: int = 40):
-    """Channel distances of a wheel turning at 1 turn/s, 95 profiles/s, computed from Eq. 6
-    inverted (the floor distance in each channel for a known theta), and their instants."""
+def _turning_channels(n: int = 40, theta0: float = 0.0):
+    """Channel distances of a wheel turning at 1 turn/s from ``theta0``, 95 profiles/s, computed
+    from Eq. 6 inverted (the floor distance in each channel for a known theta), and their
+    instants."""
     dev = DeviceConfig()
     t = np.arange(n) / 95.0
-    theta = 2 * math.pi * t
+    theta = theta0 + 2 * math.pi * t
     r0 = dev.rolling_radius_m
     # d such that tilt_from_distance(d, r0, r_i) = the tilt from the nearest vertical
     up_tilt = np.abs(np.angle(np.exp(1j * (theta - math.pi))))
@@ -1037,7 +1038,7 @@ def test_estimate_from_channels_refuses_two_profiles_naming_the_source():
     assert "cap.npz" in str(exc.value)
     with pytest.raises(InputFileError) as exc:
         estimate_from_channels(d_up[:2], d_down[:2], t[:2], dev)
-    assert "<memory>" in str(exc.value)  # the default names the in-memory source
+    assert str(exc.value).startswith("<memory>: ")  # the default names the in-memory source
 
 
 def test_estimate_from_channels_types_and_start():
@@ -1086,7 +1087,8 @@ def test_channel_percentile_indexing():
     assert np.array_equal(_channel_statistic(r, inside, 50.0), [3.0, 7.0, np.inf])
     assert np.array_equal(_channel_statistic(r, inside, None), [1.0, 7.0, np.inf])
     none = np.zeros_like(inside)
-    assert np.array_equal(_channel_statistic(r, none, 50.0), [np.inf] * 3)
+    empty = _channel_statistic(r, none, 50.0)
+    assert empty.dtype == np.float64 and np.array_equal(empty, [np.inf] * 3)
 
 
 def test_paper_candidates_are_the_estimates_they_name():
@@ -1097,7 +1099,7 @@ def test_paper_candidates_are_the_estimates_they_name():
     from vilma_opt.config import ChannelStatistic
     from vilma_opt.estimate import paper_candidates
 
-    dev, t, d_up, d_down = _turning_channels(120)
+    dev, t, d_up, d_down = _turning_channels(120, theta0=1.5)  # ZERO and DETECT starts differ
     cfg = EstimateConfig()
     paper = estimate_from_channels(d_up, d_down, t, dev, cfg)
     robust = np.stack([d_up + 0.001, d_down + 0.001], axis=1)
@@ -1115,6 +1117,13 @@ def test_paper_candidates_are_the_estimates_they_name():
         d_up, d_down, t, dev, cfg.model_copy(update={"initial_phase": InitialPhase.DETECT})
     )
     np.testing.assert_array_equal(out["paper, start detect"].theta_rad, detect.theta.theta_rad)
+    assert not np.array_equal(detect.theta.theta_rad, paper.theta.theta_rad)
+    robust_zero = estimate_from_channels(
+        robust[:, 0], robust[:, 1], t, dev, robust_cfg.model_copy(update={"initial_phase": InitialPhase.ZERO})
+    )
+    np.testing.assert_array_equal(
+        out["paper, robust channels, start zero"].theta_rad, robust_zero.theta.theta_rad
+    )
     again = paper_candidates(d_up, d_down, robust, t, dev, cfg, None)  # the paper's made here
     np.testing.assert_array_equal(again["paper, start zero"].theta_rad, paper.theta.theta_rad)
     blind = paper_candidates(d_up, d_down, np.full_like(robust, np.inf), t, dev, cfg, paper)
