@@ -30,6 +30,7 @@ import argparse
 import fnmatch
 import importlib.metadata
 import json
+import math
 import os
 import re
 import shutil
@@ -188,6 +189,11 @@ def _changed_lines(diff: str) -> str:
     return "  →  ".join(lines) if len(lines) <= 2 else " / ".join(lines)
 
 
+def _percent(score: float) -> str:
+    """A score rounded down to 0.1 %: 100.0 % only when every mutant is caught or argued."""
+    return f"{math.floor(1000 * score) / 10:.1f} %"
+
+
 def write_report(summary: dict, diffs: dict[str, str], equivalent: dict[str, str], meta: dict) -> None:
     RESULTS.mkdir(parents=True, exist_ok=True)
     t = summary["total"]
@@ -207,11 +213,11 @@ def write_report(summary: dict, diffs: dict[str, str], equivalent: dict[str, str
     for mod, r in summary["modules"].items():
         lines.append(
             f"| `{mod}` | {r['mutants']} | {r['killed']} | {r['timeout']} | {r['survived']} | "
-            f"{r['no_tests']} | {r['not_run']} | {r['argued']} | {100 * r['score']:.1f} % |"
+            f"{r['no_tests']} | {r['not_run']} | {r['argued']} | {_percent(r['score'])} |"
         )
     lines.append(
         f"| **all** | {t['mutants']} | {t['killed']} | {t['timeout']} | {t['survived']} | "
-        f"{t['no_tests']} | {t['not_run']} | {t['argued']} | **{100 * t['score']:.1f} %** |"
+        f"{t['no_tests']} | {t['not_run']} | {t['argued']} | **{_percent(t['score'])}** |"
     )
     lines += ["", f"## Survivors not accounted for ({len(summary['unexplained'])})", ""]
     lines += [f"- `{n}`: `{_changed_lines(diffs.get(n, ''))}`" for n in summary["unexplained"]]
@@ -267,7 +273,7 @@ def main(argv: list[str] | None = None) -> int:
     write_report(summary, diffs, equivalent, meta)
     t = summary["total"]
     print(
-        f"{t['mutants']} mutants: score {100 * t['score']:.1f} %, "
+        f"{t['mutants']} mutants: score {_percent(t['score'])}, "
         f"{len(summary['unexplained'])} survivors not accounted for -> {RESULTS / 'mutation.md'}"
     )
     return 0
