@@ -57,6 +57,8 @@ from pathlib import Path
 
 import numpy as np
 
+from vilma_opt.testing.theta import up_to_whole_turns
+
 HERE = Path(__file__).resolve().parent
 RESULTS = HERE / "results"
 # Issue 19's targets: |error| of R0, R1 (mm), the two angles (deg); theta RMS within 10 % of
@@ -138,8 +140,7 @@ def theta_errors(theta, truth, prefix: str = "theta") -> dict[str, float]:
     """theta - truth at theta's instants (whole turns removed), mrad: RMS, median and p95 of
     |error|, max, and the RMS over the profiles where the wheel rolls (true speed above
     ``ROLLING_RAD_S``; the rests, where the floor lines alone hold theta, left out)."""
-    d = theta.theta_rad - truth.interpolate(theta.t_s)
-    d = d - 2 * math.pi * np.round(np.median(d) / (2 * math.pi))
+    d = up_to_whole_turns(theta.theta_rad - truth.interpolate(theta.t_s))
     speed = np.interp(theta.t_s, truth.t_s, np.gradient(truth.theta_rad, truth.t_s))
     a, rolling = np.abs(d), np.abs(speed) > ROLLING_RAD_S
     return {

@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 from pathlib import Path
 
@@ -53,6 +52,7 @@ def cases(full: bool):
         small_device,
     )
     from vilma_opt.testing.simulated import simulate_scene, with_geometric_r2
+    from vilma_opt.testing.theta import up_to_whole_turns
 
 
     def analytic(motion, duration, dev, cfg=None, whole_turns=False, **kw):
@@ -61,7 +61,7 @@ def cases(full: bool):
             est = estimate_theta(ac.capture, dev, cfg)
             err = est.theta.theta_rad - ac.truth_at(est.theta.t_s)
             if whole_turns:
-                err = err - 2 * math.pi * np.round(np.median(err) / (2 * math.pi))
+                err = up_to_whole_turns(err)
             return err
 
         return run

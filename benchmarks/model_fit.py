@@ -27,13 +27,14 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import time
 import traceback
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
+
+from vilma_opt.testing.theta import up_to_whole_turns
 
 HERE = Path(__file__).resolve().parent
 RESULTS = HERE / "results"
@@ -42,8 +43,7 @@ NO_RELIEF_SCENES = ("hallway",)  # its sloped draw is its flat capture
 
 
 def _errors(theta: np.ndarray, truth: np.ndarray) -> dict[str, float]:
-    d = theta - truth
-    d = d - 2 * math.pi * np.round(np.median(d) / (2 * math.pi))
+    d = up_to_whole_turns(theta - truth)
     return {
         "rms": 1e3 * float(np.sqrt(np.mean(d * d))),
         "median": 1e3 * float(np.median(np.abs(d))),

@@ -34,6 +34,8 @@ from pathlib import Path
 
 import numpy as np
 
+from vilma_opt.testing.theta import up_to_whole_turns
+
 HERE = Path(__file__).resolve().parent
 RESULTS = HERE / "results"
 TARGET_RMS_MRAD = 2.0
@@ -42,11 +44,8 @@ TARGET_WORST_RMS_MRAD = 5.0
 
 
 def _errors(theta: np.ndarray, truth: np.ndarray) -> dict[str, float]:
-    """RMS, p95 and max of |theta - truth| in mrad, up to whole turns: a capture that does not
-    start upright has no preferred turn count (the simulator counts its start phase in [0, 2 pi),
-    the pipeline in [-pi, pi)), and a whole turn only shifts the cloud by 2 pi R0."""
-    d = np.asarray(theta) - truth
-    d = d - 2 * math.pi * np.round(np.median(d) / (2 * math.pi))
+    """RMS, p95 and max of |theta - truth| in mrad, up to whole turns (:func:`up_to_whole_turns`)."""
+    d = up_to_whole_turns(np.asarray(theta) - truth)
     e = np.abs(d) * 1e3
     return {
         "rms": float(np.sqrt(np.mean(e**2))),
@@ -89,8 +88,7 @@ def run_case(seed: int, *, slope: bool = False, floor: str = "any") -> dict:
             for amb in run.ambiguous:
                 flagged |= (t >= amb.t0_s - 0.2) & (t <= amb.t1_s + 0.2)
             row["ambiguous"] = [a.report() for a in run.ambiguous]
-            d = run.refined.theta.theta_rad - truth
-            d = d - 2 * math.pi * np.round(np.median(d) / (2 * math.pi))
+            d = up_to_whole_turns(run.refined.theta.theta_rad - truth)
             row["error_share_flagged"] = float(np.sum(d[flagged] ** 2) / max(np.sum(d**2), 1e-300))
             if (~flagged).sum() > 10:
                 row["refine_unflagged"] = _errors(

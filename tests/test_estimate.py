@@ -39,6 +39,7 @@ from vilma_opt.testing.analytic import (
     small_device,
 )
 from vilma_opt.testing.simulated import simulate_scene, with_geometric_r2
+from vilma_opt.testing.theta import up_to_whole_turns
 
 HALLWAY = Corridor()
 CAR_PARK = SLOPED_CAR_PARK
@@ -306,11 +307,10 @@ def test_detected_start_works_in_any_orientation(theta0):
     truth = ac.truth_at(est.theta.t_s)
     seen = ~est.no_floor
     raw_err = est.raw_theta_rad - truth
-    raw_err -= 2 * math.pi * np.round(np.median(raw_err[seen]) / (2 * math.pi))
+    raw_err = up_to_whole_turns(raw_err, median_of=raw_err[seen])
     bound = _raw_error_bound(ac, est, 0.001, dev.upright_down_channel_distance_m)
     assert np.all(np.abs(raw_err[seen]) <= bound[seen])
-    err = _errors(ac, est)
-    err -= 2 * math.pi * np.round(np.median(err) / (2 * math.pi))
+    err = up_to_whole_turns(_errors(ac, est))
     assert np.abs(err).max() < math.pi / 2  # no half turn lost or gained
 
 

@@ -21,6 +21,7 @@ from vilma_opt.config import load_config
 from vilma_opt.model import ThetaSeries
 from vilma_opt.run import refine_source
 from vilma_opt.simulate import simulate
+from vilma_opt.testing.theta import up_to_whole_turns
 
 CARPARK = (
     "simulate.scene='carpark'",
@@ -46,8 +47,7 @@ def _sim(*sets: str, duration_s: float = 12.0, beams: int = 1500, seed: int = 0)
 
 def _err(theta: np.ndarray, sim) -> np.ndarray:
     """theta minus the floor-relative truth, up to whole turns (a start off upright has none)."""
-    d = np.asarray(theta) - sim.theta_floor_truth.theta_rad
-    return d - 2 * math.pi * np.round(np.median(d) / (2 * math.pi))
+    return up_to_whole_turns(np.asarray(theta) - sim.theta_floor_truth.theta_rad)
 
 
 def _rms(e: np.ndarray) -> float:

@@ -26,6 +26,7 @@ from vilma_opt.start.floorline import COUNT, T_MEAN, detect_floor_lines
 from vilma_opt.start.recover import mirrored, splice, vertical_rests
 from vilma_opt.start.rest import RestScanner, classify
 from vilma_opt.testing.analytic import Motion, analytic_capture, pushed_motion, small_device
+from vilma_opt.testing.theta import up_to_whole_turns
 
 DEVICE = small_device(1201)
 
@@ -173,8 +174,7 @@ def test_branch_and_turn_count_resolved_globally(theta0):
     obs = _synthetic_lines(motion.theta(t), t, outliers=0.2, seed=int(10 * abs(theta0)))
     sol = solve_branch(obs, 0.0, 10.0, 95.0, options=BranchOptions(bins=360))
     tt = np.arange(0, 10, 0.01)
-    err = sol.interpolate(tt) - motion.theta(tt)
-    err -= 2 * math.pi * np.round(np.median(err) / (2 * math.pi))  # a start off upright: any turn
+    err = up_to_whole_turns(sol.interpolate(tt) - motion.theta(tt))  # a start off upright: any turn
     # within 2 bins where cos(theta) changes with theta; near a vertical cos is flat (within the
     # lines' noise for |theta - v| < 0.06) and only the motion places theta
     oblique = np.abs(np.sin(motion.theta(tt))) > 0.3

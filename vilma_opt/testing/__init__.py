@@ -5,6 +5,7 @@
 * :mod:`~vilma_opt.testing.compare_scene`: a small car park sampled with numpy, for ``compare``;
 * :mod:`~vilma_opt.testing.simulated`: small simulator configurations and simulated scenes;
 * :mod:`~vilma_opt.testing.random_data`: random captures and clouds on the documented layout;
+* :mod:`~vilma_opt.testing.theta`: theta's error against a truth, up to whole turns;
 * :mod:`~vilma_opt.testing.bag_messages` and :mod:`~vilma_opt.testing.e57_raw`: files written the
   way other tools write them, without the package's own writers.
 
