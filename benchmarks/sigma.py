@@ -130,8 +130,9 @@ def analytic_case(seed: int, rng: np.random.Generator, p: dict):
 
 def simulated_case(seed: int, rng: np.random.Generator, p: dict):
     """(capture, truth at the profile instants, config) of a simulated capture."""
-    from vilma_opt.config import DeviceConfig, load_config
+    from vilma_opt.config import DeviceConfig, SimMotionConfig, load_config
     from vilma_opt.simulate import simulate
+    from vilma_opt.simulate.scenarios import effective_inertia
 
     p["scene"] = SCENES[int(rng.integers(len(SCENES)))]
     p["floor_relief_scale"] = (
@@ -145,10 +146,10 @@ def simulated_case(seed: int, rng: np.random.Generator, p: dict):
         "profile_time_jitter_s": round(float(rng.uniform(0.0, 4e-5)), 8),
     }
     # impulse for the target speed: omega = j R0 / J (J with the imbalance's mean part)
-    m_wheel, ratio = 12.0, 0.45
     imbalance = round(float(rng.uniform(0.0, 1.0)), 3)
-    r0 = DeviceConfig().rolling_radius_m
-    inertia = (m_wheel + imbalance) * r0**2 + ratio * m_wheel * r0**2 + imbalance * 0.15**2
+    device = DeviceConfig()
+    r0 = device.rolling_radius_m
+    inertia = effective_inertia(device, SimMotionConfig(imbalance_mass_kg=imbalance))
     first = round(float(rng.uniform(0.2, 1.0)), 3)
     n_push = int(rng.integers(1, 4))
     times = [first] + sorted(
@@ -193,7 +194,7 @@ def simulated_case(seed: int, rng: np.random.Generator, p: dict):
     return sim.capture, lambda t: np.interp(t, truth.t_s, truth.theta_rad), cfg
 
 
-def classes(theta: np.ndarray, truth: np.ndarray, seen: np.ndarray) -> dict[str, np.ndarray]:
+def classes(truth: np.ndarray, seen: np.ndarray) -> dict[str, np.ndarray]:
     """Each profile's classes (module docstring): name -> (P,) bool."""
     phase = np.mod(truth + math.pi, 2 * math.pi) - math.pi  # in [-pi, pi)
     eighth = math.pi / 8
@@ -203,7 +204,7 @@ def classes(theta: np.ndarray, truth: np.ndarray, seen: np.ndarray) -> dict[str,
     rate = np.gradient(truth)
     rest = np.abs(rate) < 1e-5
     return {
-        "all": np.ones(theta.size, bool),
+        "all": np.ones(truth.size, bool),
         "floor seen": seen,
         "bridged": ~seen,
         "near 0": near0,
@@ -225,17 +226,17 @@ def tally(err: np.ndarray, sigma: np.ndarray, mask: np.ndarray) -> dict[str, flo
     return out
 
 
-def evaluate(theta: np.ndarray, sigma: np.ndarray, truth: np.ndarray, seen: np.ndarray) -> dict:
-    """Per-class tallies of one capture's stated sigma against its error."""
-    d = theta - truth
-    d = d - 2 * math.pi * np.round(np.median(d) / (2 * math.pi))  # whole turns are no error
-    return {name: tally(d, sigma, m) for name, m in classes(theta, truth, seen).items()}
+def evaluate(error: np.ndarray, sigma: np.ndarray, truth: np.ndarray, seen: np.ndarray) -> dict:
+    """Per-class tallies of one capture's stated sigma against its error (whole turns removed:
+    they are no error)."""
+    return {name: tally(error, sigma, m) for name, m in classes(truth, seen).items()}
 
 
 def run_case(seed: int) -> dict:
     """Generate and refine one case; never raises (errors are recorded)."""
     from vilma_opt.errors import VilmaError
     from vilma_opt.run import refine_source
+    from vilma_opt.testing.theta import up_to_whole_turns
 
     rng = np.random.default_rng([seed, 20])
     family = "analytic" if seed % 2 == 0 else "simulated"
@@ -253,9 +254,8 @@ def run_case(seed: int) -> dict:
         seen = np.zeros(theta.t_s.size, bool)
         seen[np.unique(run.refined.observations.profile)] = True
         row["turns"] = float((truth[-1] - truth[0]) / (2 * math.pi))
-        row["tally"] = evaluate(theta.theta_rad, theta.sigma_rad, truth, seen)
-        d = theta.theta_rad - truth
-        d = d - 2 * math.pi * np.round(np.median(d) / (2 * math.pi))
+        d = up_to_whole_turns(theta.theta_rad - truth)
+        row["tally"] = evaluate(d, theta.sigma_rad, truth, seen)
         row["max_error_rad"] = float(np.abs(d).max())
         row["lost"] = row["max_error_rad"] > LOST_RAD
         row["ambiguous"] = len(run.ambiguous)

@@ -150,7 +150,7 @@ def _rolling_device(cfg: VilmaConfig) -> DeviceConfig:
     return true_device(cfg.device, cfg.simulate.device_error)
 
 
-def _effective_inertia(device: DeviceConfig, cfg: SimMotionConfig) -> float:
+def effective_inertia(device: DeviceConfig, cfg: SimMotionConfig) -> float:
     """J(q) without the imbalance's cos term (kg m^2): impulse j gives speed j R0 / J."""
     r0 = device.rolling_radius_m
     m = cfg.imbalance_mass_kg
@@ -265,7 +265,7 @@ def random_scenario(seed: int, *, floor: str = "any") -> Scenario:
         share = np.concatenate([[1.0], rng.uniform(0.3, 1.0, n - 1)])
         base = load_config(None, overrides({**p, "push_times_s": [], "push_impulses_N_s": [1.0]}))
         rolling = _rolling_device(base)
-        scale = 1.6 * target * _effective_inertia(rolling, base.simulate.motion)
+        scale = 1.6 * target * effective_inertia(rolling, base.simulate.motion)
         scale /= rolling.rolling_radius_m
         for _ in range(4):
             impulses = [round(float(min(max(scale * f, 0.5), 200.0)), 3) for f in share]
