@@ -20,8 +20,9 @@ Every survivor must be accounted for: killed by a test, or argued equivalent in 
 ``benchmarks/mutation_equivalent/*.txt`` (``MUTANT: why no result can change``). The report
 (``benchmarks/results/mutation.md`` and ``.json``) gives, per module, the mutants, the killed
 ones, the argued ones and the score ``caught / (all - argued)`` (a timeout counts as caught: the
-mutant hung the tests; a mutant the run has not reached counts against it), then every survivor not argued, with its diff, and every argument. An
-argument naming a mutant that no longer survives is listed as stale.
+mutant hung the tests; a mutant the run has not reached counts against it), then every survivor
+not argued, with its diff, and every argument. An argument naming a mutant that no longer
+survives is listed as stale.
 """
 
 from __future__ import annotations
@@ -51,7 +52,10 @@ SUITES = {  # name: (modules mutated, the tests that target them)
         ["vilma_opt/reconstruct.py"],
         ["tests/test_reconstruct.py", "tests/robust/test_properties.py", "tests/test_model.py"],
     ),
-    "filtering": (["vilma_opt/filtering/outliers.py", "vilma_opt/filtering/moments.py"], ["tests/filtering"]),
+    "filtering": (
+        ["vilma_opt/filtering/outliers.py", "vilma_opt/filtering/moments.py"],
+        ["tests/filtering"],
+    ),
     "refine-observe": (["vilma_opt/refine/observe.py"], ["tests/refine"]),
     "refine": (
         [f"vilma_opt/refine/{m}.py" for m in ("api", "events", "problem", "solvers")],
@@ -83,10 +87,16 @@ def prepare_suite(suite: str) -> Path:
     modules, tests = SUITES[suite]
     root.mkdir(parents=True, exist_ok=True)
     for name in ("vilma_opt", "tests", "benchmarks"):
-        shutil.copytree(ROOT / name, root / name, dirs_exist_ok=True,
-                        ignore=shutil.ignore_patterns("__pycache__"))
+        shutil.copytree(
+            ROOT / name,
+            root / name,
+            dirs_exist_ok=True,
+            ignore=shutil.ignore_patterns("__pycache__"),
+        )
     text = (ROOT / "pyproject.toml").read_text(encoding="utf-8")
-    text = re.sub(r"only_mutate = \[.*?\]", f"only_mutate = {json.dumps(modules)}", text, flags=re.S)
+    text = re.sub(
+        r"only_mutate = \[.*?\]", f"only_mutate = {json.dumps(modules)}", text, flags=re.S
+    )
     text = re.sub(
         r"pytest_add_cli_args_test_selection = \[.*?\]",
         f"pytest_add_cli_args_test_selection = {json.dumps(tests)}",
@@ -119,6 +129,24 @@ def read_equivalents(folder: Path = EQUIVALENT_DIR) -> dict[str, str]:
     return out
 
 
+def _row(c: Counter) -> dict:
+    """A report row from the counts of mutmut's statuses (and "mutants", "argued"); the score is
+    caught / (mutants - argued), 1 when nothing is left to catch."""
+    caught = sum(c[s] for s in CAUGHT)
+    denominator = c["mutants"] - c["argued"]
+    return {
+        "mutants": c["mutants"],
+        "killed": c["killed"],
+        "timeout": c["timeout"],
+        "survived": c["survived"],
+        "no_tests": c["no tests"],
+        "not_run": c[NOT_RUN],
+        "other": c["mutants"] - caught - c["survived"] - c["no tests"] - c[NOT_RUN],
+        "argued": c["argued"],
+        "score": caught / denominator if denominator else 1.0,
+    }
+
+
 def summarise(status: dict[str, str], equivalent: dict[str, str]) -> dict:
     """Per-module counts and score, the unexplained survivors and the stale arguments."""
     modules: dict[str, Counter] = defaultdict(Counter)
@@ -128,40 +156,23 @@ def summarise(status: dict[str, str], equivalent: dict[str, str]) -> dict:
         c[st] += 1
         if st not in CAUGHT and name in equivalent:
             c["argued"] += 1
-    rows = {}
-    for mod, c in sorted(modules.items()):
-        caught = sum(c[s] for s in CAUGHT)
-        denominator = c["mutants"] - c["argued"]
-        rows[mod] = {
-            "mutants": c["mutants"],
-            "killed": c["killed"],
-            "timeout": c["timeout"],
-            "survived": c["survived"],
-            "no_tests": c["no tests"],
-            "not_run": c[NOT_RUN],
-            "other": c["mutants"] - caught - c["survived"] - c["no tests"] - c[NOT_RUN],
-            "argued": c["argued"],
-            "score": caught / denominator if denominator else 1.0,
-        }
-    total = Counter()
-    for r in rows.values():
-        total.update({k: v for k, v in r.items() if k != "score"})
-    caught = total["killed"] + total["timeout"]
-    denominator = total["mutants"] - total["argued"]
-    unexplained = sorted(
-        n for n, st in status.items() if st not in CAUGHT + (NOT_RUN,) and n not in equivalent
-    )
+    unexplained = sorted(n for n, st in status.items() if _unexplained(n, st, equivalent))
     stale = sorted(n for n in equivalent if status.get(n) in CAUGHT or n not in status)
     return {
-        "modules": rows,
-        "total": dict(total) | {"score": caught / denominator if denominator else 1.0},
+        "modules": {mod: _row(c) for mod, c in sorted(modules.items())},
+        "total": _row(sum(modules.values(), Counter())),
         "unexplained": unexplained,
         "stale": stale,
     }
 
 
-def _mutmut_state(root: Path) -> tuple[dict[str, str], dict[str, str]]:
-    """``{mutant: status}`` of a suite's last run, and the diff of every mutant not caught."""
+def _unexplained(name: str, status: str, equivalent: dict[str, str]) -> bool:
+    """A mutant the run reached that no test caught and no argument explains."""
+    return status not in CAUGHT + (NOT_RUN,) and name not in equivalent
+
+
+def _mutmut_state(root: Path, equivalent: dict[str, str]) -> tuple[dict[str, str], dict[str, str]]:
+    """``{mutant: status}`` of a suite's last run, and the diff of every survivor not argued."""
     if not (root / "mutants").is_dir():
         return {}, {}
     os.chdir(root)  # mutmut reads pyproject.toml and mutants/ from the working directory
@@ -178,14 +189,18 @@ def _mutmut_state(root: Path) -> tuple[dict[str, str], dict[str, str]]:
         m.load()
         for name, code in m.exit_code_by_key.items():
             status[name] = status_by_exit_code[code]
-            if status[name] not in CAUGHT + (NOT_RUN,):
+            if _unexplained(name, status[name], equivalent):
                 diffs[name] = get_diff_for_mutant(name, path=path)
     os.chdir(ROOT)
     return status, diffs
 
 
 def _changed_lines(diff: str) -> str:
-    lines = [ln[1:].strip() for ln in diff.splitlines() if ln[:1] in "+-" and ln[:3] not in ("+++", "---")]
+    lines = [
+        ln[1:].strip()
+        for ln in diff.splitlines()
+        if ln[:1] in "+-" and ln[:3] not in ("+++", "---")
+    ]
     return "  →  ".join(lines) if len(lines) <= 2 else " / ".join(lines)
 
 
@@ -194,7 +209,9 @@ def _percent(score: float) -> str:
     return f"{math.floor(1000 * score) / 10:.1f} %"
 
 
-def write_report(summary: dict, diffs: dict[str, str], equivalent: dict[str, str], meta: dict) -> None:
+def write_report(
+    summary: dict, diffs: dict[str, str], equivalent: dict[str, str], meta: dict
+) -> None:
     RESULTS.mkdir(parents=True, exist_ok=True)
     t = summary["total"]
     lines = [
@@ -203,9 +220,10 @@ def write_report(summary: dict, diffs: dict[str, str], equivalent: dict[str, str
         f"`python -m benchmarks.mutation` (mutmut {meta['mutmut']}) on {meta['date']} (commit "
         f"{meta['commit']}); mutmut's time by suite on 2 cores: "
         + ", ".join(f"{k} {v / 60:.0f} min" for k, v in meta["run_s_by_suite"].items())
-        + " (a suite never run has no rows). Modules and tests: `SUITES` in benchmarks/mutation.py. A mutant is caught when a test fails (or hangs: timeout); "
-        "*argued* survivors are equivalent mutants, each with its one-line reason below; the score "
-        "is caught / (mutants − argued).",
+        + " (a suite never run has no rows). Modules and tests: `SUITES` in "
+        "benchmarks/mutation.py. A mutant is caught when a test fails (or hangs: timeout); "
+        "*argued* survivors are equivalent mutants, each with its one-line reason below; the "
+        "score is caught / (mutants − argued).",
         "",
         "| module | mutants | killed | timeout | survived | no tests | not run | argued | score |",
         "|---|---|---|---|---|---|---|---|---|",
@@ -220,30 +238,30 @@ def write_report(summary: dict, diffs: dict[str, str], equivalent: dict[str, str
         f"{t['no_tests']} | {t['not_run']} | {t['argued']} | **{_percent(t['score'])}** |"
     )
     lines += ["", f"## Survivors not accounted for ({len(summary['unexplained'])})", ""]
-    lines += [f"- `{n}`: `{_changed_lines(diffs.get(n, ''))}`" for n in summary["unexplained"]]
+    lines += [f"- `{n}`: `{_changed_lines(diffs[n])}`" for n in summary["unexplained"]]
     if summary["stale"]:
         lines += ["", f"## Stale arguments ({len(summary['stale'])}): no longer survivors", ""]
         lines += [f"- `{n}`" for n in summary["stale"]]
     lines += ["", "## Argued equivalent", ""]
     lines += [f"- `{n}`: {r}" for n, r in sorted(equivalent.items()) if n not in summary["stale"]]
     (RESULTS / "mutation.md").write_text("\n".join(lines) + "\n", encoding="utf-8")
-    payload = meta | summary | {"diffs": {n: diffs.get(n, "") for n in summary["unexplained"]}}
+    payload = meta | summary | {"diffs": diffs}
     (RESULTS / "mutation.json").write_text(json.dumps(payload, indent=1) + "\n", encoding="utf-8")
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--report", action="store_true", help="report the last run, do not run")
-    ap.add_argument("--suite", choices=sorted(SUITES), action="append",
-                    help="the suite(s) to run (default: all, in order)")
+    ap.add_argument(
+        "--suite", choices=sorted(SUITES), action="append", help="suites to run (default: all)"
+    )
     ap.add_argument("--max-children", type=int, default=os.cpu_count() or 1)
     ap.add_argument("mutants", nargs="*", help="only these mutants (mutmut's names or globs)")
     args = ap.parse_args(argv)
 
-
     previous = RESULTS / "mutation.json"
     run_s = dict.fromkeys(SUITES, 0.0)
-    if previous.is_file():  # each suite's last run time, not the report's
+    if previous.is_file():  # each suite's mutmut time so far (its runs resume), not the report's
         earlier = json.loads(previous.read_text(encoding="utf-8")).get("run_s_by_suite", {})
         run_s |= {k: v for k, v in earlier.items() if k in SUITES}
     for suite in [] if args.report else args.suite or list(SUITES):
@@ -254,12 +272,12 @@ def main(argv: list[str] | None = None) -> int:
             continue
         subprocess.run([*cmd, *names], cwd=prepare_suite(suite), check=True)
         run_s[suite] = run_s.get(suite, 0.0) + time.perf_counter() - t0
+    equivalent = read_equivalents()
     status, diffs = {}, {}
     for suite in SUITES:
-        suite_status, suite_diffs = _mutmut_state(suite_root(suite))
+        suite_status, suite_diffs = _mutmut_state(suite_root(suite), equivalent)
         status |= suite_status
         diffs |= suite_diffs
-    equivalent = read_equivalents()
     summary = summarise(status, equivalent)
     commit = subprocess.run(
         ["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True
