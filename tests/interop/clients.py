@@ -24,8 +24,6 @@ DEBIAN_PACKAGES = {"CloudCompare": "cloudcompare", "pcl_voxel_grid": "pcl-tools"
 PIP_SCRIPTS = {"evo_ape": "evo", "evo_rpe": "evo"}
 
 
-
-
 def require_program(name: str) -> str:
     """The path of command-line client ``name`` (CloudCompare, pcl_voxel_grid, evo_ape, ...):
     on PATH, or beside this Python (a pip-installed script of a venv that is not activated)."""

@@ -25,7 +25,7 @@ from benchmarks.sigma import TARGET_COVERAGE_2, TARGET_RATIO, run_case, summary
 FAST_SEEDS = (8, 12, 19, 26, 33, 34, 38, 41, 49, 63, 69, 70)
 
 
-def _check(rows: list[dict]) -> dict:
+def _check(rows: list[dict], *, ratio_bounded: bool = True) -> dict:
     failed = [r["seed"] for r in rows if "tally" not in r or r["lost"]]
     assert not failed, f"cases refused, crashed or lost track: {failed}"
     s = summary(rows)
@@ -33,7 +33,7 @@ def _check(rows: list[dict]) -> dict:
     ratio = s["per_capture"]["ratio_floor_seen_median"]
     lo, hi = TARGET_COVERAGE_2
     assert lo <= cov <= hi, f"{cov:.1f} % of the profiles within 2 sigma (want {lo:g}..{hi:g} %)"
-    assert ratio <= TARGET_RATIO, (
+    assert not ratio_bounded or ratio <= TARGET_RATIO, (
         f"sigma is {ratio:.2f}x the RMS error where the floor is seen (median over captures)"
     )
     return s
@@ -53,11 +53,7 @@ def test_sigma_counts_the_correlated_error_of_a_floor_with_relief():
     factor their coverage was 66..89 % each, the pooled value near 80 %. (sigma / RMS error is
     not bounded here: on these floors the error is itself the floor's, benchmarks/results/sigma.md
     has the relief floors' own row.)"""
-    rows = [run_case(seed) for seed in (45, 63, 113, 117)]
-    assert all("tally" in r and not r["lost"] for r in rows)
-    cov = summary(rows)["classes"]["all"]["coverage_2"]
-    lo, hi = TARGET_COVERAGE_2
-    assert lo <= cov <= hi, f"{cov:.1f} % of the profiles within 2 sigma (want {lo:g}..{hi:g} %)"
+    _check([run_case(seed) for seed in (45, 63, 113, 117)], ratio_bounded=False)
 
 
 @pytest.mark.slow
