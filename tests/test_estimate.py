@@ -1006,21 +1006,11 @@ def test_diagnostics_summarise_the_estimate():
 
 
 def _turning_channels(n: int = 40, theta0: float = 0.0):
-    """Channel distances of a wheel turning at 1 turn/s from ``theta0``, 95 profiles/s, computed
-    from Eq. 6 inverted (the floor distance in each channel for a known theta), and their
-    instants."""
+    """(device, instants, d_up, d_down) of n profiles of a wheel turning at 1 turn/s from
+    ``theta0`` (:func:`_rolling`, :func:`_channels`)."""
     dev = DeviceConfig()
-    t = np.arange(n) / 95.0
-    theta = theta0 + 2 * math.pi * t
-    r0 = dev.rolling_radius_m
-    # d such that tilt_from_distance(d, r0, r_i) = the tilt from the nearest vertical
-    up_tilt = np.abs(np.angle(np.exp(1j * (theta - math.pi))))
-    down_tilt = np.abs(np.angle(np.exp(1j * theta)))
-    d_up = r0 / np.cos(up_tilt) - (r0 - dev.ptf_floor_distance_m)
-    d_down = r0 / np.cos(down_tilt) - (r0 - dev.upright_down_channel_distance_m)
-    d_up[np.cos(up_tilt) < 0.3] = np.inf
-    d_down[np.cos(down_tilt) < 0.3] = np.inf
-    return dev, t, d_up, d_down
+    t, theta = _rolling(1.0, n / RATE_HZ, theta0)
+    return (dev, t, *_channels(theta, dev))
 
 
 def test_progress_reports_every_step_in_order():
