@@ -6,6 +6,7 @@ checked against the documented conventions rather than against our own writer.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import shutil
 import tempfile
@@ -170,6 +171,18 @@ def test_round_trip_property(n_profiles, n_beams, seed, rotation, suffix):
         path = Path(tmp) / f"cap{suffix}"
         write_bag_capture(path, cap, rotation=rotation)
         assert_same_capture(read(path, **options), cap, angle_atol=2e-6)
+
+
+@pytest.mark.parametrize("valid_columns", [[0, 1, 3], [0, 3], [1, 3]])
+def test_round_trip_across_missing_columns_wider_than_pi(tmp_path, valid_columns):
+    # 4 beams 1.67 rad apart: a missing column makes a 3.3 rad change between known ones, which
+    # np.unwrap took for a wrap (found by the randomized hypothesis profile).
+    cap = make_capture(2, 4)
+    valid = np.zeros((2, 4), bool)
+    valid[:, valid_columns] = True
+    cap = dataclasses.replace(cap, valid=valid, range_m=np.where(valid, 5.0, np.nan))
+    write_bag_capture(tmp_path / "cap.bag", cap)
+    assert_same_capture(read(tmp_path / "cap.bag"), cap)
 
 
 # --- reading conventions, on bags written by rosbags directly -------------------------------

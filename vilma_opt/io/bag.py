@@ -470,6 +470,24 @@ def _wrap(a: np.ndarray) -> np.ndarray:
     return (a + np.pi) % (2.0 * np.pi) - np.pi
 
 
+def _unwrap_columns(median: np.ndarray, known: np.ndarray) -> np.ndarray:
+    """Column angles made continuous across gaps of missing columns.
+
+    np.unwrap would take a gap of g columns, whose true change is g steps and may exceed pi, as
+    a wrap. The step is first found from neighbouring known columns (unambiguous while below pi;
+    without neighbours, from the first pair), then each change is taken nearest g such steps.
+    """
+    if known.size < 2:
+        return median
+    gaps = np.diff(known)
+    change = _wrap(np.diff(median))
+    neighbours = gaps == 1
+    step = float(np.median(change[neighbours])) if neighbours.any() else change[0] / gaps[0]
+    predicted = step * gaps
+    steps = predicted + _wrap(change - predicted)
+    return median[0] + np.concatenate(([0.0], np.cumsum(steps)))
+
+
 def _equal_spacing(path: Path, capture: Capture, rotation: np.ndarray) -> tuple[float, float]:
     """angle_min and angle_increment of the laser angles; OutputError unless equally spaced."""
     a = capture.angle_rad
@@ -489,7 +507,7 @@ def _equal_spacing(path: Path, capture: Capture, rotation: np.ndarray) -> tuple[
     # Median around each column's first valid angle, so a column at +-pi does not split.
     ref = phi[np.argmax(valid, axis=0)[known], known]
     median = ref + np.nanmedian(_wrap(phi[:, known] - ref), axis=0)
-    median = np.unwrap(median)
+    median = _unwrap_columns(median, known)
     step = (median[-1] - median[0]) / (known[-1] - known[0]) if known.size > 1 else 0.0
     start = median[0] - step * known[0]
     line = start + step * np.arange(n_beams)
