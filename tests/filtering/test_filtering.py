@@ -91,9 +91,12 @@ def _brute_force_paper_rule(points: np.ndarray, k: int, m_sd: float):
     return mu_p, sigma_p, ~(mu_p + sigma_p > threshold)
 
 
-@pytest.mark.parametrize(("engine", "rtol"), [("scipy", 1e-12), ("open3d", 1e-5)])
+@pytest.mark.parametrize(
+    ("engine", "rtol"), [("scipy", 1e-12), ("open3d", 1e-12), ("octree", 1e-12)]
+)
 def test_paper_rule_equals_brute_force(engine, rtol):
-    """scipy's tree is float64-exact; Open3D's runs in float32 (7 digits), decisions unchanged."""
+    """Every engine's distances are float64-exact (open3d's float32 candidates are recomputed in
+    float64), so mu_p equals the brute force's to its summation order, decisions unchanged."""
     rng = np.random.default_rng(3)
     pts = np.concatenate([rng.normal(5, 1, (700, 3)), rng.uniform(-3, 13, (60, 3))])
     mu, sigma = knn_distance_stats_kdtree(pts, 50, engine=engine)

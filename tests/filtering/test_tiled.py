@@ -107,7 +107,7 @@ def test_engines_give_the_same_distances_bit_for_bit(clusters, monkeypatch):
     b = knn_distance_stats_kdtree(pts, 50, engine="open3d")
     np.testing.assert_array_equal(a[0], b[0])
     np.testing.assert_array_equal(a[1], b[1])
-    res = statistical_outlier_filter(clusters)  # default engine open3d
+    res = statistical_outlier_filter(clusters, engine="open3d")
     _assert_identical(res, _reference(clusters))
     # No spare candidates: every query fails the float32 check and is asked again with 4x more.
     monkeypatch.setattr(filtering_knn, "_O3D_EXTRA", 0)
@@ -143,7 +143,7 @@ def test_exact_moments_are_exact_and_grouping_free():
     assert (parts.mean(), parts.std()) == (whole.mean(), whole.std())  # bit for bit
 
 
-@pytest.mark.parametrize("engine", ["scipy", "open3d"])
+@pytest.mark.parametrize("engine", ["scipy", "open3d", "octree"])
 @pytest.mark.parametrize(
     ("tile_m", "tiles"),
     [(100.0, 1), (1.5, 42)],  # one tile; many
@@ -160,7 +160,9 @@ def test_tiled_equals_untiled_on_the_corridor(corridor, engine, tile_m, tiles):
         assert st.points_recomputed > 0
 
 
-@pytest.mark.parametrize("engine", [pytest.param("scipy", marks=pytest.mark.slow), "open3d"])
+@pytest.mark.parametrize(
+    "engine", [pytest.param("scipy", marks=pytest.mark.slow), "open3d", "octree"]
+)
 def test_tiles_smaller_than_the_neighbour_distance(clusters, engine):
     """0.2 m tiles, while the 50th neighbour lies 0.23 m away (median): the margin (capped at one
     tile) misses many neighbours, most points take the exact search, and it stays exact."""
@@ -289,7 +291,7 @@ def test_too_few_points(tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("engine", ["scipy", "open3d"])
+@pytest.mark.parametrize("engine", ["scipy", "open3d", "octree"])
 def test_tiled_equals_untiled_on_a_bigger_capture(engine):
     """Four turns at 401 beams (152 k points), tiles 0.5-3 m, split tiles, shuffled chunks."""
     dev = small_device(beams=401)

@@ -9,6 +9,7 @@ import numpy as np
 from ..errors import DataError
 from ..numerics import ProgressFn
 
+ENGINES = ("octree", "open3d", "scipy")  # octree: the default (:mod:`.octree`), ~5x open3d's
 _O3D_EXTRA = 4  # candidates beyond the kq needed (at 3 M points 0.05 % of queries then retry)
 _F32_SLACK = 2.0**-21  # |float32 distance - true distance| <= slack * (R + d), R = largest |coord|
 _QUERY_ELEMENTS = 2_000_000  # open3d: queries x candidates per knn_search call (~60 MB)
@@ -30,13 +31,15 @@ class KnnIndex:
     Points and queries are put in Morton (Z curve) order first: only distances are returned, and
     the locality makes the tree build ~2x and the search ~10 % faster. Sets of fewer than 20 000
     points use scipy's tree whatever the engine (the same numbers, a fraction of the overhead).
+    ``octree`` (:func:`knn_self_stats`) answers only a set's own points; here, for any queries,
+    it is the open3d tree.
     """
 
-    def __init__(self, points: np.ndarray, engine: str = "open3d") -> None:
+    def __init__(self, points: np.ndarray, engine: str = "octree") -> None:
         self.points = np.ascontiguousarray(points, np.float64).reshape(-1, 3)
         self.n = int(self.points.shape[0])
-        if engine not in ("open3d", "scipy"):
-            raise ValueError(f"unknown k-d tree engine {engine!r} (open3d or scipy)")
+        check_engine(engine)
+        engine = "open3d" if engine == "octree" else engine
         self.engine = engine if self.n >= _O3D_MIN_POINTS else "scipy"
         if self.engine == "scipy":
             from scipy.spatial import cKDTree
@@ -115,6 +118,12 @@ class KnnIndex:
         return d
 
 
+def check_engine(engine: str) -> None:
+    """ValueError unless ``engine`` is one of :data:`ENGINES`."""
+    if engine not in ENGINES:
+        raise ValueError(f"unknown nearest-neighbour engine {engine!r} ({', '.join(ENGINES)})")
+
+
 def _spread_bits(v: np.ndarray) -> np.ndarray:
     """The low 21 bits of ``v`` spread to every third bit of a uint64."""
     v = v.astype(np.uint64) & np.uint64(0x1FFFFF)
@@ -153,20 +162,23 @@ def knn_distance_stats_kdtree(
     neighbors: int,
     *,
     queries: np.ndarray | None = None,
-    engine: str = "open3d",
+    engine: str = "octree",
     chunk: int = 65_536,
     progress: ProgressFn | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Mean and std of the distances to each point's ``neighbors`` nearest others, from a k-d tree.
+    """Mean and std of the distances to each point's ``neighbors`` nearest others.
 
-    For every point, or only for the indices ``queries``. Both engines give the exact float64
-    distances, the same numbers bit for bit (:class:`KnnIndex`): ``engine="open3d"`` (default)
-    finds candidates with Open3D's nanoflann k-d tree on all cores in float32 about the centroid
-    and recomputes their distances in float64 (at 9 M points ~10 % less CPU than scipy, 22 % more
-    than the float32 distances it used before); ``"scipy"`` is scipy's cKDTree in float64, the
-    reference.
+    For every point, or only for the indices ``queries``. Every engine gives the exact float64
+    distances and the same numbers bit for bit: ``"octree"`` (default,
+    :func:`~vilma_opt.filtering.octree.knn_self_stats`: an implicit octree over Morton-sorted
+    points, compiled, ~5x faster than open3d's path at 3.5 M points); ``"open3d"``: candidates
+    from Open3D's nanoflann k-d tree in float32 about the centroid, their distances recomputed in
+    float64 (:class:`KnnIndex`); ``"scipy"``: scipy's cKDTree in float64, the reference.
     """
+    check_engine(engine)
     pts = np.asarray(points_xyz, np.float64)
+    if engine == "octree":
+        return _octree_stats(pts, neighbors, queries, progress)
     q_idx = np.arange(pts.shape[0]) if queries is None else np.asarray(queries)
     mean = np.empty(q_idx.size)
     std = np.empty(q_idx.size)
@@ -178,3 +190,24 @@ def knn_distance_stats_kdtree(
         if progress:
             progress(b, q_idx.size)
     return mean, std
+
+
+def _octree_stats(
+    pts: np.ndarray, neighbors: int, queries: np.ndarray | None, progress: ProgressFn | None
+) -> tuple[np.ndarray, np.ndarray]:
+    """knn_self_stats for all points or the indices ``queries`` (put first in the set)."""
+    from .octree import knn_self_stats
+
+    n = pts.shape[0]
+    if n <= neighbors:  # as KnnIndex: the rows end in inf (mean inf, std nan)
+        m = n if queries is None else np.size(queries)
+        return np.full(m, np.inf), np.full(m, np.nan)
+    if queries is None:
+        mean, std, _ = knn_self_stats(pts, neighbors, progress=progress)
+        return mean, std
+    unique, inverse = np.unique(np.asarray(queries, np.int64), return_inverse=True)
+    rest = np.ones(n, bool)
+    rest[unique] = False
+    reordered = np.concatenate([pts[unique], pts[rest]])
+    mean, std, _ = knn_self_stats(reordered, neighbors, unique.size, progress=progress)
+    return mean[inverse], std[inverse]

@@ -9,10 +9,12 @@ is a different rule (it compares only the mean distance, counts the point itself
 neighbours and keeps ``mu_p < mu + std_ratio * sigma``); it is offered as ``OutlierMethod.OPEN3D``
 with std_ratio = m_sd.
 
-The neighbours for the paper's rule come, by default, from a k-d tree (``PAPER_KDTREE``: Open3D's
-nanoflann tree on all cores finds candidates in float32 about the centroid, their distances are
-recomputed in float64 and float32 near-ties asked again, so the distances are exact, bit for bit
-scipy's float64 cKDTree's: :mod:`vilma_opt.filtering.knn`) or from the scan grid (``PAPER_GRID``,
+The neighbours for the paper's rule come, by default, from an exact search (``PAPER_KDTREE``,
+:mod:`vilma_opt.filtering.knn`; its engines give the same float64 distances bit for bit:
+``octree``, the default, an implicit octree over Morton-sorted points, compiled and parallel
+(:mod:`vilma_opt.filtering.octree`); ``open3d``, Open3D's nanoflann tree proposing candidates
+in float32, their distances recomputed in float64; ``scipy``, the float64 cKDTree, the
+reference) or from the scan grid (``PAPER_GRID``,
 :mod:`vilma_opt.filtering.grid`): candidates from the point's own profile and its neighbours', an
 approximate search, slower than the k-d tree and not the default.
 
@@ -70,13 +72,14 @@ def statistical_outlier_filter(
     profile_window: int = 16,
     cross_beams: int = 6,
     progress: ProgressFn | None = None,
-    engine: str = "open3d",
+    engine: str = "octree",
     tile_m: float | None = None,
     tile_points: int | None = None,
 ) -> OutlierResult:
     """Step two (Sec. 3.3): statistical outlier removal, by default with the paper's rule.
 
-    ``engine``: the k-d tree of ``PAPER_KDTREE`` (open3d or scipy; the same exact distances).
+    ``engine``: the exact search of ``PAPER_KDTREE`` (octree, open3d or scipy; the same exact
+    distances, :func:`~vilma_opt.filtering.knn.knn_distance_stats_kdtree`).
     ``tile_m`` or ``tile_points`` runs it tiled (:func:`tiled_statistical_outlier_filter`, the
     same decisions with bounded memory; ``PAPER_KDTREE`` only).
     """
@@ -154,7 +157,7 @@ def tiled_statistical_outlier_filter(
     *,
     neighbors: int = 50,
     std_multiplier: float = 0.15,
-    engine: str = "open3d",
+    engine: str = "octree",
     tile_m: float | None = None,
     tile_points: int | None = None,
     margin_m: float | None = None,

@@ -18,7 +18,8 @@ from ..config import FilterConfig, OutlierMethod
 from ..errors import ConfigError, DataError
 from ..model import Cloud
 from ..numerics import ProgressFn
-from .knn import KnnIndex, distance_stats
+from .knn import KnnIndex, check_engine, distance_stats
+from .octree import knn_self_stats
 from .moments import ExactMoments
 from .tiles import (
     IO_ROWS,
@@ -97,8 +98,10 @@ class TiledOutlierFilter:
     when ``finish`` ends (also when its iteration stops early or raises), by :meth:`close`, or at
     garbage collection. ``stats()`` reports what was done (:class:`TiledOutlierStats`).
 
-    ``engine="open3d"`` (default) or ``"scipy"``: the same numbers; open3d takes ~10 % less CPU
-    at 9 M points, scipy's tree less memory. ``track_index=True`` keeps each point's position in
+    ``engine="octree"`` (default, :mod:`.octree`), ``"open3d"`` or ``"scipy"``: the same numbers;
+    the octree takes ~1/5 of open3d's time at 3.5 M points, open3d ~10 % less CPU than scipy at
+    9 M points, scipy's tree less memory. The octree searches a tile's own points; the margin
+    sample and the recomputed points (queries outside the set) use the open3d tree. ``track_index=True`` keeps each point's position in
     the order of ``add`` for :meth:`finish_tiles`, which yields every tile's points with mu_p,
     sigma_p and the keep mask.
     Fewer than ``neighbors + 1`` points in all: nothing is removed (as :func:`filter_cloud`).
@@ -111,7 +114,7 @@ class TiledOutlierFilter:
         *,
         neighbors: int | None = None,
         std_multiplier: float | None = None,
-        engine: str = "open3d",
+        engine: str = "octree",
         tile_m: float | None = None,
         tile_points: int | None = None,
         margin_m: float | None = None,
@@ -123,8 +126,7 @@ class TiledOutlierFilter:
                 "the tiled outlier filter implements filter.outlier_method = paper-kdtree (exact "
                 f"neighbours) only, not {OutlierMethod(cfg.outlier_method).value}"
             )
-        if engine not in ("open3d", "scipy"):
-            raise ValueError(f"unknown k-d tree engine {engine!r} (open3d or scipy)")
+        check_engine(engine)
         self.neighbors = int(neighbors if neighbors is not None else cfg.outlier_neighbors)
         self.std_multiplier = float(
             std_multiplier if std_multiplier is not None else cfg.outlier_std_multiplier
@@ -511,9 +513,6 @@ class TiledOutlierFilter:
         region = np.concatenate([own, halo]) if halo.size else own
         del halo
         st.max_region_points = max(st.max_region_points, region.shape[0])
-        index = KnnIndex(region, self.engine)
-        del region
-        self._note_rss()
         # A point whose k-th distance is at most its distance to the region's boundary has its
         # exact neighbours; faces beyond the cloud's bounding box are infinitely far.
         elo = np.where(leaf.elo <= self._gmin, -np.inf, leaf.elo)
@@ -522,21 +521,36 @@ class TiledOutlierFilter:
         mean = np.empty(n)
         std = np.empty(n)
         exact = np.empty(n, bool)
-        chunk = 65_536  # query buffers ~200 MB
-        for a in range(0, n, chunk):
-            b = min(a + chunk, n)
-            q = own[a:b]
-            d = index.query(q, k + 1)
-            reach = np.minimum((q - elo).min(axis=1), (ehi - q).min(axis=1))
-            exact[a:b] = d[:, k] <= reach * (1.0 - 1e-12)  # reach is rounded once (2**-53)
-            with np.errstate(invalid="ignore"):  # rows with inf are redone
-                mean[a:b], std[a:b] = distance_stats(d[:, 1:])
-            bad = np.flatnonzero(~exact[a:b])
-            if bad.size:
-                self._redo.add(pos, a + bad, q[bad], d[bad, k])
+        if self.engine == "octree" and region.shape[0] > k:
+            mean, std, kth = knn_self_stats(region, k, n)
+            del region
             self._note_rss()
+            reach = np.minimum((own - elo).min(axis=1), (ehi - own).min(axis=1))
+            exact = kth <= reach * (1.0 - 1e-12)  # reach is rounded once (2**-53)
+            bad = np.flatnonzero(~exact)
+            if bad.size:
+                self._redo.add(pos, bad, own[bad], kth[bad])
             if progress:
-                progress(done + b, total)
+                progress(done + n, total)
+        else:
+            index = KnnIndex(region, self.engine)
+            del region
+            self._note_rss()
+            chunk = 65_536  # query buffers ~200 MB
+            for a in range(0, n, chunk):
+                b = min(a + chunk, n)
+                q = own[a:b]
+                d = index.query(q, k + 1)
+                reach = np.minimum((q - elo).min(axis=1), (ehi - q).min(axis=1))
+                exact[a:b] = d[:, k] <= reach * (1.0 - 1e-12)
+                with np.errstate(invalid="ignore"):  # rows with inf are redone
+                    mean[a:b], std[a:b] = distance_stats(d[:, 1:])
+                bad = np.flatnonzero(~exact[a:b])
+                if bad.size:
+                    self._redo.add(pos, a + bad, q[bad], d[bad, k])
+                self._note_rss()
+                if progress:
+                    progress(done + b, total)
         mean[~exact] = np.nan
         std[~exact] = np.nan
         st.points_recomputed += int(n - exact.sum())

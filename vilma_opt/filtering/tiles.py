@@ -35,7 +35,7 @@ class TiledOutlierStats:
     std_m: float = math.nan  # sigma: population std of mu_p
     neighbors: int = 50
     std_multiplier: float = 0.15
-    engine: str = "open3d"
+    engine: str = "octree"
     tile_m: float = math.nan  # XY side of the grid's tiles (split tiles are smaller)
     margin_m: float = math.nan  # halo read around every tile
     tiles: int = 0  # tiles processed (after splitting)
