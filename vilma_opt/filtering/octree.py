@@ -516,9 +516,10 @@ def _search_cells(
                 ) - margin_tol
             else:
                 margin = np.inf
-            # Only points within the margin can be proven neighbours; the previous query's
-            # k-th distance plus the step between them also bounds this one's (triangle
-            # inequality; 1e-9 covers the rounding), so only the points within both are ranked.
+            # Any bound with k + 1 candidates within it holds the k + 1 nearest, and the margin
+            # proves them exact. The previous query's (k+1)-th distance plus the step between
+            # the two is such a bound (triangle inequality; 1e-9 for the rounding) and is
+            # tighter: only the candidates within both are ranked.
             bound = margin
             if prev >= 0:
                 fx, fy, fz = qx - pts[prev, 0], qy - pts[prev, 1], qz - pts[prev, 2]
@@ -553,9 +554,6 @@ def _search_cells(
             _smallest_sorted(near, got, kq, hi, out, counts)
             for j in range(kq):
                 row[j] = np.sqrt(out[j])
-            if not row[kq - 1] < margin:
-                failed[i] = True
-                continue
             mean[i], std[i] = _row_stats(row, kq)
             kth[i] = row[kq - 1]
             prev = i
