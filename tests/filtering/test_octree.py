@@ -100,26 +100,30 @@ def test_the_first_queries_only_and_the_rest_as_candidates():
     assert all(v.shape == (0,) for v in empty)
 
 
-def test_every_search_path_is_taken_and_exact(monkeypatch):
-    """Small leaves force the parent-block search and, with a small cap, the best-first walk;
-    each path alone gives the brute force's numbers."""
-    pts = adversarial_sets()["dense_next_to_sparse"]
+@pytest.mark.parametrize("name", ["dense_next_to_sparse", "few_copies"])
+def test_every_search_path_is_taken_and_exact(monkeypatch, name):
+    """Small leaves force the parent-block search and, with no room there, the best-first walk;
+    each path alone gives the brute force's numbers. "few_copies": 30 copies of each of 40
+    points (more than a node's scan size, fewer than k + 1), so the walk meets level-0 nodes
+    that cannot be split."""
+    rng = np.random.default_rng(5)
+    sets = {**adversarial_sets(), "few_copies": np.repeat(rng.random((40, 3)), 30, axis=0)}
+    pts = sets[name]
     want = brute(pts, 50)
-    calls = {"best_first": 0}
+    walked = []
     walk = octree._best_first
 
     def counting(sorted_pts, key, lo, h, tol, queries, *args):
-        calls["best_first"] += int(queries.size)
+        walked.append(int(queries.size))
         return walk(sorted_pts, key, lo, h, tol, queries, *args)
 
     monkeypatch.setattr(octree, "_best_first", counting)
     for leaf, parent in ((512, 2048), (60, 240), (60, 0)):
         monkeypatch.setattr(octree, "LEAF_CANDIDATES", leaf)
         monkeypatch.setattr(octree, "PARENT_CANDIDATES", parent)
-        calls["best_first"] = 0
+        walked.clear()
         assert_same(knn_self_stats(pts, 50), want)
-        if parent == 0:  # every point not exact in its leaf's block walks the tree
-            assert calls["best_first"] > 100
+    assert sum(walked) > len(pts) // 2  # the last: most points walk the tree
 
 
 def test_through_the_engine_option_with_queries():
