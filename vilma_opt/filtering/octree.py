@@ -166,7 +166,25 @@ def _compact1(v):
 
 @njit(cache=True)
 def _lower_bound(key, value):
-    lo, hi = 0, key.size
+    return _lower_bound_in(key, value, 0, key.size)
+
+
+@njit(cache=True)
+def _lower_bound_from(key, value, start):
+    """The first index >= start whose key is >= value, by galloping from start (a cell's end,
+    searched from its start: ~log2 of the cell's size steps instead of the array's)."""
+    n = key.size
+    step = 1
+    hi = start
+    while hi < n and key[hi] < value:
+        start = hi + 1
+        hi = start + step
+        step *= 2
+    return _lower_bound_in(key, value, start, min(hi, n))
+
+
+@njit(cache=True)
+def _lower_bound_in(key, value, lo, hi):
     while lo < hi:
         mid = (lo + hi) >> 1
         if key[mid] < value:
@@ -239,7 +257,7 @@ def _block_count(key, prefix, level, top):
                     continue
                 nb = _spread1(x) | (_spread1(y) << np.uint64(1)) | (_spread1(z) << np.uint64(2))
                 a = _lower_bound(key, nb << shift)
-                b = n if level >= top else _lower_bound(key, (nb + np.uint64(1)) << shift)
+                b = n if level >= top else _lower_bound_from(key, (nb + np.uint64(1)) << shift, a)
                 total += b - a
     return total
 
@@ -467,7 +485,7 @@ def _search_cells(
                     if level >= top:
                         b = n
                     else:
-                        b = _lower_bound(key, (nb + np.uint64(1)) << shift)
+                        b = _lower_bound_from(key, (nb + np.uint64(1)) << shift, a)
                     if b > a:
                         run_a[runs] = a
                         run_b[runs] = b
