@@ -171,7 +171,7 @@ def main(argv: list[str] | None = None) -> int:
 
     t = time.perf_counter()
     cloud = make_cloud(args.profiles)
-    points = np.ascontiguousarray(cloud.points_xyz, np.float64)
+    points = np.array(cloud.points_xyz, np.float64)  # writeable: Open3D needs it
     n = points.shape[0]
     print(f"{n:,} points in {time.perf_counter() - t:.1f} s", flush=True)
     paper_rule(points[:20_000], "octree")  # compile or load the kernels outside the timing

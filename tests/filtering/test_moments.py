@@ -136,3 +136,16 @@ def test_float32_and_integer_values_are_taken_as_their_float64_values():
     ints = ExactMoments()
     ints.add(np.array([3, 7, 7, 11]))
     assert (ints.mean(), ints.std()) == (7.0, 8.0**0.5)
+
+
+def test_sums_are_exact_for_subnormal_negative_and_far_apart_values():
+    """The binned integer sums are the exact sums (in units of 2**-1126): subnormals and signs
+    in the sum, values 2**-470 to 2**470 in the sum of squares."""
+    x = np.array([5e-324, -1e-310, 2.0**-1000, -3.0, 0.1, -0.0, 2.0**1000, -(2.0**1000)])
+    m = ExactMoments()
+    m.add(x)
+    assert Fraction(m.s1, 2**1126) == sum(Fraction(v) for v in x.tolist())
+    y = np.array([2.0**-470, -(2.0**470), 0.1, -0.3, 1.0 + 2.0**-52])
+    m = ExactMoments()
+    m.add(y)
+    assert Fraction(m.s2, 2**1126) == sum(Fraction(v) ** 2 for v in y.tolist())

@@ -8,31 +8,55 @@ import math
 from fractions import Fraction
 
 import numpy as np
+from numba import njit
 
 from ..errors import DataError
 
 _MOMENT_SHIFT = 1126  # 2**-1126 is the least unit of an int mantissa of any float64
-_SUM_BLOCK = 1 << 22  # values per bincount: partial sums stay below 2**53, so they are exact
+_SUM_BLOCK = 1 << 30  # values per binning: the int64 bins' sums stay exact (below 2**36)
 
 
-def _exact_sum_scaled(values: np.ndarray) -> int:
-    """The exact sum of finite float64 values, as a Python int in units of 2**-1126."""
+@njit(cache=True)
+def _binned(x: np.ndarray) -> np.ndarray:
+    """(4, 2, 2048) int64: per binary exponent, the sums of the high and low 26-bit halves of
+    the integer mantissas of x, of h^2, of 2 h l and of l^2 (x = h + l, Veltkamp's split, each
+    product exact in float64). A value is mant * 2**(e - 1075) with e its exponent field (the
+    bin); the halves' sums stay exact in int64 below 2**36 values."""
+    bins = np.zeros((4, 2, 2048), np.int64)
+    for i in range(x.size):
+        v = x[i]
+        c = v * 134217729.0  # 2**27 + 1
+        h = c - (c - v)
+        low = v - h
+        for t in range(4):
+            if t == 0:
+                w = v
+            elif t == 1:
+                w = h * h
+            elif t == 2:
+                w = 2.0 * h * low
+            else:
+                w = low * low
+            bits = np.int64(np.float64(w).view(np.int64))
+            e = (bits >> 52) & 0x7FF
+            mant = bits & 0xFFFFFFFFFFFFF
+            if e == 0:
+                e = 1  # subnormal: mant * 2**(1 - 1075), no implicit bit
+            else:
+                mant |= 1 << 52
+            if bits < 0:
+                mant = -mant
+            bins[t, 0, e] += mant >> 26
+            bins[t, 1, e] += mant & ((1 << 26) - 1)
+    return bins
+
+
+def _scaled(hi: np.ndarray, lo: np.ndarray) -> int:
+    """The exact sum of the binned halves as a Python int in units of 2**-1126."""
     total = 0
-    flat = np.ascontiguousarray(values, np.float64).ravel()
-    for a in range(0, flat.size, _SUM_BLOCK):
-        v = flat[a : a + _SUM_BLOCK]
-        frac, exp = np.frexp(v)
-        mant = (frac * 9007199254740992.0).astype(np.int64)  # v = mant * 2**(exp - 53), exactly
-        hi = mant >> 26
-        lo = mant & ((1 << 26) - 1)  # mant = hi * 2**26 + lo, 0 <= lo < 2**26, |hi| < 2**27
-        e = exp.astype(np.int64) - 53
-        e0 = int(e.min()) if e.size else 0
-        bins = e - e0
-        sum_hi = np.bincount(bins, weights=hi.astype(np.float64))
-        sum_lo = np.bincount(bins, weights=lo.astype(np.float64))
-        for j in np.flatnonzero((sum_hi != 0) | (sum_lo != 0)):
-            part = (int(sum_hi[j]) << 26) + int(sum_lo[j])
-            total += part << (e0 + int(j) + _MOMENT_SHIFT)
+    for e in np.flatnonzero((hi != 0) | (lo != 0)).tolist():
+        part = (int(hi[e]) << 26) + int(lo[e])
+        total += part << (e - 1075 + _MOMENT_SHIFT)
     return total
 
 
@@ -58,15 +82,11 @@ class ExactMoments:
         if not np.all(np.isfinite(x)):
             raise DataError("outlier removal: a neighbour distance is not finite")
         self.n += int(x.size)
-        self.s1 += _exact_sum_scaled(x)
         for a in range(0, x.size, _SUM_BLOCK):
-            v = x[a : a + _SUM_BLOCK]
-            c = v * 134217729.0  # 2**27 + 1
-            h = c - (c - v)
-            low = v - h
-            self.s2 += _exact_sum_scaled(h * h)
-            self.s2 += _exact_sum_scaled(2.0 * h * low)
-            self.s2 += _exact_sum_scaled(low * low)
+            bins = _binned(np.ascontiguousarray(x[a : a + _SUM_BLOCK]))
+            self.s1 += _scaled(bins[0, 0], bins[0, 1])
+            for t in (1, 2, 3):
+                self.s2 += _scaled(bins[t, 0], bins[t, 1])
 
     def mean(self) -> float:
         if self.n == 0:

@@ -291,23 +291,28 @@ def _leaves(key, top, limit):
                 found += 1
         if kids == 0:
             break
+        # Each split cell's 8 children's starts (searched within the cell), in parallel.
+        bound = np.empty((m, 9), np.int64)
+        cshift = np.uint64(3 * (level - 1))
+        for c in prange(m):
+            if not split[c]:
+                continue
+            prefix = key[start[c]] >> shift
+            bound[c, 0] = start[c]
+            bound[c, 8] = end[c]
+            for q in range(1, 8):
+                v = ((prefix << np.uint64(3)) | np.uint64(q)) << cshift
+                bound[c, q] = _lower_bound_in(key, v, bound[c, q - 1], end[c])
         child_start = np.empty(kids, np.int64)
         child_end = np.empty(kids, np.int64)
-        cshift = np.uint64(3 * (level - 1))
         j = 0
         for c in range(m):
             if not split[c]:
                 continue
-            prefix = key[start[c]] >> shift
             for q in range(8):
-                a = _lower_bound(key, ((prefix << np.uint64(3)) | np.uint64(q)) << cshift)
-                a = max(a, start[c])
-                b = end[c] if q == 7 else _lower_bound(
-                    key, ((prefix << np.uint64(3)) | np.uint64(q + 1)) << cshift
-                )
-                if b > a:
-                    child_start[j] = a
-                    child_end[j] = b
+                if bound[c, q + 1] > bound[c, q]:
+                    child_start[j] = bound[c, q]
+                    child_end[j] = bound[c, q + 1]
                     j += 1
         start = child_start[:j]
         end = child_end[:j]

@@ -2,7 +2,7 @@
 
 The kernels live with their stages (:mod:`vilma_opt._kernels` for the sin(theta) score,
 :mod:`vilma_opt.start.floorline` and :mod:`vilma_opt.start.branch`, the outlier filter's
-:mod:`vilma_opt.filtering.octree`); this is the one place that knows them all, so it sits above
+:mod:`vilma_opt.filtering.octree` and :mod:`vilma_opt.filtering.moments`); this is the one place that knows them all, so it sits above
 the stages.
 """
 
@@ -12,6 +12,7 @@ import numpy as np
 
 from .._kernels import sin_score_keep
 from ..config import DeviceConfig, StartConfig
+from ..filtering.moments import ExactMoments
 from ..filtering.octree import knn_self_stats
 from ..model import Capture
 from ..start import StartScanner
@@ -30,6 +31,7 @@ def warm_up() -> None:
     sin_score_keep(np.zeros(2), 1.0, clamped=False)
     # Every octree kernel, the best-first walk included (a point alone is never exact in a block).
     knn_self_stats(np.concatenate([np.zeros((3, 3)), np.full((1, 3), 1e3)]), 2)
+    ExactMoments().add(np.ones(2))
     sin_score_keep(np.zeros(2), 1.0, clamped=True, total=0.0)
     device = DeviceConfig()
     n, b = 3, 16
