@@ -47,7 +47,9 @@ def morton_keys(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
 
     Returns the keys, the grid's origin (3,) and its cell side h (m).
     """
-    lo, hi = _bounds(points)
+    lo, hi, finite = _bounds(points)
+    if not finite:
+        raise DataError("the k-nearest-neighbour search needs finite coordinates")
     extent = float((hi - lo).max())
     h = extent / (2**BITS - 1) if extent > 0 else 1.0
     return _keys(points, lo, h), lo, h
@@ -76,18 +78,18 @@ def knn_self_stats(
         raise ValueError(f"need neighbors >= 1 and 0 <= n_queries <= {n}, not {neighbors}, {nq}")
     if n < kq:
         raise DataError(f"the k-nearest-neighbour search needs {kq} points, the set has {n}")
-    if not np.isfinite(pts).all():
-        raise DataError("the k-nearest-neighbour search needs finite coordinates")
-    key, lo, h = morton_keys(pts)
+    key, lo, h = morton_keys(pts)  # DataError for a coordinate that is not finite
     order = np.argsort(key)
     key, sorted_pts = _gather(key, pts, order)
     top = BITS
     levels, starts, ends = _leaves(key, top, LEAF_CANDIDATES)
     tol = _MARGIN_RTOL * (2**BITS) * h
-    mean = np.full(n, np.nan)
-    std = np.full(n, np.nan)
-    kth = np.full(n, np.nan)
-    want = np.where(order < nq, _point_levels(levels, starts, ends, n), -1)  # level to search at
+    # The results go straight to the points' input order (order[i] for sorted point i); a few
+    # arrays the size of the cloud, each written once (a fresh page costs ~us on a VM).
+    mean = np.empty(nq)
+    std = np.empty(nq)
+    kth = np.empty(nq)
+    want = _wants(levels, starts, ends, order, nq)  # the level to search a point at, -1: none
     failed = np.zeros(n, bool)
     # The leaves in groups of ~PROGRESS_POINTS points, for progress (parallel within a group).
     cuts = np.searchsorted(ends, np.arange(PROGRESS_POINTS, n, PROGRESS_POINTS)).tolist()
@@ -95,32 +97,30 @@ def knn_self_stats(
         if b > a:
             failed |= _search_cells(
                 sorted_pts, key, lo, h, tol, levels[a:b], starts[a:b], ends[a:b], want, kq, top,
-                n, mean, std, kth,
+                n, order, mean, std, kth,
             )
         if progress and b > 0:
             progress(int(np.count_nonzero(order[: ends[b - 1]] < nq)), nq)
     if failed.any():
-        want = np.where(failed, want + 1, -1)
+        want = np.where(failed, want + np.int8(1), np.int8(-1))
         levels, starts, ends = _cells_of(key, want, top)
         failed = _search_cells(
             sorted_pts, key, lo, h, tol, levels, starts, ends, want, kq, top,
-            PARENT_CANDIDATES, mean, std, kth,
+            PARENT_CANDIDATES, order, mean, std, kth,
         )
-    _best_first(sorted_pts, key, lo, h, tol, np.flatnonzero(failed), kq, top, mean, std, kth)
-    q = np.flatnonzero(order < nq)
-    out = np.empty((3, nq))
-    out[0, order[q]] = mean[q]
-    out[1, order[q]] = std[q]
-    out[2, order[q]] = kth[q]
-    return out[0], out[1], out[2]
+    walk = np.flatnonzero(failed)
+    _best_first(sorted_pts, key, lo, h, tol, walk, kq, top, order, mean, std, kth)
+    return mean, std, kth
 
 
-def _point_levels(levels: np.ndarray, starts: np.ndarray, ends: np.ndarray, n: int) -> np.ndarray:
-    """Each sorted point's leaf level (the leaves, sorted by start, tile the sorted points)."""
-    out = np.repeat(levels, ends - starts)
-    if out.size != n:  # cannot happen: every point is in one leaf
-        raise DataError("k-nearest-neighbour octree: the leaves do not cover the points")
-    return out
+@njit(cache=True, parallel=True)
+def _wants(levels, starts, ends, order, nq):
+    """Each sorted point's leaf level if it is a query (order < nq), else -1 (int8)."""
+    want = np.empty(order.size, np.int8)
+    for c in prange(levels.size):
+        for i in range(starts[c], ends[c]):
+            want[i] = levels[c] if order[i] < nq else -1
+    return want
 
 
 def _cells_of(
@@ -196,14 +196,17 @@ def _lower_bound_in(key, value, lo, hi):
 
 @njit(cache=True)
 def _bounds(points):
+    """The bounding box's corners, and whether every coordinate is finite."""
     lo = points[0].copy()
     hi = points[0].copy()
-    for i in range(1, points.shape[0]):
+    finite = True
+    for i in range(points.shape[0]):
         for a in range(3):
             v = points[i, a]
+            finite &= np.isfinite(v)
             lo[a] = min(lo[a], v)
             hi[a] = max(hi[a], v)
-    return lo, hi
+    return lo, hi, finite
 
 
 @njit(cache=True, parallel=True)
@@ -445,7 +448,7 @@ def _insertion_sort(a, n):
 
 @njit(cache=True, parallel=True)
 def _search_cells(
-    pts, key, lo, h, margin_tol, levels, starts, ends, want, kq, top, cap, mean, std, kth
+    pts, key, lo, h, margin_tol, levels, starts, ends, want, kq, top, cap, order, mean, std, kth
 ):
     """Search each cell's points to be searched at its level (``want``) among the cell's 3 x 3 x 3
     block; returns the points whose result is not proven exact, or whose block holds more than
@@ -546,7 +549,8 @@ def _search_cells(
             bound = margin
             if prev >= 0:
                 fx, fy, fz = qx - pts[prev, 0], qy - pts[prev, 1], qz - pts[prev, 2]
-                bound = min(bound, (kth[prev] + np.sqrt(fx * fx + fy * fy + fz * fz)) * (1.0 + 1e-9))
+                step = np.sqrt(fx * fx + fy * fy + fz * fz)
+                bound = min(bound, (kth[order[prev]] + step) * (1.0 + 1e-9))
             bound2 = bound * bound
             for j in range(total):  # a loop of its own, so that it vectorises
                 ex = cx_[j] - qx
@@ -577,8 +581,9 @@ def _search_cells(
             _smallest_sorted(near, got, kq, hi, out, counts)
             for j in range(kq):
                 row[j] = np.sqrt(out[j])
-            mean[i], std[i] = _row_stats(row, kq)
-            kth[i] = row[kq - 1]
+            o = order[i]
+            mean[o], std[o] = _row_stats(row, kq)
+            kth[o] = row[kq - 1]
             prev = i
     return failed
 
@@ -664,7 +669,7 @@ _SCAN_POINTS = 24  # a node of at most this many points is scanned rather than s
 
 
 @njit(cache=True, parallel=True)
-def _best_first(pts, key, lo, h, margin_tol, queries, kq, top, mean, std, kth):
+def _best_first(pts, key, lo, h, margin_tol, queries, kq, top, order, mean, std, kth):
     """Exact k nearest of each query (sorted point index) by a best-first walk of the implicit
     octree: nodes in order of their distance to the query, a node farther than the current
     (k+1)-th distance (less the rounding) pruned, small nodes scanned."""
@@ -730,5 +735,6 @@ def _best_first(pts, key, lo, h, margin_tol, queries, kq, top, mean, std, kth):
         _insertion_sort(best, kq)
         for j in range(kq):
             row[j] = np.sqrt(best[j])
-        mean[i], std[i] = _row_stats(row, kq)
-        kth[i] = row[kq - 1]
+        o = order[i]
+        mean[o], std[o] = _row_stats(row, kq)
+        kth[o] = row[kq - 1]
