@@ -167,7 +167,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--cap", type=float, default=300.0, help="seconds before a CLI peer is stopped")
     ap.add_argument("--no-clients", action="store_true", help="skip PCL and CloudCompare")
     ap.add_argument("--out", type=Path, default=RESULTS / "sor")
+    ap.add_argument("--report", action="store_true", help="rewrite the .md from the .json only")
     args = ap.parse_args(argv)
+    if args.report:
+        result = json.loads(args.out.with_suffix(".json").read_text())
+        args.out.with_suffix(".md").write_text(report(result))
+        return 0
 
     t = time.perf_counter()
     cloud = make_cloud(args.profiles)
@@ -269,7 +274,11 @@ def report(result: dict[str, Any]) -> str:
         lines.append(f"| {row['name']} | {_seconds(row)} | {cpu} | {ratio} | {kept} | {same} |")
     first = result["rows"][0]
     o3d = result["rows"][3]
+    differ = [round((1 - row["same"]) * result["points"]) for row in result["rows"][:2]]
     lines += [
+        "",
+        f"Decisions that differ from the exact rule's (scipy's): octree {differ[0]}, open3d "
+        f"engine {differ[1]}, of {result['points']:,}.",
         "",
         f"**Octree vs Open3D's filter: {result['ratio_open3d_over_octree']:.2f}x** (median wall of "
         f"{result['repeat']} interleaved runs each: octree "
