@@ -1,4 +1,4 @@
-"""Statistical outlier removal side by side: our exact engines against the peers, one cloud, one run.
+"""Statistical outlier removal side by side: our exact engines and the peers, one cloud, one run.
 
 The cloud is what the pipeline's SOR step receives: the analytic corridor (vilma_opt/testing/
 analytic.py) at the Faro's 8534 beams and 95 Hz, a push-and-roll motion with an off-centre

@@ -73,7 +73,8 @@ def adversarial_sets() -> dict[str, np.ndarray]:
         ),
         "utm_offsets": rng.normal(0.0, 2.0, (1500, 3)) + [512_345.678, 5_432_109.876, 312.5],
         "profile_lines": np.concatenate(  # a scanner's profiles: dense lines 1 cm apart
-            [np.c_[np.full(300, 0.01 * j), np.linspace(-1, 1, 300), np.zeros(300)] for j in range(8)]
+            [np.c_[np.full(300, 0.01 * j), np.linspace(-1, 1, 300), np.zeros(300)]
+             for j in range(8)]
         ),
     }
 
@@ -197,3 +198,22 @@ def test_equals_scipy_on_random_mixtures(case):
     d = KnnIndex(pts, "scipy").query(pts, k + 1)
     mean, std = distance_stats(d[:, 1:])
     assert_same(knn_self_stats(pts, k), (mean, std, d[:, -1]))
+
+
+@pytest.mark.parametrize("name", ["uniform", "duplicates", "cell_boundaries", "utm_offsets"])
+def test_index_for_any_query_points_equals_scipy(name):
+    """KnnIndex(engine="octree") (best-first walks) for query points in the set, near it and far
+    outside its bounding box, and for a set smaller than k + 1 (rows padded with inf)."""
+    pts = adversarial_sets()[name]
+    rng = np.random.default_rng(11)
+    span = pts.max(axis=0) - pts.min(axis=0) + 1.0
+    near = pts[:50] + rng.normal(0, 1e-3, (50, 3))
+    far = pts.mean(axis=0) + 3 * span * rng.normal(size=(20, 3))
+    queries = np.concatenate([pts[::7], near, far])
+    for kq in (1, 51):
+        np.testing.assert_array_equal(
+            KnnIndex(pts, "octree").query(queries, kq), KnnIndex(pts, "scipy").query(queries, kq)
+        )
+    few = KnnIndex(pts[:10], "octree").query(queries[:5], 51)
+    np.testing.assert_array_equal(few, KnnIndex(pts[:10], "scipy").query(queries[:5], 51))
+    assert np.isinf(few[:, 10:]).all() and np.isfinite(few[:, :10]).all()

@@ -31,17 +31,21 @@ class KnnIndex:
     Points and queries are put in Morton (Z curve) order first: only distances are returned, and
     the locality makes the tree build ~2x and the search ~10 % faster. Sets of fewer than 20 000
     points use scipy's tree whatever the engine (the same numbers, a fraction of the overhead).
-    ``octree`` (:func:`knn_self_stats`) answers only a set's own points; here, for any queries,
-    it is the open3d tree.
+    ``octree``: best-first walks of an implicit octree over Morton-sorted points
+    (:class:`~vilma_opt.filtering.octree.OctreeIndex`, compiled, the same numbers; the engine for
+    few queries; a set's own points all at once: :func:`knn_distance_stats_kdtree`).
     """
 
     def __init__(self, points: np.ndarray, engine: str = "octree") -> None:
         self.points = np.ascontiguousarray(points, np.float64).reshape(-1, 3)
         self.n = int(self.points.shape[0])
         check_engine(engine)
-        engine = "open3d" if engine == "octree" else engine
-        self.engine = engine if self.n >= _O3D_MIN_POINTS else "scipy"
-        if self.engine == "scipy":
+        self.engine = engine if self.n >= _O3D_MIN_POINTS or engine == "octree" else "scipy"
+        if self.engine == "octree":
+            from .octree import OctreeIndex
+
+            self._octree = OctreeIndex(self.points)
+        elif self.engine == "scipy":
             from scipy.spatial import cKDTree
 
             self._tree = cKDTree(self.points)
@@ -66,6 +70,8 @@ class KnnIndex:
         k = min(kq, self.n)
         if m == 0 or k == 0:
             return out
+        if self.engine == "octree":
+            return self._octree.query(q, kq)
         if self.engine == "scipy":
             workers = -1 if m >= 4096 else 1  # threads cost more than they give on few queries
             out[:, :k] = np.asarray(self._tree.query(q, k=k, workers=workers)[0]).reshape(m, k)

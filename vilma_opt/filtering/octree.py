@@ -113,6 +113,29 @@ def knn_self_stats(
     return mean, std, kth
 
 
+class OctreeIndex:
+    """Exact sorted float64 distances from any query points to their ``kq`` nearest points of a
+    set (:class:`~vilma_opt.filtering.knn.KnnIndex`'s numbers), by best-first walks of the
+    implicit octree: for few queries, or queries not in the set (the tiled filter's recomputed
+    points); a set's own points all at once are :func:`knn_self_stats`' job."""
+
+    def __init__(self, points: np.ndarray) -> None:
+        pts = np.ascontiguousarray(points, np.float64).reshape(-1, 3)
+        self.n = int(pts.shape[0])
+        if self.n:
+            key, self._lo, self._h = morton_keys(pts)
+            self._key, self._pts = _gather(key, pts, np.argsort(key))
+            self._tol = _MARGIN_RTOL * (2**BITS) * self._h
+
+    def query(self, queries: np.ndarray, kq: int) -> np.ndarray:
+        q = np.ascontiguousarray(queries, np.float64).reshape(-1, 3)
+        if self.n == 0 or q.shape[0] == 0:
+            return np.full((q.shape[0], kq), np.inf)
+        if not np.isfinite(q).all():
+            raise DataError("the k-nearest-neighbour search needs finite query coordinates")
+        return _walk_rows(self._pts, self._key, self._lo, self._h, self._tol, q, kq, BITS)
+
+
 @njit(cache=True, parallel=True)
 def _wants(levels, starts, ends, order, nq):
     """Each sorted point's leaf level if it is a query (order < nq), else -1 (int8)."""
@@ -537,9 +560,10 @@ def _search_cells(
                 continue
             qx, qy, qz = pts[i, 0], pts[i, 1], pts[i, 2]
             if not everything:
-                margin = min(
-                    min(qx - x_lo, x_hi - qx), min(min(qy - y_lo, y_hi - qy), min(qz - z_lo, z_hi - qz))
-                ) - margin_tol
+                gx = min(qx - x_lo, x_hi - qx)
+                gy = min(qy - y_lo, y_hi - qy)
+                gz = min(qz - z_lo, z_hi - qz)
+                margin = min(gx, min(gy, gz)) - margin_tol
             else:
                 margin = np.inf
             # Any bound with k + 1 candidates within it holds the k + 1 nearest, and the margin
@@ -668,73 +692,95 @@ _BUCKETS = 128  # of the bucket select
 _SCAN_POINTS = 24  # a node of at most this many points is scanned rather than split
 
 
+@njit(cache=True)
+def _walk(pts, key, lo, h, margin_tol, q0, q1, q2, kq, top, best):
+    """The squared distances from (q0, q1, q2) to its kq nearest points of the set, as a max-heap
+    in best[:count] (count = min(kq, n), returned), by a best-first walk of the implicit octree:
+    nodes in order of their distance to the query, a node farther than the current kq-th distance
+    (less the rounding) pruned, small nodes (and level 0) scanned. Any query point, in the set or
+    not."""
+    n = pts.shape[0]
+    cap = 256
+    hd = np.empty(cap)
+    hl = np.empty(cap, np.int64)
+    hp = np.empty(cap, np.uint64)
+    count = 0
+    _heap_push(hd, hl, hp, 0, 0.0, top, np.uint64(0))
+    size = 1
+    while size > 0:
+        d, level, prefix = hd[0], hl[0], hp[0]
+        size = _heap_pop(hd, hl, hp, size)
+        if count == kq and d - margin_tol > np.sqrt(best[0]):
+            break  # every remaining node is at least this far
+        shift = np.uint64(3 * level)
+        a = _lower_bound(key, prefix << shift)
+        b = n if level >= top else _lower_bound_from(key, (prefix + np.uint64(1)) << shift, a)
+        if b - a <= _SCAN_POINTS or level == 0:
+            for j in range(a, b):
+                ex = pts[j, 0] - q0
+                ey = pts[j, 1] - q1
+                ez = pts[j, 2] - q2
+                d2 = (ex * ex + ey * ey) + ez * ez
+                if count < kq:
+                    _max_heap_push(best, count, d2)
+                    count += 1
+                elif d2 < best[0]:
+                    _max_heap_replace(best, kq, d2)
+            continue
+        child_size = h * (1 << (level - 1))
+        cshift = np.uint64(3 * (level - 1))
+        ca = a
+        for c in range(8):
+            child = (prefix << np.uint64(3)) | np.uint64(c)
+            cb = b if c == 7 else _lower_bound_in(key, (child + np.uint64(1)) << cshift, ca, b)
+            if cb > ca:
+                x = _compact1(child)
+                y = _compact1(child >> np.uint64(1))
+                z = _compact1(child >> np.uint64(2))
+                cd = _box_distance(q0, q1, q2, lo, child_size, x, y, z)
+                if not (count == kq and cd - margin_tol > np.sqrt(best[0])):
+                    if size == cap:
+                        cap *= 2
+                        hd2 = np.empty(cap)
+                        hl2 = np.empty(cap, np.int64)
+                        hp2 = np.empty(cap, np.uint64)
+                        hd2[:size] = hd[:size]
+                        hl2[:size] = hl[:size]
+                        hp2[:size] = hp[:size]
+                        hd, hl, hp = hd2, hl2, hp2
+                    _heap_push(hd, hl, hp, size, cd, level - 1, child)
+                    size += 1
+            ca = cb
+    return count
+
+
 @njit(cache=True, parallel=True)
 def _best_first(pts, key, lo, h, margin_tol, queries, kq, top, order, mean, std, kth):
-    """Exact k nearest of each query (sorted point index) by a best-first walk of the implicit
-    octree: nodes in order of their distance to the query, a node farther than the current
-    (k+1)-th distance (less the rounding) pruned, small nodes scanned."""
-    n = pts.shape[0]
+    """Exact statistics of each query (a sorted point index) by a walk of the octree."""
     for t in prange(queries.size):
         i = queries[t]
-        q0, q1, q2 = pts[i, 0], pts[i, 1], pts[i, 2]
-        cap = 256
-        hd = np.empty(cap)
-        hl = np.empty(cap, np.int64)
-        hp = np.empty(cap, np.uint64)
         best = np.empty(kq)
         row = np.empty(2 * kq)
-        count = 0
-        size = 0
-        _heap_push(hd, hl, hp, size, 0.0, top, np.uint64(0))
-        size = 1
-        while size > 0:
-            d, level, prefix = hd[0], hl[0], hp[0]
-            size = _heap_pop(hd, hl, hp, size)
-            if count == kq and d - margin_tol > np.sqrt(best[0]):
-                break  # every remaining node is at least this far
-            shift = np.uint64(3 * level)
-            a = _lower_bound(key, prefix << shift)
-            b = n if level >= top else _lower_bound(key, (prefix + np.uint64(1)) << shift)
-            if b - a <= _SCAN_POINTS or level == 0:
-                for j in range(a, b):
-                    ex = pts[j, 0] - q0
-                    ey = pts[j, 1] - q1
-                    ez = pts[j, 2] - q2
-                    d2 = (ex * ex + ey * ey) + ez * ez
-                    if count < kq:
-                        _max_heap_push(best, count, d2)
-                        count += 1
-                    elif d2 < best[0]:
-                        _max_heap_replace(best, kq, d2)
-                continue
-            child_size = h * (1 << (level - 1))
-            for c in range(8):
-                child = (prefix << np.uint64(3)) | np.uint64(c)
-                cshift = np.uint64(3 * (level - 1))
-                ca = _lower_bound(key, child << cshift)
-                cb = _lower_bound(key, (child + np.uint64(1)) << cshift) if c < 7 else b
-                if cb <= ca:
-                    continue
-                cd = _box_distance(
-                    q0, q1, q2, lo, child_size,
-                    _compact1(child), _compact1(child >> np.uint64(1)), _compact1(child >> np.uint64(2)),
-                )
-                if count == kq and cd - margin_tol > np.sqrt(best[0]):
-                    continue
-                if size == cap:
-                    cap *= 2
-                    hd2 = np.empty(cap)
-                    hl2 = np.empty(cap, np.int64)
-                    hp2 = np.empty(cap, np.uint64)
-                    hd2[:size] = hd[:size]
-                    hl2[:size] = hl[:size]
-                    hp2[:size] = hp[:size]
-                    hd, hl, hp = hd2, hl2, hp2
-                _heap_push(hd, hl, hp, size, cd, level - 1, child)
-                size += 1
+        _walk(pts, key, lo, h, margin_tol, pts[i, 0], pts[i, 1], pts[i, 2], kq, top, best)
         _insertion_sort(best, kq)
         for j in range(kq):
             row[j] = np.sqrt(best[j])
         o = order[i]
         mean[o], std[o] = _row_stats(row, kq)
         kth[o] = row[kq - 1]
+
+
+@njit(cache=True, parallel=True)
+def _walk_rows(pts, key, lo, h, margin_tol, queries, kq, top):
+    """(m, kq) sorted distances from each query point (any point) to its kq nearest, inf-padded
+    when the set has fewer."""
+    out = np.full((queries.shape[0], kq), np.inf)
+    for t in prange(queries.shape[0]):
+        best = np.empty(kq)
+        count = _walk(
+            pts, key, lo, h, margin_tol, queries[t, 0], queries[t, 1], queries[t, 2], kq, top, best
+        )
+        _insertion_sort(best, count)
+        for j in range(count):
+            out[t, j] = np.sqrt(best[j])
+    return out

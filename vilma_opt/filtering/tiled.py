@@ -99,11 +99,12 @@ class TiledOutlierFilter:
     garbage collection. ``stats()`` reports what was done (:class:`TiledOutlierStats`).
 
     ``engine="octree"`` (default, :mod:`.octree`), ``"open3d"`` or ``"scipy"``: the same numbers;
-    the octree takes ~1/5 of open3d's time at 3.5 M points, open3d ~10 % less CPU than scipy at
-    9 M points, scipy's tree less memory. The octree searches a tile's own points; the margin
-    sample and the recomputed points (queries outside the set) use the open3d tree. ``track_index=True`` keeps each point's position in
-    the order of ``add`` for :meth:`finish_tiles`, which yields every tile's points with mu_p,
-    sigma_p and the keep mask.
+    the octree takes ~1/6 of open3d's time at 3.5 M points (``benchmarks/results/sor.md``),
+    open3d ~10 % less CPU than scipy at 9 M points, scipy's tree less memory. The octree ranks a
+    tile's own points in its region at once (:func:`knn_self_stats`) and walks its tree for the
+    margin sample and the recomputed points (:class:`KnnIndex`). ``track_index=True`` keeps each
+    point's position in the order of ``add`` for :meth:`finish_tiles`, which yields every tile's
+    points with mu_p, sigma_p and the keep mask.
     Fewer than ``neighbors + 1`` points in all: nothing is removed (as :func:`filter_cloud`).
     """
 
