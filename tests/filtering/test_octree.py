@@ -217,3 +217,18 @@ def test_index_for_any_query_points_equals_scipy(name):
     few = KnnIndex(pts[:10], "octree").query(queries[:5], 51)
     np.testing.assert_array_equal(few, KnnIndex(pts[:10], "scipy").query(queries[:5], 51))
     assert np.isinf(few[:, 10:]).all() and np.isfinite(few[:, :10]).all()
+
+
+def test_walks_that_outgrow_their_heap():
+    """Points in the air above a dense floor (sporadic returns): the 51st neighbour of one is on
+    the floor ~1 m away, inside a ball holding thousands of octree nodes, so its walk's heap grows
+    (it starts at 256) mid-walk. The version whose growing heap lived in the parallel loop's body
+    got 8 of these 200 points wrong here (and 17 of 9.6 M points of a 30 s capture); the walk is
+    a function of its own now."""
+    rng = np.random.default_rng(21)
+    floor = np.c_[rng.random((200_000, 2)), rng.normal(0.0, 1e-4, 200_000)]
+    air = np.c_[rng.random((200, 2)), rng.uniform(0.2, 2.0, 200)]
+    pts = np.concatenate([floor, air])
+    got = knn_self_stats(pts, 50)
+    d = KnnIndex(pts, "scipy").query(pts, 51)
+    assert_same(got, (*distance_stats(d[:, 1:]), d[:, -1]))

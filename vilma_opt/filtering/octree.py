@@ -469,6 +469,144 @@ def _insertion_sort(a, n):
         a[j + 1] = v
 
 
+@njit(cache=True)
+def _search_cell(
+    pts, key, lo, h, margin_tol, level, s, e, want, kq, top, cap, order, mean, std, kth, failed
+):
+    """The block search of one cell (a function of its own, not the body of the prange loop:
+    numba's parallel loop bodies are kept to a call, as a walk's growing heap inside one once
+    gave wrong neighbours)."""
+    n = pts.shape[0]
+    any_todo = False
+    for i in range(s, e):
+        if want[i] == level:
+            any_todo = True
+            break
+    if not any_todo:
+        return
+    shift = np.uint64(3 * level)
+    prefix = key[s] >> shift
+    cx = _compact1(prefix)
+    cy = _compact1(prefix >> np.uint64(1))
+    cz = _compact1(prefix >> np.uint64(2))
+    side = 1 << (top - level)
+    # The block's runs of sorted points (at most 27) and its total size.
+    run_a = np.empty(27, np.int64)
+    run_b = np.empty(27, np.int64)
+    runs = 0
+    total = 0
+    for dx in range(-1, 2):
+        x = cx + dx
+        if x < 0 or x >= side:
+            continue
+        for dy in range(-1, 2):
+            y = cy + dy
+            if y < 0 or y >= side:
+                continue
+            for dz in range(-1, 2):
+                z = cz + dz
+                if z < 0 or z >= side:
+                    continue
+                nb = _spread1(x) | (_spread1(y) << np.uint64(1)) | (_spread1(z) << np.uint64(2))
+                a = _lower_bound(key, nb << shift)
+                if level >= top:
+                    b = n
+                else:
+                    b = _lower_bound_from(key, (nb + np.uint64(1)) << shift, a)
+                if b > a:
+                    run_a[runs] = a
+                    run_b[runs] = b
+                    runs += 1
+                    total += b - a
+    if total > cap:
+        for i in range(s, e):
+            if want[i] == level:
+                failed[i] = True
+        return
+    cx_ = np.empty(total)
+    cy_ = np.empty(total)
+    cz_ = np.empty(total)
+    m = 0
+    for r in range(runs):
+        for j in range(run_a[r], run_b[r]):
+            cx_[m] = pts[j, 0]
+            cy_[m] = pts[j, 1]
+            cz_[m] = pts[j, 2]
+            m += 1
+    everything = total == n
+    # The block's boundary (faces beyond the grid are infinitely far).
+    size = h * (1 << level)
+    x_lo = lo[0] + (cx - 1) * size if cx > 0 else -np.inf
+    x_hi = lo[0] + (cx + 2) * size if cx + 1 < side else np.inf
+    y_lo = lo[1] + (cy - 1) * size if cy > 0 else -np.inf
+    y_hi = lo[1] + (cy + 2) * size if cy + 1 < side else np.inf
+    z_lo = lo[2] + (cz - 1) * size if cz > 0 else -np.inf
+    z_hi = lo[2] + (cz + 2) * size if cz + 1 < side else np.inf
+    d2 = np.empty(total)
+    near = np.empty(total)
+    row = np.empty(2 * kq)
+    out = np.empty(total)
+    counts = np.empty(_BUCKETS, np.int64)
+    prev = -1
+    for i in range(s, e):
+        if want[i] != level:
+            continue
+        if total < kq:
+            failed[i] = True
+            continue
+        qx, qy, qz = pts[i, 0], pts[i, 1], pts[i, 2]
+        if not everything:
+            gx = min(qx - x_lo, x_hi - qx)
+            gy = min(qy - y_lo, y_hi - qy)
+            gz = min(qz - z_lo, z_hi - qz)
+            margin = min(gx, min(gy, gz)) - margin_tol
+        else:
+            margin = np.inf
+        # Any bound with k + 1 candidates within it holds the k + 1 nearest, and the margin
+        # proves them exact. The previous query's (k+1)-th distance plus the step between
+        # the two is such a bound (triangle inequality; 1e-9 for the rounding) and is
+        # tighter: only the candidates within both are ranked.
+        bound = margin
+        if prev >= 0:
+            fx, fy, fz = qx - pts[prev, 0], qy - pts[prev, 1], qz - pts[prev, 2]
+            step = np.sqrt(fx * fx + fy * fy + fz * fz)
+            bound = min(bound, (kth[order[prev]] + step) * (1.0 + 1e-9))
+        bound2 = bound * bound
+        for j in range(total):  # a loop of its own, so that it vectorises
+            ex = cx_[j] - qx
+            ey = cy_[j] - qy
+            ez = cz_[j] - qz
+            d2[j] = (ex * ex + ey * ey) + ez * ez
+        got = 0
+        for j in range(total):
+            near[got] = d2[j]
+            got += d2[j] <= bound2
+        if got < kq:
+            if bound == margin:
+                failed[i] = True  # fewer than k + 1 points within the margin
+                continue
+            got = 0
+            bound2 = margin * margin
+            for j in range(total):
+                near[got] = d2[j]
+                got += d2[j] <= bound2
+            if got < kq:
+                failed[i] = True
+                continue
+        hi = bound2  # the buckets' range
+        if not hi < np.inf:
+            hi = 0.0
+            for j in range(got):
+                hi = max(hi, near[j])
+        _smallest_sorted(near, got, kq, hi, out, counts)
+        for j in range(kq):
+            row[j] = np.sqrt(out[j])
+        o = order[i]
+        mean[o], std[o] = _row_stats(row, kq)
+        kth[o] = row[kq - 1]
+        prev = i
+
+
 @njit(cache=True, parallel=True)
 def _search_cells(
     pts, key, lo, h, margin_tol, levels, starts, ends, want, kq, top, cap, order, mean, std, kth
@@ -479,136 +617,10 @@ def _search_cells(
     n = pts.shape[0]
     failed = np.zeros(n, np.bool_)
     for c in prange(starts.size):
-        level = levels[c]
-        s, e = starts[c], ends[c]
-        any_todo = False
-        for i in range(s, e):
-            if want[i] == level:
-                any_todo = True
-                break
-        if not any_todo:
-            continue
-        shift = np.uint64(3 * level)
-        prefix = key[s] >> shift
-        cx = _compact1(prefix)
-        cy = _compact1(prefix >> np.uint64(1))
-        cz = _compact1(prefix >> np.uint64(2))
-        side = 1 << (top - level)
-        # The block's runs of sorted points (at most 27) and its total size.
-        run_a = np.empty(27, np.int64)
-        run_b = np.empty(27, np.int64)
-        runs = 0
-        total = 0
-        for dx in range(-1, 2):
-            x = cx + dx
-            if x < 0 or x >= side:
-                continue
-            for dy in range(-1, 2):
-                y = cy + dy
-                if y < 0 or y >= side:
-                    continue
-                for dz in range(-1, 2):
-                    z = cz + dz
-                    if z < 0 or z >= side:
-                        continue
-                    nb = _spread1(x) | (_spread1(y) << np.uint64(1)) | (_spread1(z) << np.uint64(2))
-                    a = _lower_bound(key, nb << shift)
-                    if level >= top:
-                        b = n
-                    else:
-                        b = _lower_bound_from(key, (nb + np.uint64(1)) << shift, a)
-                    if b > a:
-                        run_a[runs] = a
-                        run_b[runs] = b
-                        runs += 1
-                        total += b - a
-        if total > cap:
-            for i in range(s, e):
-                if want[i] == level:
-                    failed[i] = True
-            continue
-        cx_ = np.empty(total)
-        cy_ = np.empty(total)
-        cz_ = np.empty(total)
-        m = 0
-        for r in range(runs):
-            for j in range(run_a[r], run_b[r]):
-                cx_[m] = pts[j, 0]
-                cy_[m] = pts[j, 1]
-                cz_[m] = pts[j, 2]
-                m += 1
-        everything = total == n
-        # The block's boundary (faces beyond the grid are infinitely far).
-        size = h * (1 << level)
-        x_lo = lo[0] + (cx - 1) * size if cx > 0 else -np.inf
-        x_hi = lo[0] + (cx + 2) * size if cx + 1 < side else np.inf
-        y_lo = lo[1] + (cy - 1) * size if cy > 0 else -np.inf
-        y_hi = lo[1] + (cy + 2) * size if cy + 1 < side else np.inf
-        z_lo = lo[2] + (cz - 1) * size if cz > 0 else -np.inf
-        z_hi = lo[2] + (cz + 2) * size if cz + 1 < side else np.inf
-        d2 = np.empty(total)
-        near = np.empty(total)
-        row = np.empty(2 * kq)
-        out = np.empty(total)
-        counts = np.empty(_BUCKETS, np.int64)
-        prev = -1
-        for i in range(s, e):
-            if want[i] != level:
-                continue
-            if total < kq:
-                failed[i] = True
-                continue
-            qx, qy, qz = pts[i, 0], pts[i, 1], pts[i, 2]
-            if not everything:
-                gx = min(qx - x_lo, x_hi - qx)
-                gy = min(qy - y_lo, y_hi - qy)
-                gz = min(qz - z_lo, z_hi - qz)
-                margin = min(gx, min(gy, gz)) - margin_tol
-            else:
-                margin = np.inf
-            # Any bound with k + 1 candidates within it holds the k + 1 nearest, and the margin
-            # proves them exact. The previous query's (k+1)-th distance plus the step between
-            # the two is such a bound (triangle inequality; 1e-9 for the rounding) and is
-            # tighter: only the candidates within both are ranked.
-            bound = margin
-            if prev >= 0:
-                fx, fy, fz = qx - pts[prev, 0], qy - pts[prev, 1], qz - pts[prev, 2]
-                step = np.sqrt(fx * fx + fy * fy + fz * fz)
-                bound = min(bound, (kth[order[prev]] + step) * (1.0 + 1e-9))
-            bound2 = bound * bound
-            for j in range(total):  # a loop of its own, so that it vectorises
-                ex = cx_[j] - qx
-                ey = cy_[j] - qy
-                ez = cz_[j] - qz
-                d2[j] = (ex * ex + ey * ey) + ez * ez
-            got = 0
-            for j in range(total):
-                near[got] = d2[j]
-                got += d2[j] <= bound2
-            if got < kq:
-                if bound == margin:
-                    failed[i] = True  # fewer than k + 1 points within the margin
-                    continue
-                got = 0
-                bound2 = margin * margin
-                for j in range(total):
-                    near[got] = d2[j]
-                    got += d2[j] <= bound2
-                if got < kq:
-                    failed[i] = True
-                    continue
-            hi = bound2  # the buckets' range
-            if not hi < np.inf:
-                hi = 0.0
-                for j in range(got):
-                    hi = max(hi, near[j])
-            _smallest_sorted(near, got, kq, hi, out, counts)
-            for j in range(kq):
-                row[j] = np.sqrt(out[j])
-            o = order[i]
-            mean[o], std[o] = _row_stats(row, kq)
-            kth[o] = row[kq - 1]
-            prev = i
+        _search_cell(
+            pts, key, lo, h, margin_tol, levels[c], starts[c], ends[c], want, kq, top, cap,
+            order, mean, std, kth, failed,
+        )
     return failed
 
 
