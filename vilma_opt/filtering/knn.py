@@ -9,7 +9,7 @@ import numpy as np
 from ..errors import DataError
 from ..numerics import ProgressFn
 
-ENGINES = ("octree", "open3d", "scipy")  # octree: the default (:mod:`.octree`), ~5x open3d's
+ENGINES = ("octree", "open3d", "scipy")  # octree: the default (:mod:`.octree`), ~7x open3d
 _O3D_EXTRA = 4  # candidates beyond the kq needed (at 3 M points 0.05 % of queries then retry)
 _F32_SLACK = 2.0**-21  # |float32 distance - true distance| <= slack * (R + d), R = largest |coord|
 _QUERY_ELEMENTS = 2_000_000  # open3d: queries x candidates per knn_search call (~60 MB)
@@ -177,7 +177,7 @@ def knn_distance_stats_kdtree(
     For every point, or only for the indices ``queries``. Every engine gives the exact float64
     distances and the same numbers bit for bit: ``"octree"`` (default,
     :func:`~vilma_opt.filtering.octree.knn_self_stats`: an implicit octree over Morton-sorted
-    points, compiled, ~5x faster than open3d's path at 3.5 M points); ``"open3d"``: candidates
+    points, compiled, ~7x faster than open3d's path at 3.5 M points); ``"open3d"``: candidates
     from Open3D's nanoflann k-d tree in float32 about the centroid, their distances recomputed in
     float64 (:class:`KnnIndex`); ``"scipy"``: scipy's cKDTree in float64, the reference.
     """

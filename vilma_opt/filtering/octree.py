@@ -260,14 +260,16 @@ def _keys(points, lo, h):
 
 
 @njit(cache=True)
-def _block_count(key, prefix, level, top):
-    """Points in the 3 x 3 x 3 block of level-``level`` cells around the cell ``prefix``."""
+def _block_runs(key, prefix, level, top, run_a, run_b):
+    """The runs of sorted points [run_a, run_b) of the 3 x 3 x 3 block of level-``level`` cells
+    around the cell ``prefix`` (at most 27, the occupied ones); returns (runs, points)."""
     n = key.size
     shift = np.uint64(3 * level)
     cx = _compact1(prefix)
     cy = _compact1(prefix >> np.uint64(1))
     cz = _compact1(prefix >> np.uint64(2))
     side = 1 << (top - level)
+    runs = 0
     total = 0
     for dx in range(-1, 2):
         x = cx + dx
@@ -284,8 +286,19 @@ def _block_count(key, prefix, level, top):
                 nb = _spread1(x) | (_spread1(y) << np.uint64(1)) | (_spread1(z) << np.uint64(2))
                 a = _lower_bound(key, nb << shift)
                 b = n if level >= top else _lower_bound_from(key, (nb + np.uint64(1)) << shift, a)
-                total += b - a
-    return total
+                if b > a:
+                    run_a[runs] = a
+                    run_b[runs] = b
+                    runs += 1
+                    total += b - a
+    return runs, total
+
+
+@njit(cache=True)
+def _block_count(key, prefix, level, top):
+    """Points in the 3 x 3 x 3 block of level-``level`` cells around the cell ``prefix``."""
+    runs = np.empty(27, np.int64)
+    return _block_runs(key, prefix, level, top, runs, runs.copy())[1]
 
 
 @njit(cache=True, parallel=True)
@@ -493,31 +506,7 @@ def _search_cell(
     # The block's runs of sorted points (at most 27) and its total size.
     run_a = np.empty(27, np.int64)
     run_b = np.empty(27, np.int64)
-    runs = 0
-    total = 0
-    for dx in range(-1, 2):
-        x = cx + dx
-        if x < 0 or x >= side:
-            continue
-        for dy in range(-1, 2):
-            y = cy + dy
-            if y < 0 or y >= side:
-                continue
-            for dz in range(-1, 2):
-                z = cz + dz
-                if z < 0 or z >= side:
-                    continue
-                nb = _spread1(x) | (_spread1(y) << np.uint64(1)) | (_spread1(z) << np.uint64(2))
-                a = _lower_bound(key, nb << shift)
-                if level >= top:
-                    b = n
-                else:
-                    b = _lower_bound_from(key, (nb + np.uint64(1)) << shift, a)
-                if b > a:
-                    run_a[runs] = a
-                    run_b[runs] = b
-                    runs += 1
-                    total += b - a
+    runs, total = _block_runs(key, prefix, level, top, run_a, run_b)
     if total > cap:
         for i in range(s, e):
             if want[i] == level:

@@ -99,7 +99,7 @@ class TiledOutlierFilter:
     garbage collection. ``stats()`` reports what was done (:class:`TiledOutlierStats`).
 
     ``engine="octree"`` (default, :mod:`.octree`), ``"open3d"`` or ``"scipy"``: the same numbers;
-    the octree takes ~1/6 of open3d's time at 3.5 M points (``benchmarks/results/sor.md``),
+    the octree takes ~1/7 of open3d's time at 3.5 M points (``benchmarks/results/sor.md``),
     open3d ~10 % less CPU than scipy at 9 M points, scipy's tree less memory. The octree ranks a
     tile's own points in its region at once (:func:`knn_self_stats`) and walks its tree for the
     margin sample and the recomputed points (:class:`KnnIndex`). ``track_index=True`` keeps each
