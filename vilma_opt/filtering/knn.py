@@ -8,6 +8,7 @@ import numpy as np
 
 from ..errors import DataError
 from ..numerics import ProgressFn
+from .octree import OctreeIndex, knn_self_stats, morton_keys
 
 ENGINES = ("octree", "open3d", "scipy")  # octree: the default (:mod:`.octree`), ~7x open3d
 _O3D_EXTRA = 4  # candidates beyond the kq needed (at 3 M points 0.05 % of queries then retry)
@@ -42,8 +43,6 @@ class KnnIndex:
         check_engine(engine)
         self.engine = engine if self.n >= _O3D_MIN_POINTS or engine == "octree" else "scipy"
         if self.engine == "octree":
-            from .octree import OctreeIndex
-
             self._octree = OctreeIndex(self.points)
         elif self.engine == "scipy":
             from scipy.spatial import cKDTree
@@ -130,31 +129,11 @@ def check_engine(engine: str) -> None:
         raise ValueError(f"unknown nearest-neighbour engine {engine!r} ({', '.join(ENGINES)})")
 
 
-def _spread_bits(v: np.ndarray) -> np.ndarray:
-    """The low 21 bits of ``v`` spread to every third bit of a uint64."""
-    v = v.astype(np.uint64) & np.uint64(0x1FFFFF)
-    for shift, mask in (
-        (32, 0x1F00000000FFFF),
-        (16, 0x1F0000FF0000FF),
-        (8, 0x100F00F00F00F00F),
-        (4, 0x10C30C30C30C30C3),
-        (2, 0x1249249249249249),
-    ):
-        v = (v | (v << np.uint64(shift))) & np.uint64(mask)
-    return v
-
-
 def _morton_order(points: np.ndarray) -> np.ndarray:
-    """A permutation putting (N, 3) points in Z-curve order (21 bits an axis over the bounds)."""
+    """A permutation putting (N, 3) points in Z-curve order (the octree's 21-bit Morton keys)."""
     if points.shape[0] < 2:
         return np.arange(points.shape[0])
-    lo = points.min(axis=0)
-    extent = float((points.max(axis=0) - lo).max()) or 1.0
-    cells = np.floor((points - lo) * ((2**21 - 1) / extent)).astype(np.int64)
-    key = _spread_bits(cells[:, 0])
-    key |= _spread_bits(cells[:, 1]) << np.uint64(1)
-    key |= _spread_bits(cells[:, 2]) << np.uint64(2)
-    return np.argsort(key)
+    return np.argsort(morton_keys(points, finite_only=False)[0])
 
 
 def distance_stats(distances: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -202,8 +181,6 @@ def _octree_stats(
     pts: np.ndarray, neighbors: int, queries: np.ndarray | None, progress: ProgressFn | None
 ) -> tuple[np.ndarray, np.ndarray]:
     """knn_self_stats for all points or the indices ``queries`` (put first in the set)."""
-    from .octree import knn_self_stats
-
     n = pts.shape[0]
     if n <= neighbors:  # as KnnIndex: the rows end in inf (mean inf, std nan)
         m = n if queries is None else np.size(queries)

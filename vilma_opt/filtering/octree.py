@@ -42,13 +42,16 @@ PROGRESS_POINTS = 1_000_000  # points searched between progress reports
 _MARGIN_RTOL = 1e-12  # the boundary distance's rounding, relative to the cloud's extent
 
 
-def morton_keys(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
-    """Morton keys (uint64) of (N, 3) points on the 2**21 grid over their bounding cube.
+def morton_keys(
+    points: np.ndarray, *, finite_only: bool = True
+) -> tuple[np.ndarray, np.ndarray, float]:
+    """Morton keys (uint64) of (N >= 1, 3) points on the 2**21 grid over their bounding cube.
 
-    Returns the keys, the grid's origin (3,) and its cell side h (m).
+    Returns the keys, the grid's origin (3,) and its cell side h (m). A coordinate that is not
+    finite: DataError, unless ``finite_only=False`` (its key is then arbitrary).
     """
     lo, hi, finite = _bounds(points)
-    if not finite:
+    if finite_only and not finite:
         raise DataError("the k-nearest-neighbour search needs finite coordinates")
     extent = float((hi - lo).max())
     h = extent / (2**BITS - 1) if extent > 0 else 1.0
