@@ -514,48 +514,56 @@ class TiledOutlierFilter:
         region = np.concatenate([own, halo]) if halo.size else own
         del halo
         st.max_region_points = max(st.max_region_points, region.shape[0])
+        n = own.shape[0]
+        if self.engine == "octree" and region.shape[0] > k:
+            mean, std, kth = knn_self_stats(region, k, n)  # the own points come first
+            if progress:
+                progress(done + n, total)
+        else:
+            mean, std, kth = self._tree_search(region, own, done, total, progress)
+        del region
+        self._note_rss()
         # A point whose k-th distance is at most its distance to the region's boundary has its
         # exact neighbours; faces beyond the cloud's bounding box are infinitely far.
         elo = np.where(leaf.elo <= self._gmin, -np.inf, leaf.elo)
         ehi = np.where(leaf.ehi >= self._gmax, np.inf, leaf.ehi)
-        n = own.shape[0]
-        mean = np.empty(n)
-        std = np.empty(n)
-        exact = np.empty(n, bool)
-        if self.engine == "octree" and region.shape[0] > k:
-            mean, std, kth = knn_self_stats(region, k, n)
-            del region
-            self._note_rss()
-            reach = np.minimum((own - elo).min(axis=1), (ehi - own).min(axis=1))
-            exact = kth <= reach * (1.0 - 1e-12)  # reach is rounded once (2**-53)
-            bad = np.flatnonzero(~exact)
-            if bad.size:
-                self._redo.add(pos, bad, own[bad], kth[bad])
-            if progress:
-                progress(done + n, total)
-        else:
-            index = KnnIndex(region, self.engine)
-            del region
-            self._note_rss()
-            chunk = 65_536  # query buffers ~200 MB
-            for a in range(0, n, chunk):
-                b = min(a + chunk, n)
-                q = own[a:b]
-                d = index.query(q, k + 1)
-                reach = np.minimum((q - elo).min(axis=1), (ehi - q).min(axis=1))
-                exact[a:b] = d[:, k] <= reach * (1.0 - 1e-12)
-                with np.errstate(invalid="ignore"):  # rows with inf are redone
-                    mean[a:b], std[a:b] = distance_stats(d[:, 1:])
-                bad = np.flatnonzero(~exact[a:b])
-                if bad.size:
-                    self._redo.add(pos, a + bad, q[bad], d[bad, k])
-                self._note_rss()
-                if progress:
-                    progress(done + b, total)
+        reach = np.minimum((own - elo).min(axis=1), (ehi - own).min(axis=1))
+        exact = kth <= reach * (1.0 - 1e-12)  # reach is rounded once (2**-53); inf rows fail
+        bad = np.flatnonzero(~exact)
+        if bad.size:
+            self._redo.add(pos, bad, own[bad], kth[bad])
         mean[~exact] = np.nan
         std[~exact] = np.nan
         st.points_recomputed += int(n - exact.sum())
         return mean, std, exact
+
+    def _tree_search(
+        self,
+        region: np.ndarray,
+        own: np.ndarray,
+        done: int,
+        total: int,
+        progress: ProgressFn | None,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """mu_p, sigma_p and the (k+1)-th distance of the own points from a k-d tree on the
+        region, queried in chunks (rows of a region with too few points end in inf)."""
+        k = self.neighbors
+        index = KnnIndex(region, self.engine)
+        n = own.shape[0]
+        mean = np.empty(n)
+        std = np.empty(n)
+        kth = np.empty(n)
+        chunk = 65_536  # query buffers ~200 MB
+        for a in range(0, n, chunk):
+            b = min(a + chunk, n)
+            d = index.query(own[a:b], k + 1)
+            kth[a:b] = d[:, k]
+            with np.errstate(invalid="ignore"):  # rows with inf are redone
+                mean[a:b], std[a:b] = distance_stats(d[:, 1:])
+            self._note_rss()
+            if progress:
+                progress(done + b, total)
+        return mean, std, kth
 
     def _exact_search(self, moments: ExactMoments) -> None:
         """The queued points' exact mu_p, sigma_p, written into their tiles' stat files.
