@@ -13,7 +13,7 @@ import numpy as np
 from .._kernels import sin_score_keep
 from ..config import DeviceConfig, StartConfig
 from ..filtering.moments import ExactMoments
-from ..filtering.octree import knn_self_stats
+from ..filtering.octree import OctreeIndex, knn_self_stats
 from ..model import Capture
 from ..start import StartScanner
 from ..start.branch import BranchObservations, solve_branch
@@ -29,8 +29,11 @@ def warm_up() -> None:
     """
 
     sin_score_keep(np.zeros(2), 1.0, clamped=False)
-    # Every octree kernel, the best-first walk included (a point alone is never exact in a block).
-    knn_self_stats(np.concatenate([np.zeros((3, 3)), np.full((1, 3), 1e3)]), 2)
+    # Every octree kernel: the block search, the best-first walk (compiled though called with no
+    # point to walk) and the walks for any query points.
+    few = np.concatenate([np.zeros((3, 3)), np.full((1, 3), 1e3)])
+    knn_self_stats(few, 2)
+    OctreeIndex(few).query(few[:1], 2)
     ExactMoments().add(np.ones(2))
     sin_score_keep(np.zeros(2), 1.0, clamped=True, total=0.0)
     device = DeviceConfig()
