@@ -3,9 +3,10 @@
 The CLI runs in a subprocess on an analytic capture that takes a few seconds and is killed at
 several moments: SIGKILL early, mid-run and between two renames of the publishing (started
 through tests/io/_slow_publish.py, which sleeps before each rename); SIGTERM and SIGINT mid-run and
-while publishing. The rule under test (vilma_opt/io/atomic.py): report.json present = the set is
-complete and from one run; a dead run leaves only hidden ``.staging-*`` folders, which the next
-run removes (never a live run's).
+while publishing. "Mid-run" is a run held by tests/_held_run.py once part of its outputs are
+staged, not a guess of how long a run takes. The rule under test (vilma_opt/io/atomic.py):
+report.json present = the set is complete and from one run; a dead run leaves only hidden
+``.staging-*`` folders, which the next run removes (never a live run's).
 """
 
 from __future__ import annotations
@@ -34,6 +35,7 @@ pytestmark = pytest.mark.skipif(sys.platform == "win32", reason="POSIX signals a
 DEVICE = small_device(601)
 SETS = device_sets(DEVICE)
 REFINE_FILES = {"theta.csv", "report.json", "config.toml", "cloud.ply"}  # at least these
+REFINE_HELD_AT = "cloud.laz"  # refine stages its theta files, then its clouds: held in between
 ONE_LINE = "vilma-opt: interrupted; no output was published"
 MOTION = Motion(knots=((0.0, 2 * math.pi * 0.9), (3.0, 2 * math.pi * 0.7)), mass_wobble=0.15)
 
@@ -49,14 +51,24 @@ def _env(**extra: str) -> dict[str, str]:
 
 
 SLOW_PUBLISH = Path(__file__).with_name("_slow_publish.py")
+HELD_RUN = Path(__file__).parents[1] / "_held_run.py"
 
 
-def _start(*args: str, pause_publish_s: float | None = None, **env: str) -> subprocess.Popen:
-    """The CLI in a subprocess; with ``pause_publish_s``, each rename of the publishing waits."""
-    if pause_publish_s is None:
-        command = [sys.executable, "-m", "vilma_opt.cli.main", *args]
-    else:
+def _start(
+    *args: str,
+    pause_publish_s: float | None = None,
+    hold: tuple[str, Path] | None = None,
+    **env: str,
+) -> subprocess.Popen:
+    """The CLI in a subprocess; with ``pause_publish_s``, each rename of the publishing waits;
+    with ``hold=(name, marker)``, the run writes ``marker`` when it first names output ``name``
+    and waits there for a signal (tests/_held_run.py)."""
+    if pause_publish_s is not None:
         command = [sys.executable, str(SLOW_PUBLISH), str(pause_publish_s), *args]
+    elif hold is not None:
+        command = [sys.executable, str(HELD_RUN), hold[0], str(hold[1]), *args]
+    else:
+        command = [sys.executable, "-m", "vilma_opt.cli.main", *args]
     return subprocess.Popen(
         command,
         stdout=subprocess.PIPE,
@@ -93,6 +105,15 @@ def _wait_for(pred, proc: subprocess.Popen, timeout: float = 60.0, what: str = "
 def _kill(proc: subprocess.Popen, sig: int = signal.SIGKILL) -> tuple[int, str, str]:
     proc.send_signal(sig)
     return _finish(proc)  # waits: the dead child is reaped, not a zombie
+
+
+def _held(proc: subprocess.Popen, hold: tuple[str, Path], out: Path, staged: str) -> None:
+    """Wait until the run is held mid-run: output ``staged`` written to its staging folder, the
+    output it is held at not yet."""
+    name, marker = hold
+    _wait_for(marker.exists, proc, what="the run to be held mid-run")
+    [stage] = _staging(out)
+    assert staged in os.listdir(stage) and name not in os.listdir(stage)
 
 
 def _staging(out: Path) -> list[Path]:
@@ -196,14 +217,11 @@ def test_sigkill_early_and_mid_run_keeps_previous_output(tmp_path, captures, bas
     [first] = _staging(out)
     assert read_owner(first)["pid"] == proc.pid  # pid, host and start time are recorded
     assert _visible(out) == before and _hidden(out) == [first.name]
-    # Mid-run: half a second into the next run (which has removed the dead run's folder).
-    proc = _refine(captures["y"], out)
-    _wait_for(
-        lambda: not first.exists() and _owned_stagings(out) == 1,
-        proc,
-        what="the next staging folder",
-    )
-    time.sleep(0.5)
+    # Mid-run: the next run (which has removed the dead run's folder), held with files staged.
+    hold = (REFINE_HELD_AT, tmp_path / "held")
+    proc = _refine(captures["y"], out, hold=hold)
+    _held(proc, hold, out, staged="theta.csv")
+    assert not first.exists()
     assert _kill(proc)[0] == -signal.SIGKILL
     assert _visible(out) == before  # the earlier complete output, untouched
     [second] = _staging(out)
@@ -249,9 +267,9 @@ def test_sigkill_while_publishing_never_looks_complete_and_rerun_restarts(
 def test_sigterm_and_sigint_unwind_like_ctrl_c(tmp_path, captures, baseline, sig, code):
     out = _copy(baseline, tmp_path / "out")
     before = _visible(out)
-    proc = _refine(captures["y"], out)
-    _wait_for(lambda: _staging(out), proc, what="the staging folder")
-    time.sleep(0.3)
+    hold = (REFINE_HELD_AT, tmp_path / "held")
+    proc = _refine(captures["y"], out, hold=hold)
+    _held(proc, hold, out, staged="theta.csv")
     rc, _, stderr = _kill(proc, sig)
     assert rc == code
     assert stderr.splitlines() == [ONE_LINE]
@@ -374,10 +392,10 @@ SIMULATE = [
 
 def test_simulate_killed_mid_run_leaves_only_staging_and_reruns_cleanly(tmp_path):
     out = tmp_path / "sim"
-    proc = _start(*SIMULATE, "--out", str(out))
-    _wait_for(lambda: out.exists() and _staging(out), proc, what="the staging folder")
-    time.sleep(0.05)  # writing the files
-    _kill(proc)
+    hold = ("truth_cloud.ply", tmp_path / "held")  # the capture and truth theta staged
+    proc = _start(*SIMULATE, "--out", str(out), hold=hold)
+    _held(proc, hold, out, staged="capture.npz")
+    assert _kill(proc)[0] == -signal.SIGKILL
     assert (
         _visible(out) == {} and len(_staging(out)) == 1 and _hidden(out) == [_staging(out)[0].name]
     )

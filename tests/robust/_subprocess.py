@@ -36,10 +36,22 @@ def cli_env(**extra: str) -> dict[str, str]:
     return env | extra
 
 
+HELD_RUN = Path(__file__).parents[1] / "_held_run.py"
+
+
 def start_cli(
-    *args: str, env: dict[str, str] | None = None, preexec=None, **popen
+    *args: str,
+    env: dict[str, str] | None = None,
+    preexec=None,
+    hold: tuple[str, Path] | None = None,
+    **popen,
 ) -> subprocess.Popen:
-    """``python -m vilma_opt.cli.main ARGS``; ``preexec`` runs in the child before the exec."""
+    """``python -m vilma_opt.cli.main ARGS``; ``preexec`` runs in the child before the exec.
+
+    ``hold=(name, marker)``: the run writes ``marker`` when it first names output ``name`` and
+    waits there for a signal (tests/_held_run.py).
+    """
+    main = ["-m", "vilma_opt.cli.main"] if hold is None else [HELD_RUN, hold[0], hold[1]]
 
     def child_setup() -> None:
         # A test runner may ignore SIGINT (jobs started with &); give the child the default.
@@ -50,7 +62,7 @@ def start_cli(
     popen.setdefault("stdout", subprocess.PIPE)
     popen.setdefault("stderr", subprocess.PIPE)
     return subprocess.Popen(
-        [sys.executable, "-m", "vilma_opt.cli.main", *map(str, args)],
+        [sys.executable, *map(str, main), *map(str, args)],
         env=env or cli_env(),
         preexec_fn=child_setup,  # noqa: PLW1509 - no threads here
         **popen,

@@ -46,24 +46,27 @@ def test_ctrl_c_during_the_imports_is_one_line(capture, tmp_path, seconds):
     assert_nothing_published(out)
 
 
-def _wait_for_staging(out: Path, proc, timeout: float = 60.0) -> None:
+def _wait_for(marker: Path, proc, timeout: float = 60.0) -> None:
     end = time.monotonic() + timeout
     while time.monotonic() < end:
-        if out.exists() and any(p.name.startswith(".") for p in out.iterdir()):
+        if marker.exists():
             return
         if proc.poll() is not None:
-            pytest.fail(f"the run ended (rc {proc.returncode}) before staging")
+            pytest.fail(f"the run ended (rc {proc.returncode}) before it was held mid-run")
         time.sleep(0.005)
     proc.kill()
-    pytest.fail("timed out waiting for the staging folder")
+    pytest.fail("timed out waiting for the run to be held mid-run")
 
 
 @pytest.mark.parametrize(("sig", "code"), [(signal.SIGHUP, 129), (signal.SIGQUIT, 131)])
 def test_sighup_and_sigquit_mid_run_clean_up_like_sigterm(capture, tmp_path, sig, code):
     out = tmp_path / "out"
-    proc = start_cli("refine", capture, "--out", out, *SETS)
-    _wait_for_staging(out, proc)
-    rc, stderr = _signal_after(proc, sig, 0.2)
+    # Held once its theta files are staged (tests/_held_run.py): mid-run on any machine.
+    proc = start_cli("refine", capture, "--out", out, *SETS, hold=("cloud.laz", tmp_path / "held"))
+    _wait_for(tmp_path / "held", proc)
+    [stage] = [p for p in out.iterdir() if p.name.startswith(".staging-")]
+    assert "theta.csv" in {p.name for p in stage.iterdir()}
+    rc, stderr = _signal_after(proc, sig, 0.0)
     assert rc == code, stderr
     assert stderr.splitlines() == [ONE_LINE]
     assert_nothing_published(out)
