@@ -348,3 +348,70 @@ def test_eq8_broadcasts_its_inputs():
         assert got.shape == (3, 3)
         np.testing.assert_array_equal(got, sensor_to_world(*expanded, dev))
     np.testing.assert_array_equal(sensor_to_world(x[0], z[0], th[0], dev), full[0])
+
+
+def _numpy_per_point(capture, placement, **kwargs):
+    """The reference: place_beams with the numpy Eq. 8 at each beam's theta (what place() ran
+    before the compiled pass)."""
+    return place_beams(capture, placement.place_fn(capture), **kwargs)
+
+
+def _random_capture(rng, n_profiles: int, n_beams: int, *, t0: float = 0.0) -> Capture:
+    angle = np.sort(rng.uniform(-2.6, 2.6, (n_profiles, n_beams)), axis=1)
+    dt = np.sort(rng.uniform(0.0, 0.0105, (n_profiles, n_beams)), axis=1).astype(np.float32)
+    return Capture(
+        profile_t_s=t0 + np.arange(n_profiles) / 95.0,
+        angle_rad=angle,
+        range_m=rng.uniform(0.05, 40.0, (n_profiles, n_beams)),
+        intensity=rng.uniform(0, 1, (n_profiles, n_beams)).astype(np.float32),
+        valid=rng.random((n_profiles, n_beams)) < 0.7,
+        point_dt_s=dt,
+    )
+
+
+@pytest.mark.parametrize("psi_deg", [0.0, 1.3])
+@pytest.mark.parametrize("chunk_profiles", [None, 7])
+def test_compiled_per_point_eq8_equals_numpys_float_for_float(psi_deg, chunk_profiles):
+    """place() runs Eq. 8 per point as one compiled pass (vilma_opt._kernels.eq8_per_point);
+    every field equals the numpy path's exactly: beams before theta's first and after its last
+    sample (extrapolated), at its samples exactly, a theta of one or two samples, a tilted scan
+    plane, chunks and first_profile."""
+    rng = np.random.default_rng(int(psi_deg * 10) + (chunk_profiles or 0))
+    dev = small_device(scan_plane_tilt_deg=psi_deg)
+    cap = _random_capture(rng, 23, 37, t0=0.3)
+    t = cap.point_t_s()
+    inside = t[cap.valid][(t[cap.valid] > 0.35) & (t[cap.valid] < 0.5)]
+    knots = np.sort(rng.choice(inside, 150, replace=False))  # beams exactly at samples
+    knots = np.unique(np.concatenate([knots, np.linspace(0.35, 0.5, 30)]))
+    thetas = [
+        ThetaSeries(knots, np.cumsum(rng.uniform(0.0, 0.1, knots.size))),  # ends inside the capture
+        ThetaSeries(knots[[3, 9]], np.array([0.2, 0.9])),
+        ThetaSeries(knots[:1], np.array([0.4])),
+        ThetaSeries(knots, np.full(knots.size, 1.0)),  # standing still
+    ]
+    for theta in thetas:
+        placement = Eq8Placement(theta, dev, ReconstructMode.PER_POINT)
+        got = place(cap, placement, first_profile=11, chunk_profiles=chunk_profiles)
+        want = _numpy_per_point(cap, placement, first_profile=11, chunk_profiles=chunk_profiles)
+        assert len(got) == cap.n_valid
+        for field in ("points_xyz", "t_s", "intensity", "profile_index", "beam_index"):
+            a, b = getattr(got, field), getattr(want, field)
+            assert a.dtype == b.dtype and a.shape == b.shape, field
+            np.testing.assert_array_equal(a, b, err_msg=field)
+    outside = (t[cap.valid] < knots[0]).sum(), (t[cap.valid] > knots[-1]).sum()
+    assert min(outside) > 0  # both extrapolations were exercised
+
+
+def test_compiled_per_point_eq8_on_a_rolling_capture_and_an_empty_one():
+    """The same on the analytic corridor (true theta at 20 kHz, the usable beams of a 2 s roll)
+    and on a capture without a valid beam (an empty cloud of the right shapes)."""
+    dev = small_device(beams=301)
+    ac = analytic_capture(pushed_motion(), 2.0, device=dev)
+    cap = usable_beams(ac.capture, dev)
+    placement = Eq8Placement(ac.truth(), dev, ReconstructMode.PER_POINT)
+    got, want = place(cap, placement), _numpy_per_point(cap, placement)
+    np.testing.assert_array_equal(got.points_xyz, want.points_xyz)
+    np.testing.assert_array_equal(got.t_s, want.t_s)
+    empty = replace(cap, valid=np.zeros_like(cap.valid))
+    cloud = place(empty, placement)
+    assert len(cloud) == 0 and cloud.points_xyz.shape == (0, 3)

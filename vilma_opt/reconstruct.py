@@ -91,7 +91,18 @@ def place(
     progress: ProgressFn | None = None,
 ) -> Cloud:
     """Every valid beam of ``capture`` (or of one chunk of a longer capture whose first profile
-    has index ``first_profile``) in the world frame under ``placement``."""
+    has index ``first_profile``) in the world frame under ``placement``.
+
+    Eq. 8 per point, what ``refine`` places every beam with, runs as one compiled pass
+    (:func:`vilma_opt._kernels.eq8_per_point`, the same floats as :func:`place_beams`).
+    """
+    if (
+        isinstance(placement, Eq8Placement)
+        and ReconstructMode(placement.mode) is ReconstructMode.PER_POINT
+    ):
+        return _place_per_point(
+            capture, placement, first_profile, chunk_profiles=chunk_profiles, progress=progress
+        )
     return place_beams(
         capture,
         placement.place_fn(capture),
@@ -99,6 +110,42 @@ def place(
         chunk_profiles=chunk_profiles,
         progress=progress,
     )
+
+
+def _place_per_point(
+    capture: Capture,
+    placement: Eq8Placement,
+    first_profile: int,
+    *,
+    chunk_profiles: int | None,
+    progress: ProgressFn | None,
+) -> Cloud:
+    from ._kernels import eq8_per_point
+
+    device = placement.device
+    psi = math.radians(device.scan_plane_tilt_deg)
+    n = capture.n_profiles
+    step = chunk_profiles or max(n, 1)
+    parts: list[Cloud] = []
+    for a in range(0, n, step) if chunk_profiles else [0]:  # one chunk: its cloud, even empty
+        b = min(a + step, n)
+        xyz, t, intensity, rows, cols = eq8_per_point(
+            capture,
+            slice(a, b),
+            placement.theta,
+            device.rolling_radius_m,
+            device.sensor_offset_m,
+            psi,
+        )
+        rows += a + first_profile
+        parts.append(
+            Cloud(
+                points_xyz=xyz, t_s=t, intensity=intensity, profile_index=rows, beam_index=cols
+            )
+        )
+        if progress:
+            progress(b, n)
+    return parts[0] if len(parts) == 1 else Cloud.concatenate(parts)
 
 
 def sensor_position_yz(

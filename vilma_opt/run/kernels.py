@@ -1,6 +1,7 @@
 """Every compiled (numba) kernel of the package loaded before a command's signal handlers are set.
 
-The kernels live with their stages (:mod:`vilma_opt._kernels` for the sin(theta) score,
+The kernels live with their stages (:mod:`vilma_opt._kernels` for the sin(theta) score and
+Eq. 8 per point,
 :mod:`vilma_opt.start.floorline` and :mod:`vilma_opt.start.branch`, the outlier filter's
 :mod:`vilma_opt.filtering.octree` and :mod:`vilma_opt.filtering.moments`); this is the one place
 that knows them all, so it sits above the stages.
@@ -10,11 +11,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from .._kernels import sin_score_keep
+from .._kernels import eq8_per_point, sin_score_keep
 from ..config import DeviceConfig, StartConfig
 from ..filtering.moments import ExactMoments
 from ..filtering.octree import OctreeIndex, knn_self_stats
-from ..model import Capture
+from ..model import Capture, ThetaSeries
 from ..start import StartScanner
 from ..start.branch import BranchObservations, solve_branch
 
@@ -47,6 +48,7 @@ def warm_up() -> None:
         valid=np.ones((n, b), bool),
         point_dt_s=np.zeros((n, b), np.float32),
     )
+    eq8_per_point(chunk, slice(0, n), ThetaSeries(np.arange(2.0), np.arange(2.0)), 0.5, 0.1, 0.0)
     scanner = StartScanner(b, device, StartConfig())
     scanner.add(chunk)
     t = np.array([0.0, 0.01])
