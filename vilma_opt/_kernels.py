@@ -1,13 +1,16 @@
-"""Compiled inner loops (numba) for the few steps that are sequential by nature.
+"""Compiled inner loops (numba) of the cloud pass's per-point steps.
 
 The paper's sin(theta) score (Sec. 3.3) is a running sum that resets on every accepted point:
 each decision depends on the one before, so it cannot be vectorised, and a Python loop runs at
 ~2-4 M points/s, which for an hour-long capture (2.9 billion points) is a quarter of an hour.
-numba compiles the loop once (cached on disk) and runs it at ~300 M points/s.
+numba compiles the loop once (cached on disk) and runs it at ~300 M points/s. Eq. 8 per point
+(:func:`eq8_per_point`) is one parallel pass over the profiles instead of numpy's dozen
+full-size temporaries (2.4x, ``benchmarks/results/place.md``).
 
 No kernel of the package releases the GIL (``nogil``): with it released, the CLI's SIGTERM and
 SIGINT handlers ran inside the compiled call and ended it in a SystemError or a segmentation
-fault (found by tests/io/test_atomic.py); nothing here runs in threads.
+fault (found by tests/io/test_atomic.py). A parallel kernel's threads are numba's own, inside
+the one call; the caller (the main thread) holds the GIL throughout.
 """
 
 from __future__ import annotations
