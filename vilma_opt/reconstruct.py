@@ -124,11 +124,8 @@ def _place_per_point(
 
     device = placement.device
     psi = math.radians(device.scan_plane_tilt_deg)
-    n = capture.n_profiles
-    step = chunk_profiles or max(n, 1)
-    parts: list[Cloud] = []
-    for a in range(0, n, step) if chunk_profiles else [0]:  # one chunk: its cloud, even empty
-        b = min(a + step, n)
+
+    def cloud_of(a: int, b: int) -> Cloud:
         xyz, t, intensity, rows, cols = eq8_per_point(
             capture,
             slice(a, b),
@@ -138,11 +135,26 @@ def _place_per_point(
             psi,
         )
         rows += a + first_profile
-        parts.append(
-            Cloud(
-                points_xyz=xyz, t_s=t, intensity=intensity, profile_index=rows, beam_index=cols
-            )
+        return Cloud(
+            points_xyz=xyz, t_s=t, intensity=intensity, profile_index=rows, beam_index=cols
         )
+
+    return _by_chunks(capture.n_profiles, chunk_profiles, progress, cloud_of)
+
+
+def _by_chunks(
+    n: int,
+    chunk_profiles: int | None,
+    progress: ProgressFn | None,
+    cloud_of: Callable[[int, int], Cloud],
+) -> Cloud:
+    """``cloud_of(a, b)`` of profiles [a, b) in chunks of ``chunk_profiles`` (None: one chunk,
+    its cloud even when empty), concatenated; ``progress(b, n)`` after each chunk."""
+    step = chunk_profiles or max(n, 1)
+    parts: list[Cloud] = []
+    for a in range(0, n, step) if chunk_profiles else [0]:
+        b = min(a + step, n)
+        parts.append(cloud_of(a, b))
         if progress:
             progress(b, n)
     return parts[0] if len(parts) == 1 else Cloud.concatenate(parts)
@@ -219,28 +231,22 @@ def place_beams(
     ``capture``. The one loop behind every :class:`Placement` (:func:`place`: Eq. 8 and the
     slope-heading model); ``capture`` may be a chunk of a longer capture whose first profile
     has index ``first_profile``."""
-    n = capture.n_profiles
-    step = chunk_profiles or max(n, 1)
-    parts: list[Cloud] = []
-    for a in range(0, n, step) if chunk_profiles else [0]:  # one chunk: its cloud, even empty
-        b = min(a + step, n)
+
+    def cloud_of(a: int, b: int) -> Cloud:
         valid = capture.valid[a:b]
         rows, cols = np.nonzero(valid)
         r = capture.range_m[a:b][valid]
         angle = capture.angle_rad[a:b][valid]
         t = capture.profile_t_s[a:b][rows] + capture.point_dt_s[a:b][valid].astype(np.float64)
-        parts.append(
-            Cloud(
-                points_xyz=place(r * np.sin(angle), r * np.cos(angle), t, rows + a),
-                t_s=t,
-                intensity=capture.intensity[a:b][valid],
-                profile_index=rows.astype(np.int64) + a + first_profile,
-                beam_index=cols.astype(np.int32),
-            )
+        return Cloud(
+            points_xyz=place(r * np.sin(angle), r * np.cos(angle), t, rows + a),
+            t_s=t,
+            intensity=capture.intensity[a:b][valid],
+            profile_index=rows.astype(np.int64) + a + first_profile,
+            beam_index=cols.astype(np.int32),
         )
-        if progress:
-            progress(b, n)
-    return parts[0] if len(parts) == 1 else Cloud.concatenate(parts)
+
+    return _by_chunks(capture.n_profiles, chunk_profiles, progress, cloud_of)
 
 
 def _eq8(
