@@ -439,7 +439,6 @@ def _row_stats(d, kq):
     return mean, np.sqrt(_pairwise_sum(sq, 0, n) / n)
 
 
-
 @njit(cache=True)
 def _smallest_sorted(a, n, k, hi, out, counts):
     """The k smallest of a[:n] (non-negative, at most ``hi``, n >= k), sorted, into out[:k].

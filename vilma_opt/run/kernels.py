@@ -1,10 +1,9 @@
 """Every compiled (numba) kernel of the package loaded before a command's signal handlers are set.
 
 The kernels live with their stages (:mod:`vilma_opt._kernels` for the sin(theta) score and
-Eq. 8 per point,
-:mod:`vilma_opt.start.floorline` and :mod:`vilma_opt.start.branch`, the outlier filter's
-:mod:`vilma_opt.filtering.octree` and :mod:`vilma_opt.filtering.moments`); this is the one place
-that knows them all, so it sits above the stages.
+Eq. 8 per point, :mod:`vilma_opt.start.floorline` and :mod:`vilma_opt.start.branch`, the outlier
+filter's :mod:`vilma_opt.filtering.octree` and :mod:`vilma_opt.filtering.moments`); this is the
+one place that knows them all, so it sits above the stages.
 """
 
 from __future__ import annotations
